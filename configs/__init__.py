@@ -1,0 +1,1 @@
+"""Per-dataset YAML defaults, installed as the package sgprep.configs."""

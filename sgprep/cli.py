@@ -1,0 +1,113 @@
+"""The ``sgprep`` console entry point: one subcommand per pipeline stage."""
+
+from __future__ import annotations
+
+import sys
+from functools import wraps
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from sgprep import __version__
+from sgprep.config import load_config
+from sgprep.errors import DataError
+
+app = typer.Typer(help="Ground truth for cross-modal localization on 3D scene graphs (3RScan + 3DSSG, ScanNet).",
+                  no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False)
+console = Console(stderr=True)
+
+DatasetOpt = typer.Option(..., "--dataset", "-d", help="3rscan or scannet")
+ConfigOpt = typer.Option(None, "--config", help="YAML config (default: the bundled configs/<dataset>.yaml)")
+
+
+def _data_errors(fn):
+    """Bad data ends the command with one line naming the file and the fix, never a traceback."""
+
+    @wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except DataError as err:
+            console.print(f"[bold red]error:[/] {err}", highlight=False, soft_wrap=True)
+            raise typer.Exit(2) from None
+
+    return wrapper
+
+
+def _progress() -> Progress:
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                    console=console, transient=not sys.stderr.isatty())
+
+
+@app.callback(invoke_without_command=True)
+def main(version: bool = typer.Option(False, "--version", help="print the version and exit")) -> None:
+    if version:
+        print(__version__)
+        raise typer.Exit()
+
+
+@app.command()
+@_data_errors
+def sample(dataset: str = DatasetOpt,
+           out: Path = typer.Option(..., "--out", "-o", help="folder to write the dataset into"),
+           rooms: Optional[int] = typer.Option(None, help="rooms to generate"),
+           rescans: Optional[int] = typer.Option(None, help="extra scans per room"),
+           frames: Optional[int] = typer.Option(None, help="frames per scan"),
+           seed: Optional[int] = typer.Option(None, help="random seed (same seed → identical bytes)"),
+           detail: Optional[float] = typer.Option(None, help="mesh grid cells per metre"),
+           invalid_pose: Optional[bool] = typer.Option(None, "--invalid-pose/--no-invalid-pose",
+                                                       help="ScanNet: one -inf pose per scan"),
+           export: Optional[bool] = typer.Option(None, "--export/--no-export",
+                                                 help="ScanNet: also write the SensReader export folders"),
+           config: Optional[Path] = ConfigOpt) -> None:
+    """Generate a synthetic dataset in the exact 3RScan(+3DSSG) or ScanNet release layout."""
+    from sgprep.sample import write_rscan, write_scannet
+
+    cfg = load_config(dataset, config, **{"sample.rooms": rooms, "sample.rescans": rescans, "sample.frames": frames,
+                                         "sample.seed": seed, "sample.detail": detail,
+                                         "sample.invalid_pose": invalid_pose, "sample.export": export}).sample
+    total = cfg.rooms * (1 + cfg.rescans) * cfg.frames
+    with _progress() as bar:
+        task = bar.add_task(f"rendering {dataset} frames", total=total)
+        step = lambda: bar.advance(task)  # noqa: E731
+        if dataset == "3rscan":
+            scans = write_rscan(out, cfg.rooms, cfg.rescans, cfg.frames, cfg.seed, cfg.detail, on_frame=step)
+        else:
+            scans = write_scannet(out, cfg.rooms, cfg.rescans, cfg.frames, cfg.seed, cfg.detail, cfg.invalid_pose,
+                                  cfg.export, on_frame=step)
+    console.print(f"wrote {len(scans)} {dataset} scans ({total} frames) to {out}")
+
+
+@app.command()
+@_data_errors
+def check(dataset: str = DatasetOpt,
+          root: Optional[Path] = typer.Option(None, "--root", "-r", help="dataset root (default: from the config)"),
+          as_json: bool = typer.Option(False, "--json", help="print the report as JSON on stdout"),
+          config: Optional[Path] = ConfigOpt) -> None:
+    """Validate a dataset before any long job; exit code 0 only when nothing is wrong."""
+    from sgprep.check import check_rscan, check_scannet
+
+    cfg = load_config(dataset, config, root=str(root) if root else None)
+    run = check_rscan if dataset == "3rscan" else check_scannet
+    with _progress() as bar:
+        task = bar.add_task(f"checking {cfg.root}", total=None)
+        report = run(cfg.root, on_scan=lambda _: bar.advance(task))
+    if as_json:
+        print(report.to_json())
+    else:
+        for f in report.findings:
+            console.print(f"[yellow]{f.check}[/] {f.path}: {f.problem}" + (f". {f.fix}" if f.fix else ""),
+                          highlight=False, soft_wrap=True)
+        table = Table(title=f"check {dataset}", show_header=False)
+        table.add_row("root", str(cfg.root))
+        table.add_row("scans checked", str(report.scans))
+        table.add_row("problems", str(len(report.findings)))
+        for name, n in report.counts().items():
+            table.add_row(f"  {name}", str(n))
+        console.print(table)
+        console.print("[bold green]clean[/]" if report.ok else "[bold red]problems found[/]")
+    raise typer.Exit(0 if report.ok else 1)

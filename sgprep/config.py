@@ -1,0 +1,80 @@
+"""Typed configuration: per-dataset YAML defaults (``configs/<dataset>.yaml``) validated by pydantic.
+
+Precedence: CLI flag > ``--config FILE`` (or the bundled ``configs/<dataset>.yaml``) > nothing: every
+field must be set by the YAML, so the file a run used is the whole truth about it.
+"""
+
+from __future__ import annotations
+
+from importlib import resources
+from pathlib import Path
+from typing import Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from sgprep.errors import DataError
+
+Dataset = Literal["3rscan", "scannet"]
+DATASETS: tuple[str, ...] = ("3rscan", "scannet")
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class SampleConfig(_Strict):
+    """``sgprep sample``: the synthetic dataset to generate."""
+
+    rooms: int = Field(ge=1, description="rooms (3RScan: reference scans; ScanNet: sceneXXXX)")
+    rescans: int = Field(ge=0, description="extra scans per room, with moved/removed/deformed/new objects")
+    frames: int = Field(ge=1, description="RGB-D frames per scan, at the real sensor resolutions")
+    seed: int = Field(description="random seed; the same seed gives byte-identical files")
+    detail: float = Field(gt=0, le=200, description="mesh grid cells per metre (triangles grow with its square)")
+    invalid_pose: bool = Field(False, description="ScanNet only: one all -inf pose per scan, as in real data")
+    export: bool = Field(False, description="ScanNet only: also write SensReader's color/ depth/ pose/ intrinsic/")
+
+
+class Config(_Strict):
+    """Everything one dataset's run needs."""
+
+    dataset: Dataset = Field(description="which dataset layout the root holds")
+    root: Path = Field(description="dataset root (3RScan: folder with 3RScan.json; ScanNet: folder with scans/)")
+    sample: SampleConfig
+
+
+def load_config(dataset: str, path: str | Path | None = None, **overrides) -> Config:
+    """Validated config of ``dataset`` from ``path`` (default: the bundled YAML), with overrides.
+
+    Overrides use dotted names for nested fields (``{"sample.seed": 3}``); ``None`` values are ignored.
+    """
+    if dataset not in DATASETS:
+        raise DataError(str(path or "--dataset"), f"unknown dataset '{dataset}'", f"use one of {', '.join(DATASETS)}")
+    if path is None:
+        source = resources.files("sgprep.configs") / f"{dataset}.yaml"
+        where = f"configs/{dataset}.yaml"
+    else:
+        source, where = Path(path), str(path)
+        if not source.is_file():
+            raise DataError(source, "is missing", "pass --config an existing YAML file")
+    try:
+        data = yaml.safe_load(source.read_text()) or {}
+    except yaml.YAMLError as err:
+        raise DataError(where, f"is not valid YAML ({err})", "fix the file") from None
+    for key, value in overrides.items():
+        if value is None:
+            continue
+        node = data
+        *parents, leaf = key.split(".")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = value
+    try:
+        cfg = Config.model_validate(data)
+    except ValidationError as err:
+        first = err.errors()[0]
+        field = ".".join(str(x) for x in first["loc"])
+        raise DataError(where, f"field '{field}': {first['msg']}", "see sgprep/config.py for every field") from None
+    if cfg.dataset != dataset:
+        raise DataError(where, f"is a '{cfg.dataset}' config, not '{dataset}'", "pass the matching --config")
+    return cfg

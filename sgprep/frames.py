@@ -1,0 +1,65 @@
+"""Posed RGB-D frames, read lazily from whatever container a dataset stores them in."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Protocol
+
+import numpy as np
+
+from sgprep.geometry import RAW_TO_UPRIGHT, Camera, rigid_problem
+
+
+class FrameSource(Protocol):
+    """Where a scan's frame images live (a zip, a folder, a ``.sens`` file). Reads one frame at a time."""
+
+    def color(self, index: int) -> np.ndarray:
+        """(H, W, 3) uint8 RGB of frame ``index`` in the stored orientation."""
+
+    def depth(self, index: int) -> np.ndarray:
+        """(h, w) uint16 depth of frame ``index`` in millimetres (0 = invalid)."""
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One posed RGB-D frame; its images are decoded only when asked for.
+
+    Attributes:
+        index: frame number in the sequence (0-based, as in the file names).
+        pose: (4, 4) camera-to-world in metres, OpenCV axes, the scan's own frame. May be invalid
+            (NaN/inf/non-rigid) in real data: check :attr:`pose_problem` before use.
+        color_camera: intrinsics and size of :meth:`color`.
+        depth_camera: intrinsics and size of :meth:`depth`.
+        sideways: the images are stored rotated (3RScan's raw orientation); :meth:`upright` fixes it.
+    """
+
+    index: int
+    pose: np.ndarray
+    color_camera: Camera
+    depth_camera: Camera
+    source: FrameSource
+    sideways: bool = False
+    turned: bool = False  # images rotated 90° clockwise on decode (set by upright())
+
+    @property
+    def pose_problem(self) -> str | None:
+        """Why the pose is unusable (NaN/inf, not rigid), or ``None``."""
+        return rigid_problem(self.pose)
+
+    def color(self) -> np.ndarray:
+        """(H, W, 3) uint8 RGB."""
+        img = self.source.color(self.index)
+        return np.ascontiguousarray(np.rot90(img, -1)) if self.turned else img
+
+    def depth(self) -> np.ndarray:
+        """(h, w) uint16 depth in millimetres, registered to colour; 0 = no measurement."""
+        img = self.source.depth(self.index)
+        return np.ascontiguousarray(np.rot90(img, -1)) if self.turned else img
+
+    def upright(self) -> Frame:
+        """This frame seen upright: 3RScan frames rotated 90° clockwise with matching intrinsics and
+        pose (``pose @ RAW_TO_UPRIGHT``); frames that are already upright are returned unchanged."""
+        if not self.sideways:
+            return self
+        return replace(self, pose=self.pose @ RAW_TO_UPRIGHT, color_camera=self.color_camera.rotated_cw(),
+                       depth_camera=self.depth_camera.rotated_cw(), sideways=False, turned=True)

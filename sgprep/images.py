@@ -1,0 +1,67 @@
+"""Image codecs for the frame files: JPEG/PNG through OpenCV (RGB order), 16-bit PGM by hand.
+
+The PGM writer matches ScanNet's SensorData exporter (``P5``, a comment line, big-endian uint16,
+maxval 65535), which OpenCV, PIL and imageio all read.
+"""
+
+from __future__ import annotations
+
+import re
+
+import cv2
+import numpy as np
+
+_PGM = re.compile(rb"^P5\s+(?:#[^\n]*\n\s*)*(\d+)\s+(?:#[^\n]*\n\s*)*(\d+)\s+(?:#[^\n]*\n\s*)*(\d+)\s")
+
+
+def decode_color(data: bytes) -> np.ndarray:
+    """JPEG/PNG bytes → (H, W, 3) uint8 RGB. Raises ``ValueError`` when undecodable."""
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    if img is None:
+        raise ValueError("not a decodable colour image")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def encode_jpeg(rgb: np.ndarray, quality: int = 90) -> bytes:
+    """(H, W, 3) uint8 RGB → JPEG bytes (deterministic for a given OpenCV build)."""
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    assert ok
+    return buf.tobytes()
+
+
+def decode_png16(data: bytes) -> np.ndarray:
+    """16-bit single-channel PNG bytes → (H, W) uint16."""
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None or img.dtype != np.uint16 or img.ndim != 2:
+        raise ValueError("not a 16-bit single-channel PNG")
+    return img
+
+
+def encode_png(image: np.ndarray) -> bytes:
+    """(H, W) uint8/uint16 or (H, W, 3) uint8 RGB → PNG bytes (lossless)."""
+    if image.ndim == 3:
+        image = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
+    ok, buf = cv2.imencode(".png", image)
+    assert ok
+    return buf.tobytes()
+
+
+def decode_pgm16(data: bytes) -> np.ndarray:
+    """Binary PGM (P5, maxval > 255, big-endian) bytes → (H, W) uint16."""
+    m = _PGM.match(data)
+    if m is None:
+        raise ValueError("not a binary (P5) PGM")
+    width, height, maxval = (int(g) for g in m.groups())
+    if maxval < 256:
+        raise ValueError(f"PGM maxval {maxval} is 8-bit, depth must be 16-bit")
+    body = data[m.end():]
+    if len(body) < 2 * width * height:
+        raise ValueError(f"PGM is truncated ({len(body)} of {2 * width * height} bytes)")
+    return np.frombuffer(body, ">u2", count=width * height).reshape(height, width).astype(np.uint16)
+
+
+def encode_pgm16(depth: np.ndarray, depth_shift: int = 1000) -> bytes:
+    """(H, W) uint16 → P5 16-bit big-endian PGM bytes, with SensorData's comment line."""
+    h, w = depth.shape
+    head = f"P5\n# data values are 16-bit each; depth shift is {depth_shift}\n{w} {h}\n65535\n"
+    return head.encode("ascii") + depth.astype(">u2").tobytes()

@@ -1,0 +1,395 @@
+"""3RScan v2 + 3DSSG: one accessor per scan, the only way sgprep reaches a scan's files.
+
+Layout (see docs/conventions.md)::
+
+    <root>/3RScan.json  objects.json  relationships.json  relationships.txt  [classes.txt]
+    <root>/<scan_id>/mesh.refined.v2.obj  mesh.refined.mtl  mesh.refined_0.png
+                     labels.instances.annotated.v2.ply  mesh.refined.0.010000.segs.v2.json
+                     semseg.v2.json  sequence.zip (or an unzipped sequence/)
+"""
+
+from __future__ import annotations
+
+import re
+import zipfile
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from sgprep.errors import DataError
+from sgprep.frames import Frame
+from sgprep.geometry import Camera, invert_rigid, matrix_from_column_major
+from sgprep.images import decode_color, decode_pgm16
+from sgprep.obj import read_obj
+from sgprep.ply import read_ply
+from sgprep.text import load_json, parse_key_values, parse_matrix, parse_pose
+
+META_FILE = "3RScan.json"
+OBJECTS_FILE = "objects.json"
+RELATIONSHIPS_FILE = "relationships.json"
+PREDICATES_FILE = "relationships.txt"
+MAPPING_FILE = "3RScan.v2 Semantic Classes - Mapping.csv"
+OBJ_FILE = "mesh.refined.v2.obj"
+MTL_FILE = "mesh.refined.mtl"
+TEXTURE_FILE = "mesh.refined_0.png"
+LABELS_FILE = "labels.instances.annotated.v2.ply"
+SEGS_FILE = "mesh.refined.0.010000.segs.v2.json"
+SEMSEG_FILE = "semseg.v2.json"
+SEQUENCE_ZIP = "sequence.zip"
+SEQUENCE_DIR = "sequence"
+INFO_FILE = "_info.txt"
+#: The v2 labels PLY vertex properties, in file order.
+LABEL_PROPERTIES = [("x", "float"), ("y", "float"), ("z", "float"), ("red", "uchar"), ("green", "uchar"),
+                    ("blue", "uchar"), ("objectId", "ushort"), ("globalId", "ushort"), ("NYU40", "uchar"),
+                    ("Eigen13", "uchar"), ("RIO27", "uchar")]
+FRAME_RE = re.compile(r"^frame-(\d{6})\.(color\.jpg|depth\.pgm|pose\.txt)$")
+_REDOWNLOAD = "re-download it from the 3RScan/3DSSG release"
+
+
+
+
+@dataclass(frozen=True)
+class LabeledMesh:
+    """The annotated scan mesh (``labels.instances.annotated.v2.ply``), scan's own frame, metres.
+
+    Attributes:
+        points: (V, 3) float64 vertex positions.
+        faces: (F, 3) int32 triangles.
+        colors: (V, 3) uint8 RGB (= the instance's ``ply_color``).
+        instance: (V,) uint16 instance id (``objectId``; 0 = unannotated).
+        global_id, nyu40, eigen13, rio27: (V,) class ids of the vertex's instance.
+    """
+
+    points: np.ndarray
+    faces: np.ndarray
+    colors: np.ndarray
+    instance: np.ndarray
+    global_id: np.ndarray
+    nyu40: np.ndarray
+    eigen13: np.ndarray
+    rio27: np.ndarray
+
+
+@dataclass(frozen=True)
+class ObjectRecord:
+    """An ``objects.json`` object with its string scalars parsed (``"12"`` → 12)."""
+
+    id: int
+    global_id: int
+    label: str
+    ply_color: str
+    nyu40: int
+    eigen13: int
+    rio27: int
+    attributes: dict[str, list[str]] = field(default_factory=dict)
+    affordances: list[str] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class Relationship:
+    """One ``relationships.json`` entry: ``subject`` —predicate→ ``object`` (instance ids)."""
+
+    subject: int
+    object: int
+    predicate: int
+    name: str
+
+
+@dataclass(frozen=True)
+class RigidChange:
+    """An object that moved rigidly between the reference scan and a rescan.
+
+    ``reference_to_rescan`` is the matrix stored in ``3RScan.json`` (column-major there); it maps the
+    object's points in the reference scan onto the moved object, both in the reference scan's frame.
+    ``rescan_to_reference`` is its inverse, what aligning a rescan object back needs.
+    """
+
+    instance_reference: int
+    instance_rescan: int
+    symmetry: int
+    reference_to_rescan: np.ndarray
+
+    @property
+    def rescan_to_reference(self) -> np.ndarray:
+        return invert_rigid(self.reference_to_rescan)
+
+
+@dataclass(frozen=True)
+class SequenceInfo:
+    """``_info.txt``: cameras of the raw (sideways) colour and depth images, depth scale, frame count."""
+
+    color_camera: Camera
+    depth_camera: Camera
+    depth_shift: float
+    num_frames: int
+    fields: dict[str, str]
+
+
+class Sequence:
+    """A scan's ``sequence.zip`` (read in place) or unzipped ``sequence/`` folder."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self._zip: zipfile.ZipFile | None = None
+        if path.suffix == ".zip":
+            try:
+                self._zip = zipfile.ZipFile(path)
+                names = self._zip.namelist()
+            except (zipfile.BadZipFile, OSError) as err:
+                raise DataError(path, f"is not a readable zip ({err})", "re-download sequence.zip") from None
+            if any("/" in n for n in names if n.endswith(INFO_FILE)) and INFO_FILE not in names:
+                raise DataError(path, "keeps its files in a sub-folder; sequence.zip must be flat",
+                                "re-zip the frames at the archive root")
+        else:
+            names = sorted(p.name for p in path.iterdir())
+        self.names = set(names)
+
+    def read(self, name: str) -> bytes:
+        try:
+            if self._zip is not None:
+                return self._zip.read(name)
+            return (self.path / name).read_bytes()
+        except KeyError:
+            raise DataError(self.path, f"has no member '{name}'", "re-download sequence.zip") from None
+        except (zipfile.BadZipFile, OSError, EOFError) as err:
+            raise DataError(self.path, f"member '{name}' is unreadable ({err})", "re-download sequence.zip") from None
+
+    def color(self, index: int) -> np.ndarray:
+        name = f"frame-{index:06d}.color.jpg"
+        try:
+            return decode_color(self.read(name))
+        except ValueError as err:
+            raise DataError(f"{self.path}/{name}", str(err), "re-download sequence.zip") from None
+
+    def depth(self, index: int) -> np.ndarray:
+        name = f"frame-{index:06d}.depth.pgm"
+        try:
+            return decode_pgm16(self.read(name))
+        except ValueError as err:
+            raise DataError(f"{self.path}/{name}", str(err), "re-download sequence.zip") from None
+
+    def close(self) -> None:
+        if self._zip is not None:
+            self._zip.close()
+
+
+class RScan:
+    """A 3RScan (+3DSSG) dataset root. Parses the dataset-level JSON files once, on first use."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise DataError(self.root, "is not a directory", "pass --root the folder that holds 3RScan.json")
+
+    @cached_property
+    def meta(self) -> list[dict]:
+        """``3RScan.json``: one entry per reference scan, its rescans under ``scans``."""
+        data = load_json(self.root / META_FILE)
+        if not isinstance(data, list):
+            raise DataError(self.root / META_FILE, "must be a JSON array of scenes")
+        return data
+
+    @cached_property
+    def _scan_meta(self) -> dict[str, tuple[dict, dict | None]]:
+        """scan id → (its scene entry, its rescan entry or None for a reference)."""
+        out = {}
+        for scene in self.meta:
+            out[scene["reference"]] = (scene, None)
+            for rescan in scene.get("scans", []):
+                out[rescan["reference"]] = (scene, rescan)
+        return out
+
+    @cached_property
+    def _objects(self) -> dict[str, list[dict]]:
+        path = self.root / OBJECTS_FILE
+        return {s["scan"]: s["objects"] for s in load_json(path)["scans"]}
+
+    @cached_property
+    def _relationships(self) -> dict[str, list]:
+        path = self.root / RELATIONSHIPS_FILE
+        return {s["scan"]: s["relationships"] for s in load_json(path)["scans"]}
+
+    @cached_property
+    def predicates(self) -> list[str]:
+        """``relationships.txt``: predicate names; a predicate id is its 0-based line index."""
+        path = self.root / PREDICATES_FILE
+        if not path.is_file():
+            raise DataError(path, "is missing", "copy relationships.txt from the 3DSSG release")
+        return [line.strip() for line in path.read_text().splitlines() if line.strip()]
+
+    @cached_property
+    def class_mapping(self) -> dict[int, tuple[str, int, int, int]] | None:
+        """Optional v2 mapping CSV: global id → (label, NYU40, Eigen13, RIO27); None when absent."""
+        path = self.root / MAPPING_FILE
+        if not path.is_file():
+            return None
+        out = {}
+        for n, line in enumerate(path.read_text().splitlines()[1:], 2):
+            cols = line.split(",")
+            try:
+                out[int(cols[0])] = (cols[1], int(cols[2]), int(cols[4]), int(cols[6]))
+            except (IndexError, ValueError):
+                raise DataError(path, f"line {n} is malformed", _REDOWNLOAD) from None
+        return out
+
+    def scan_ids(self) -> list[str]:
+        """All scans of ``3RScan.json`` (each reference followed by its rescans), in file order."""
+        return list(self._scan_meta)
+
+    def references(self) -> list[str]:
+        return [scene["reference"] for scene in self.meta]
+
+    def scan(self, scan_id: str) -> RScanScan:
+        if scan_id not in self._scan_meta:
+            raise DataError(self.root / META_FILE, f"does not list scan '{scan_id}'", "check the scan id")
+        return RScanScan(self, scan_id)
+
+    def __iter__(self) -> Iterator[RScanScan]:
+        return (self.scan(s) for s in self.scan_ids())
+
+
+class RScanScan:
+    """One 3RScan scan (reference or rescan): its files, annotations, frames and alignment."""
+
+    def __init__(self, dataset: RScan, scan_id: str):
+        self.dataset = dataset
+        self.scan_id = scan_id
+        self.folder = dataset.root / scan_id
+        self._scene, self._rescan = dataset._scan_meta[scan_id]
+
+    def __repr__(self) -> str:
+        return f"RScanScan({self.scan_id!r})"
+
+    # -- files ---------------------------------------------------------------------------------
+    def path(self, name: str) -> Path:
+        return self.folder / name
+
+    @property
+    def sequence_path(self) -> Path:
+        """``sequence.zip`` if present, else the unzipped ``sequence/`` folder."""
+        zipped = self.path(SEQUENCE_ZIP)
+        return zipped if zipped.is_file() or not self.path(SEQUENCE_DIR).is_dir() else self.path(SEQUENCE_DIR)
+
+    # -- identity and alignment ----------------------------------------------------------------
+    @property
+    def reference_id(self) -> str:
+        return self._scene["reference"]
+
+    @property
+    def is_reference(self) -> bool:
+        return self._rescan is None
+
+    @property
+    def split(self) -> str:
+        """``3RScan.json`` type of the scene: ``train``, ``validation`` or ``test``."""
+        return self._scene.get("type", "")
+
+    @property
+    def to_reference(self) -> np.ndarray | None:
+        """(4, 4) rescan → reference transform (identity for a reference); None if unpublished (test)."""
+        if self._rescan is None:
+            return np.eye(4)
+        t = self._rescan.get("transform")
+        return None if t is None else matrix_from_column_major(t)
+
+    @property
+    def rigid(self) -> list[RigidChange]:
+        return [RigidChange(int(r["instance_reference"]), int(r["instance_rescan"]), int(r.get("symmetry", 0)),
+                            matrix_from_column_major(r["transform"]))
+                for r in (self._rescan or {}).get("rigid", [])]
+
+    @property
+    def nonrigid(self) -> set[int]:
+        return {int(i) for i in (self._rescan or {}).get("nonrigid", [])}
+
+    @property
+    def removed(self) -> set[int]:
+        return {int(i) for i in (self._rescan or {}).get("removed", [])}
+
+    # -- geometry and annotation ---------------------------------------------------------------
+    def mesh(self) -> LabeledMesh:
+        path = self.path(LABELS_FILE)
+        ply = read_ply(path)
+        if ply.properties != LABEL_PROPERTIES:
+            raise DataError(path, f"vertex properties {[n for n, _ in ply.properties]} are not the 3RScan v2 "
+                            "list", "use the v2 release (ASCII labels.instances.annotated.v2.ply)")
+        v = ply.vertex
+        return LabeledMesh(ply.points, ply.faces, np.stack([v["red"], v["green"], v["blue"]], 1), v["objectId"],
+                           v["globalId"], v["NYU40"], v["Eigen13"], v["RIO27"])
+
+    def obj_mesh(self) -> tuple[np.ndarray, np.ndarray]:
+        """(V, 3) vertices and (F, 3) faces of ``mesh.refined.v2.obj`` (same geometry as :meth:`mesh`)."""
+        return read_obj(self.path(OBJ_FILE))
+
+    def segments(self) -> np.ndarray:
+        """(V,) int64 over-segment id of every mesh vertex (``segIndices``)."""
+        return np.asarray(load_json(self.path(SEGS_FILE))["segIndices"], dtype=np.int64)
+
+    def seg_groups(self) -> list[dict]:
+        """``semseg.v2.json`` segGroups, as stored (``id``, ``objectId``, ``label``, ``segments``, ``obb``…)."""
+        return load_json(self.path(SEMSEG_FILE))["segGroups"]
+
+    def objects(self) -> dict[int, ObjectRecord]:
+        """``objects.json`` entries of this scan by instance id."""
+        path = self.dataset.root / OBJECTS_FILE
+        records = self.dataset._objects.get(self.scan_id)
+        if records is None:
+            raise DataError(path, f"has no entry for scan {self.scan_id}", _REDOWNLOAD)
+        out = {}
+        for o in records:
+            try:
+                rec = ObjectRecord(int(o["id"]), int(o["global_id"]), o["label"], o["ply_color"], int(o["nyu40"]),
+                                   int(o["eigen13"]), int(o["rio27"]), dict(o.get("attributes", {})),
+                                   list(o.get("affordances", [])))
+            except (KeyError, ValueError, TypeError) as err:
+                raise DataError(path, f"scan {self.scan_id}: object {o.get('id')!r} is malformed ({err!r})",
+                                _REDOWNLOAD) from None
+            out[rec.id] = rec
+        return out
+
+    def relationships(self) -> list[Relationship]:
+        """``relationships.json`` entries of this scan (empty if the scan has none)."""
+        return [Relationship(int(s), int(o), int(p), str(n))
+                for s, o, p, n in self.dataset._relationships.get(self.scan_id, [])]
+
+    # -- frames --------------------------------------------------------------------------------
+    @cached_property
+    def sequence(self) -> Sequence:
+        path = self.sequence_path
+        if not path.exists():
+            raise DataError(self.path(SEQUENCE_ZIP), "is missing (and there is no sequence/ folder)",
+                            "download sequence.zip for this scan")
+        return Sequence(path)
+
+    def info(self) -> SequenceInfo:
+        path = self.sequence.path / INFO_FILE
+        f = parse_key_values(path, self.sequence.read(INFO_FILE).decode("ascii", "replace"))
+        try:
+            cw, ch, dw, dh = (int(f[k]) for k in ("m_colorWidth", "m_colorHeight", "m_depthWidth", "m_depthHeight"))
+            return SequenceInfo(
+                Camera(parse_matrix(path, "m_calibrationColorIntrinsic", f["m_calibrationColorIntrinsic"]), cw, ch),
+                Camera(parse_matrix(path, "m_calibrationDepthIntrinsic", f["m_calibrationDepthIntrinsic"]), dw, dh),
+                float(f["m_depthShift"]), int(f["m_frames.size"]), f)
+        except KeyError as err:
+            raise DataError(path, f"lacks the key {err}", "re-download sequence.zip") from None
+        except ValueError as err:
+            raise DataError(path, f"has a non-numeric value ({err})", "re-download sequence.zip") from None
+
+    def frame_indices(self) -> list[int]:
+        """Indices of the frames that have a pose file, ascending (gaps are possible in bad data)."""
+        return sorted(int(m.group(1)) for n in self.sequence.names
+                      if (m := FRAME_RE.match(n)) and m.group(2) == "pose.txt")
+
+    def pose(self, index: int) -> np.ndarray:
+        """(4, 4) camera-to-world of frame ``index`` (raw camera, scan's own frame)."""
+        name = f"frame-{index:06d}.pose.txt"
+        return parse_pose(f"{self.sequence.path}/{name}", self.sequence.read(name).decode("ascii", "replace"))
+
+    def frames(self) -> Iterator[Frame]:
+        """Stream the frames in raw (sideways) orientation; ``frame.upright()`` rotates them."""
+        info = self.info()
+        for i in self.frame_indices():
+            yield Frame(i, self.pose(i), info.color_camera, info.depth_camera, self.sequence, sideways=True)

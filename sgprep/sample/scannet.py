@@ -1,0 +1,143 @@
+"""Write a synthetic ScanNet v2 dataset in the exact release layout (docs/conventions.md)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from sgprep.geometry import Camera, invert_rigid
+from sgprep.images import encode_jpeg, encode_png
+from sgprep.ply import write_ply
+from sgprep.sample.catalog import CLASSES
+from sgprep.sample.common import random_frame, scan_points, write_json
+from sgprep.sample.render import Renderer
+from sgprep.sample.room import build_mesh, camera_path, make_rescan, make_room
+from sgprep.scannet import LABEL_MAP_FILE
+from sgprep.sens import SensHeader, write_sens
+
+#: ScanNet's usual colour calibration; depth K = colour K scaled to 640×480 about pixel centres.
+COLOR_K = np.array([[1170.187988, 0, 647.75], [0, 1170.187988, 483.75], [0, 0, 1.0]])
+COLOR_SIZE, DEPTH_SIZE = (1296, 968), (640, 480)
+TSV_COLUMNS = ["id", "raw_category", "category", "count", "nyu40id", "eigen13id", "nyuClass", "nyu40class",
+               "eigen13class", "ModelNet40", "ModelNet10", "ShapeNetCore55", "synsetoffset", "wnsynsetid",
+               "wnsynsetkey", "mpcat40", "mpcat40index"]
+
+
+def nyu40_color(label: int) -> tuple[int, int, int]:
+    """Deterministic display colour of an NYU40 class (labels.ply colours)."""
+    rng = np.random.default_rng(label)
+    return (0, 0, 0) if label == 0 else tuple(int(c) for c in rng.integers(40, 256, 3))
+
+
+def _mat(m: np.ndarray) -> str:
+    return " ".join(f"{x:.6f}" for x in np.asarray(m).reshape(-1))
+
+
+def _write_scan(folder: Path, scan_id: str, room, to_scan: np.ndarray, frames: int, rng, detail: float,
+                invalid_pose: bool, export: bool, on_frame) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    mesh = build_mesh(room, detail, rng)
+    points = scan_points(mesh, to_scan).astype(np.float32)
+    # ScanNet instance ids differ between scans of a room: number the objects in a fresh random order.
+    objs = [o for o in room.objects if o.id]
+    order = rng.permutation(len(objs))
+    agg_id = {objs[k].id: n for n, k in enumerate(order)}
+    nyu = np.array([CLASSES[o.label].nyu40 if o.id else 0 for o in room.objects])
+    nyu_of = dict(zip([o.id for o in room.objects], nyu))
+    vert_nyu = np.array([nyu_of[i] for i in mesh.instance], np.uint16)
+    xyz = [("x", points[:, 0]), ("y", points[:, 1]), ("z", points[:, 2])]
+    alpha = np.full(len(points), 255, np.uint8)
+    write_ply(folder / f"{scan_id}_vh_clean_2.ply", xyz + [("red", mesh.rgb[:, 0]), ("green", mesh.rgb[:, 1]),
+                                                          ("blue", mesh.rgb[:, 2]), ("alpha", alpha)],
+              mesh.faces, binary=True)
+    lab_rgb = np.array([nyu40_color(int(n)) for n in range(41)], np.uint8)[vert_nyu]
+    write_ply(folder / f"{scan_id}_vh_clean_2.labels.ply", xyz + [("red", lab_rgb[:, 0]), ("green", lab_rgb[:, 1]),
+                                                                 ("blue", lab_rgb[:, 2]), ("alpha", alpha),
+                                                                 ("label", vert_nyu)], mesh.faces, binary=True)
+    segs_name = f"{scan_id}_vh_clean_2.0.010000.segs.json"
+    write_json(folder / segs_name, {"params": {"kThresh": "0.0001", "segMinVerts": "20", "minPoints": "750",
+                                               "maxPoints": "30000", "thinThresh": "0.05", "flatThresh": "0.001",
+                                               "minLength": "0.02", "maxLength": "1"},
+                                    "sceneId": scan_id, "segIndices": mesh.segment.tolist()})
+    groups = [{"id": agg_id[o.id], "objectId": agg_id[o.id], "segments": sorted(set(mesh.segment[mesh.instance == o.id]
+                                                                                      .tolist())), "label": o.label}
+              for o in sorted(objs, key=lambda o: agg_id[o.id])]
+    write_json(folder / f"{scan_id}.aggregation.json", {"sceneId": f"scannet.{scan_id}", "appId": "sgprep.sample",
+                                                       "segGroups": groups, "segmentsFile": f"scannet.{segs_name}"})
+    color = Camera(COLOR_K, *COLOR_SIZE)
+    depth = color.scaled(*DEPTH_SIZE)
+    poses = np.array([to_scan @ p for p in camera_path(room, frames, rng)])
+    renderer = Renderer(replace(mesh, vertices=points.astype(np.float64)))
+    images = []
+
+    def stream():
+        for i, pose in enumerate(poses):
+            jpeg, d = encode_jpeg(renderer.color(color, pose)), renderer.depth(depth, pose)
+            if export:
+                images.append((jpeg, d))
+            stored = np.full((4, 4), -np.inf) if invalid_pose and i == frames // 2 else pose
+            if on_frame:
+                on_frame()
+            yield stored, jpeg, d
+
+    k4, d4 = np.eye(4), np.eye(4)
+    k4[:3, :3], d4[:3, :3] = color.K, depth.K
+    header = SensHeader("StructureSensor", k4, np.eye(4), d4, np.eye(4), 2, 1, *COLOR_SIZE, *DEPTH_SIZE, 1000.0, frames)
+    write_sens(folder / f"{scan_id}.sens", header, stream())
+    meta = {"axisAlignment": _mat(invert_rigid(to_scan)), "colorHeight": COLOR_SIZE[1], "colorToDepthExtrinsics":
+            _mat(np.eye(4)), "colorWidth": COLOR_SIZE[0], "depthHeight": DEPTH_SIZE[1], "depthWidth": DEPTH_SIZE[0],
+            "fx_color": f"{color.fx:.6f}", "fx_depth": f"{depth.fx:.6f}", "fy_color": f"{color.fy:.6f}",
+            "fy_depth": f"{depth.fy:.6f}", "mx_color": f"{color.cx:.6f}", "mx_depth": f"{depth.cx:.6f}",
+            "my_color": f"{color.cy:.6f}", "my_depth": f"{depth.cy:.6f}", "numColorFrames": frames,
+            "numDepthFrames": frames, "numIMUmeasurements": 0, "sceneType": room.kind.title()}
+    (folder / f"{scan_id}.txt").write_text("".join(f"{k} = {v}\n" for k, v in meta.items()))
+    if export:  # what ScanNet's SensReader writes with --export_color/depth/poses/intrinsics
+        for sub in ("color", "depth", "pose", "intrinsic"):
+            (folder / sub).mkdir(exist_ok=True)
+        for i, ((jpeg, d), pose) in enumerate(zip(images, poses)):
+            (folder / "color" / f"{i}.jpg").write_bytes(jpeg)
+            (folder / "depth" / f"{i}.png").write_bytes(encode_png(d))
+            stored = np.full((4, 4), -np.inf) if invalid_pose and i == frames // 2 else pose
+            np.savetxt(folder / "pose" / f"{i}.txt", stored, fmt="%f")
+        for name, m in (("intrinsic_color", k4), ("extrinsic_color", np.eye(4)), ("intrinsic_depth", d4),
+                        ("extrinsic_depth", np.eye(4))):
+            np.savetxt(folder / "intrinsic" / f"{name}.txt", m, fmt="%f")
+
+
+def write_scannet(out: str | Path, rooms: int = 2, rescans: int = 1, frames: int = 12, seed: int = 0,
+                  detail: float = 4.0, invalid_pose: bool = False, export: bool = False,
+                  on_frame: Callable[[], None] | None = None) -> list[str]:
+    """Generate a ScanNet-layout dataset under ``out``; returns the scan ids written.
+
+    Args:
+        rooms: rooms ``scene0000``…; every third room from the second on goes to ``scannetv2_val.txt``.
+        rescans: extra scans per room (``_01``…), with objects moved and a new coordinate frame.
+        frames: frames per scan, inside ``.sens`` (1296×968 JPEG colour, 640×480 zlib depth).
+        seed: same seed → byte-identical files.
+        invalid_pose: write one all ``-inf`` pose per scan, as some real ScanNet scans have.
+        export: also write SensReader's ``color/ depth/ pose/ intrinsic/`` export next to the ``.sens``.
+    """
+    out = Path(out)
+    (out / "scans").mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    written, splits = [], {"train": [], "val": []}
+    for r in range(rooms):
+        room = make_room(rng)
+        versions = [room] + [make_rescan(room, rng)[0] for _ in range(rescans)]
+        for k, version in enumerate(versions):
+            scan_id = f"scene{r:04d}_{k:02d}"
+            _write_scan(out / "scans" / scan_id, scan_id, version, random_frame(rng), frames, rng, detail,
+                        invalid_pose, export, on_frame)
+            written.append(scan_id)
+            splits["val" if r % 3 == 1 else "train"].append(scan_id)
+    for name, ids in splits.items():
+        (out / f"scannetv2_{name}.txt").write_text("".join(f"{s}\n" for s in ids))
+    rows = ["\t".join(TSV_COLUMNS)]
+    for k, c in enumerate(CLASSES.values(), 1):
+        rows.append("\t".join(str(x) for x in [k, c.label, c.label, 100, c.nyu40, c.eigen13, c.label, c.label,
+                                                 c.label, "", "", "", "", "", "", c.label, c.nyu40]))
+    (out / LABEL_MAP_FILE).write_text("\n".join(rows) + "\n")
+    return written

@@ -1,0 +1,251 @@
+"""ScanNet v2: one accessor per scan, the only way sgprep reaches a scan's files.
+
+Layout (see docs/conventions.md)::
+
+    <root>/scannetv2-labels.combined.tsv   [scannetv2_{train,val,test}.txt]
+    <root>/scans/sceneXXXX_YY/sceneXXXX_YY.sens  sceneXXXX_YY.txt  sceneXXXX_YY_vh_clean_2.ply
+        sceneXXXX_YY_vh_clean_2.labels.ply  sceneXXXX_YY_vh_clean_2.0.010000.segs.json
+        sceneXXXX_YY.aggregation.json   [color/ depth/ pose/ intrinsic/  (a SensReader export)]
+
+A *room* is the ``sceneXXXX`` prefix; its scans ``_00``, ``_01``… share no coordinate frame and no
+instance ids. Instance ids are ``aggregation objectId + 1``, so that 0 means unannotated as in 3RScan.
+"""
+
+from __future__ import annotations
+
+import csv
+import re
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from sgprep.errors import DataError
+from sgprep.frames import Frame
+from sgprep.geometry import Camera
+from sgprep.images import decode_color, decode_png16
+from sgprep.ply import read_ply
+from sgprep.text import load_json, parse_key_values, parse_matrix, parse_pose
+from sgprep.sens import SensFile
+
+LABEL_MAP_FILE = "scannetv2-labels.combined.tsv"
+SCAN_RE = re.compile(r"^scene(\d{4})_(\d{2})$")
+EXPORT_DIRS = ("color", "depth", "pose", "intrinsic")
+_REDOWNLOAD = "re-download it with ScanNet's download script"
+
+
+@dataclass(frozen=True)
+class ScanNetMesh:
+    """``_vh_clean_2`` mesh with its annotation, scan's own (not axis-aligned) frame, metres.
+
+    Attributes:
+        points: (V, 3) float64.  faces: (F, 3) int32.  colors: (V, 3) uint8 RGB.
+        nyu40: (V,) uint16 ``label`` of ``_vh_clean_2.labels.ply`` (0 = unlabelled).
+        segments: (V,) int64 over-segment id.
+        instance: (V,) uint16 instance id (aggregation ``objectId + 1``; 0 = unannotated).
+    """
+
+    points: np.ndarray
+    faces: np.ndarray
+    colors: np.ndarray
+    nyu40: np.ndarray
+    segments: np.ndarray
+    instance: np.ndarray
+
+
+@dataclass(frozen=True)
+class ScanNetObject:
+    """One aggregation segGroup: ``id`` (1-based sgprep instance id), raw label and its TSV classes."""
+
+    id: int
+    label: str
+    nyu40: int
+    segments: tuple[int, ...]
+
+
+class ScanNet:
+    """A ScanNet v2 root (``scans/`` plus the label TSV)."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+        if not (self.root / "scans").is_dir():
+            raise DataError(self.root / "scans", "is missing", "pass --root the folder that holds scans/")
+
+    @cached_property
+    def label_map(self) -> dict[str, dict[str, str]]:
+        """``scannetv2-labels.combined.tsv`` rows keyed by ``raw_category``."""
+        path = self.root / LABEL_MAP_FILE
+        if not path.is_file():
+            raise DataError(path, "is missing", "copy scannetv2-labels.combined.tsv from the ScanNet task data")
+        with open(path, newline="") as fh:
+            rows = list(csv.DictReader(fh, delimiter="\t"))
+        if not rows or "raw_category" not in rows[0] or "nyu40id" not in rows[0]:
+            raise DataError(path, "lacks the raw_category/nyu40id columns", "use the official TSV")
+        return {r["raw_category"]: r for r in rows}
+
+    def scan_ids(self) -> list[str]:
+        return sorted(p.name for p in (self.root / "scans").iterdir() if SCAN_RE.match(p.name) and p.is_dir())
+
+    def rooms(self) -> dict[str, list[str]]:
+        """Room id (``sceneXXXX``) → its scan ids, sorted."""
+        out: dict[str, list[str]] = {}
+        for s in self.scan_ids():
+            out.setdefault(s[:9], []).append(s)
+        return out
+
+    def split(self, name: str) -> list[str] | None:
+        """Scan ids of ``scannetv2_<name>.txt`` (train/val/test) at the root, or None if absent."""
+        path = self.root / f"scannetv2_{name}.txt"
+        return path.read_text().split() if path.is_file() else None
+
+    def scan(self, scan_id: str) -> ScanNetScan:
+        if not SCAN_RE.match(scan_id) or not (self.root / "scans" / scan_id).is_dir():
+            raise DataError(self.root / "scans" / scan_id, "is not a scan folder", "check the scan id")
+        return ScanNetScan(self, scan_id)
+
+    def __iter__(self) -> Iterator[ScanNetScan]:
+        return (self.scan(s) for s in self.scan_ids())
+
+
+class ExportFolder:
+    """Frames exported by SensReader: ``color/<i>.jpg``, ``depth/<i>.png``, ``pose/<i>.txt`` (a FrameSource)."""
+
+    def __init__(self, folder: Path):
+        self.folder = folder
+
+    def color(self, index: int) -> np.ndarray:
+        return self._decode(self.folder / "color" / f"{index}.jpg", decode_color)
+
+    def depth(self, index: int) -> np.ndarray:
+        return self._decode(self.folder / "depth" / f"{index}.png", decode_png16)
+
+    @staticmethod
+    def _decode(path: Path, decode):
+        if not path.is_file():
+            raise DataError(path, "is missing", "re-export the frames with SensReader")
+        try:
+            return decode(path.read_bytes())
+        except ValueError as err:
+            raise DataError(path, str(err), "re-export the frames with SensReader") from None
+
+
+class ScanNetScan:
+    """One ScanNet scan: mesh, annotation, metadata and frames."""
+
+    def __init__(self, dataset: ScanNet, scan_id: str):
+        self.dataset = dataset
+        self.scan_id = scan_id
+        self.room_id = scan_id[:9]
+        self.folder = dataset.root / "scans" / scan_id
+
+    def __repr__(self) -> str:
+        return f"ScanNetScan({self.scan_id!r})"
+
+    # -- files ---------------------------------------------------------------------------------
+    def path(self, suffix: str) -> Path:
+        """``<folder>/<scan_id><suffix>``, e.g. ``path('.sens')``."""
+        return self.folder / f"{self.scan_id}{suffix}"
+
+    @property
+    def has_sens(self) -> bool:
+        return self.path(".sens").is_file()
+
+    @property
+    def has_export(self) -> bool:
+        return all((self.folder / d).is_dir() for d in EXPORT_DIRS)
+
+    # -- geometry and annotation ---------------------------------------------------------------
+    def meta(self) -> dict[str, str]:
+        """``sceneXXXX_YY.txt`` fields (``axisAlignment``, sizes, intrinsics…)."""
+        path = self.path(".txt")
+        if not path.is_file():
+            raise DataError(path, "is missing", _REDOWNLOAD)
+        return parse_key_values(path, path.read_text())
+
+    def axis_alignment(self) -> np.ndarray:
+        """(4, 4) row-major ``axisAlignment`` (identity when absent). Apply to mesh and poses alike, or to neither."""
+        value = self.meta().get("axisAlignment")
+        return np.eye(4) if value is None else parse_matrix(self.path(".txt"), "axisAlignment", value)
+
+    def objects(self) -> dict[int, ScanNetObject]:
+        """Aggregation segGroups by sgprep instance id (``objectId + 1``), labels mapped through the TSV."""
+        path = self.path(".aggregation.json")
+        label_map = self.dataset.label_map
+        out = {}
+        for g in load_json(path)["segGroups"]:
+            label = g["label"]
+            row = label_map.get(label)
+            if row is None:
+                raise DataError(path, f"label '{label}' is not a raw_category of {LABEL_MAP_FILE}",
+                                "use the TSV that matches this ScanNet release")
+            out[int(g["objectId"]) + 1] = ScanNetObject(int(g["objectId"]) + 1, label, int(row["nyu40id"] or 0),
+                                                        tuple(int(s) for s in g["segments"]))
+        return out
+
+    def mesh(self) -> ScanNetMesh:
+        """Mesh + per-vertex nyu40 label, over-segment and instance id."""
+        ply = read_ply(self.path("_vh_clean_2.ply"))
+        labels_path = self.path("_vh_clean_2.labels.ply")
+        labels = read_ply(labels_path)
+        if labels.num_vertices != ply.num_vertices or "label" not in labels.vertex:
+            raise DataError(labels_path, f"has {labels.num_vertices} vertices (mesh: {ply.num_vertices}) or no "
+                            "'label' property", _REDOWNLOAD)
+        segs_path = self.path("_vh_clean_2.0.010000.segs.json")
+        segments = np.asarray(load_json(segs_path)["segIndices"], dtype=np.int64)
+        if len(segments) != ply.num_vertices:
+            raise DataError(segs_path, f"has {len(segments)} segIndices for {ply.num_vertices} vertices", _REDOWNLOAD)
+        instance = np.zeros(len(segments), np.uint16)
+        order = np.argsort(segments, kind="stable")
+        seg_sorted = segments[order]
+        for obj in self.objects().values():
+            lo = np.searchsorted(seg_sorted, obj.segments, "left")
+            hi = np.searchsorted(seg_sorted, obj.segments, "right")
+            for a, b in zip(lo, hi):
+                instance[order[a:b]] = obj.id
+        v = ply.vertex
+        return ScanNetMesh(ply.points, ply.faces, np.stack([v["red"], v["green"], v["blue"]], 1),
+                           labels.vertex["label"].astype(np.uint16), segments, instance)
+
+    # -- frames --------------------------------------------------------------------------------
+    @cached_property
+    def sens(self) -> SensFile:
+        return SensFile(self.path(".sens"))
+
+    def cameras(self) -> tuple[Camera, Camera]:
+        """(colour camera, depth camera) from the ``.sens`` header, else from ``intrinsic/``."""
+        if self.has_sens:
+            h = self.sens.header
+            return (Camera(h.intrinsic_color, h.color_width, h.color_height),
+                    Camera(h.intrinsic_depth, h.depth_width, h.depth_height))
+        meta = self.meta()
+        cams = []
+        for kind in ("color", "depth"):
+            path = self.folder / "intrinsic" / f"intrinsic_{kind}.txt"
+            if not path.is_file():
+                raise DataError(path, "is missing", "re-export the frames with SensReader")
+            k = parse_matrix(path, "intrinsic", path.read_text())
+            cams.append(Camera(k, int(meta[f"{kind}Width"]), int(meta[f"{kind}Height"])))
+        return cams[0], cams[1]
+
+    def frame_indices(self) -> list[int]:
+        if self.has_sens:
+            return list(range(self.sens.header.num_frames))
+        if not self.has_export:
+            raise DataError(self.path(".sens"), "is missing and there is no SensReader export "
+                            "(color/ depth/ pose/ intrinsic/)", "download the .sens file")
+        return sorted(int(p.stem) for p in (self.folder / "pose").glob("*.txt") if p.stem.isdigit())
+
+    def pose(self, index: int) -> np.ndarray:
+        if self.has_sens:
+            return self.sens.poses[index].copy()
+        path = self.folder / "pose" / f"{index}.txt"
+        return parse_pose(path, path.read_text())
+
+    def frames(self) -> Iterator[Frame]:
+        """Stream the frames (from ``.sens`` when present, else from the export folders)."""
+        color_cam, depth_cam = self.cameras()
+        source = self.sens if self.has_sens else ExportFolder(self.folder)
+        for i in self.frame_indices():
+            yield Frame(i, self.pose(i), color_cam, depth_cam, source)

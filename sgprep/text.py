@@ -1,0 +1,46 @@
+"""Small text and JSON formats shared by the dataset readers, with errors that name the file."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from sgprep.errors import DataError
+
+
+def load_json(path: Path):
+    if not path.is_file():
+        raise DataError(path, "is missing", "re-download it")
+    try:
+        return json.loads(path.read_bytes())
+    except json.JSONDecodeError as err:
+        raise DataError(path, f"is not valid JSON ({err.msg} at line {err.lineno})", "re-download it") from None
+
+
+def parse_key_values(path: Path, text: str) -> dict[str, str]:
+    """``key = value`` lines (``_info.txt``, ScanNet ``scene*.txt``) → dict; no blank lines allowed."""
+    out = {}
+    for n, line in enumerate(text.splitlines(), 1):
+        key, sep, value = line.partition(" = ")
+        if not sep:
+            raise DataError(path, f"line {n} is not 'key = value' ({line!r})",
+                            "remove blank or malformed lines; 3DSSG's parsers split on ' = '")
+        out[key.strip()] = value.strip()
+    return out
+
+
+def parse_matrix(path: Path, key: str, value: str, shape=(4, 4)) -> np.ndarray:
+    try:
+        return np.array(value.split(), dtype=np.float64).reshape(shape)
+    except ValueError:
+        raise DataError(path, f"'{key}' is not {np.prod(shape)} numbers") from None
+
+
+def parse_pose(path: Path | str, text: str) -> np.ndarray:
+    """4 rows of 4 numbers (camera-to-world, row-major) → (4, 4) float64; NaN/inf are kept."""
+    try:
+        return np.array(text.split(), dtype=np.float64).reshape(4, 4)
+    except ValueError:
+        raise DataError(path, "is not a 4×4 matrix of numbers", "re-export the frame's pose") from None
