@@ -7,4 +7,4 @@ sample:
   rescans: 2
   frames: 12
   seed: 0
-  detail: 4.0
+  detail: 2.5

@@ -7,6 +7,6 @@ sample:
   rescans: 1
   frames: 10
   seed: 0
-  detail: 4.0
+  detail: 2.5
   invalid_pose: false
   export: false

@@ -66,7 +66,9 @@ class _Collector:
         self.report = report
 
     def add(self, check: str, path, problem: str, fix: str = "") -> None:
-        self.report.findings.append(Finding(check, str(path), problem, fix))
+        # a missing file is met by several checks: say it once
+        if all((f.path, f.problem) != (str(path), problem) for f in self.report.findings):
+            self.report.findings.append(Finding(check, str(path), problem, fix))
 
     def run(self, check: str, step: Callable[[], object]):
         try:

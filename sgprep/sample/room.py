@@ -441,7 +441,8 @@ def make_rescan(room: Room, rng: np.random.Generator) -> tuple[Room, RescanChang
         gone = removable[int(rng.integers(len(removable)))]
         new.objects.remove(gone)
         changes.removed.append(gone.id)
-    deformable = [o for o in rest if o.label in ("pillow", "curtain", "bed") and o.id not in changes.removed]
+    rest = [o for o in rest if o.id not in changes.removed]
+    deformable = [o for o in rest if o.label in ("pillow", "curtain", "bed", "sofa", "plant")] or rest
     if deformable:
         o = deformable[int(rng.integers(len(deformable)))]
         o.deform = np.diag([rng.uniform(1.05, 1.15), rng.uniform(0.9, 1.0), rng.uniform(0.7, 0.85)])

@@ -1,0 +1,91 @@
+import numpy as np
+import pytest
+
+from sgprep.errors import DataError
+from sgprep.images import decode_pgm16, encode_pgm16
+from sgprep.obj import read_obj, write_obj
+from sgprep.ply import read_ply, write_ply
+from sgprep.sens import SensFile, SensHeader, write_sens
+
+
+def _mesh():
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], np.float32)
+    f = np.array([[0, 1, 2], [0, 2, 3]])
+    return v, f
+
+
+@pytest.mark.parametrize("binary", [False, True])
+def test_ply_round_trip(tmp_path, binary):
+    v, f = _mesh()
+    ids = np.array([0, 7, 7, 65535], np.uint16)
+    write_ply(tmp_path / "m.ply", [("x", v[:, 0]), ("y", v[:, 1]), ("z", v[:, 2]), ("objectId", ids)], f, binary)
+    ply = read_ply(tmp_path / "m.ply")
+    np.testing.assert_array_equal(ply.points, v)
+    np.testing.assert_array_equal(ply.vertex["objectId"], ids)
+    assert ply.vertex["objectId"].dtype == np.uint16
+    np.testing.assert_array_equal(ply.faces, f)
+    assert ply.properties == [("x", "float"), ("y", "float"), ("z", "float"), ("objectId", "ushort")]
+
+
+@pytest.mark.parametrize("binary", [False, True])
+def test_truncated_ply_names_the_file(tmp_path, binary):
+    v, f = _mesh()
+    path = tmp_path / "m.ply"
+    write_ply(path, [("x", v[:, 0]), ("y", v[:, 1]), ("z", v[:, 2])], f, binary)
+    path.write_bytes(path.read_bytes()[:-7])
+    with pytest.raises(DataError, match="truncated") as err:
+        read_ply(path)
+    assert err.value.path == path
+
+
+def test_obj_round_trip_keeps_indices(tmp_path):
+    v, f = _mesh()
+    write_obj(tmp_path / "m.obj", v, f, np.zeros((4, 2)), "m.mtl")
+    v2, f2 = read_obj(tmp_path / "m.obj")
+    np.testing.assert_allclose(v2, v)
+    np.testing.assert_array_equal(f2, f)
+
+
+def test_pgm16_round_trip_is_big_endian_and_opencv_compatible():
+    import cv2
+
+    depth = (np.arange(172 * 224, dtype=np.uint32) * 7 % 65536).astype(np.uint16).reshape(172, 224)
+    data = encode_pgm16(depth)
+    assert data.startswith(b"P5\n# data values are 16-bit")
+    np.testing.assert_array_equal(decode_pgm16(data), depth)
+    np.testing.assert_array_equal(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED), depth)
+
+
+def _header(n):
+    k = np.diag([500.0, 500.0, 1, 1])
+    return SensHeader("test", k, np.eye(4), k, np.eye(4), 2, 1, 8, 6, 4, 3, 1000.0, n)
+
+
+def test_sens_round_trip(tmp_path):
+    import cv2
+
+    frames = []
+    for i in range(3):
+        jpeg = cv2.imencode(".jpg", np.full((6, 8, 3), 40 * i, np.uint8))[1].tobytes()
+        pose = np.eye(4)
+        pose[:3, 3] = i
+        frames.append((pose, jpeg, np.full((3, 4), 100 + i, np.uint16)))
+    frames[1] = (np.full((4, 4), -np.inf), frames[1][1], frames[1][2])
+    write_sens(tmp_path / "s.sens", _header(3), frames)
+    sens = SensFile(tmp_path / "s.sens")
+    assert sens.header.num_frames == 3 and sens.header.color_width == 8 and sens.header.depth_height == 3
+    np.testing.assert_array_equal(sens.poses[2][:3, 3], [2, 2, 2])
+    assert np.isinf(sens.poses[1]).all()
+    np.testing.assert_array_equal(sens.depth(2), np.full((3, 4), 102))
+    assert sens.color(0).shape == (6, 8, 3)
+
+
+def test_truncated_sens_reports_the_frame(tmp_path):
+    import cv2
+
+    jpeg = cv2.imencode(".jpg", np.zeros((6, 8, 3), np.uint8))[1].tobytes()
+    write_sens(tmp_path / "s.sens", _header(2), [(np.eye(4), jpeg, np.zeros((3, 4), np.uint16))] * 2)
+    path = tmp_path / "s.sens"
+    path.write_bytes(path.read_bytes()[:-30])
+    with pytest.raises(DataError, match="truncated inside frame 1"):
+        SensFile(path)
