@@ -11,6 +11,11 @@ import numpy as np
 from sgprep.sample.room import Room, RoomMesh
 
 
+#: ``params`` of the segs files, as the real over-segmentation tool writes them.
+SEGS_PARAMS = {"kThresh": "0.0001", "segMinVerts": "20", "minPoints": "750", "maxPoints": "30000",
+               "thinThresh": "0.05", "flatThresh": "0.001", "minLength": "0.02", "maxLength": "1"}
+
+
 def random_frame(rng: np.random.Generator, shift: float = 2.0) -> np.ndarray:
     """(4, 4) gravity-preserving rigid transform: any yaw, a translation of up to ``shift`` metres."""
     yaw = rng.uniform(0, 2 * math.pi)

@@ -16,7 +16,7 @@ from sgprep.images import encode_jpeg, encode_pgm16, encode_png
 from sgprep.obj import write_obj
 from sgprep.ply import write_ply
 from sgprep.sample.catalog import CLASSES, PREDICATES
-from sgprep.sample.common import (instance_color, obb, object_axes, random_frame, rounded, scan_points,
+from sgprep.sample.common import (SEGS_PARAMS, instance_color, obb, object_axes, random_frame, rounded, scan_points,
                                   write_json)
 from sgprep.sample.render import Renderer
 from sgprep.sample.room import RescanChanges, Room, attributes, build_mesh, camera_path, make_rescan, make_room, \
@@ -96,9 +96,7 @@ def _write_scan(folder: Path, scan_id: str, room: Room, to_scan: np.ndarray, fra
     write_obj(folder / fmt.OBJ_FILE, points, mesh.faces, uv, fmt.MTL_FILE)
     (folder / fmt.MTL_FILE).write_text(f"newmtl material_0\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nmap_Kd {fmt.TEXTURE_FILE}\n")
     (folder / fmt.TEXTURE_FILE).write_bytes(encode_png(atlas))
-    write_json(folder / fmt.SEGS_FILE, {"params": {"kThresh": "0.0001", "segMinVerts": "20", "minPoints": "750",
-                                                   "maxPoints": "30000", "thinThresh": "0.05", "flatThresh": "0.001",
-                                                   "minLength": "0.02", "maxLength": "1"},
+    write_json(folder / fmt.SEGS_FILE, {"params": SEGS_PARAMS,
                                         "sceneId": scan_id, "segIndices": mesh.segment.tolist()})
     groups = []
     for k, (oid, o) in enumerate(sorted(records.items())):

@@ -12,7 +12,7 @@ from sgprep.geometry import Camera, invert_rigid
 from sgprep.images import encode_jpeg, encode_png
 from sgprep.ply import write_ply
 from sgprep.sample.catalog import CLASSES
-from sgprep.sample.common import random_frame, scan_points, write_json
+from sgprep.sample.common import SEGS_PARAMS, random_frame, scan_points, write_json
 from sgprep.sample.render import Renderer
 from sgprep.sample.room import build_mesh, camera_path, make_rescan, make_room
 from sgprep.scannet import LABEL_MAP_FILE
@@ -58,9 +58,7 @@ def _write_scan(folder: Path, scan_id: str, room, to_scan: np.ndarray, frames: i
                                                                  ("blue", lab_rgb[:, 2]), ("alpha", alpha),
                                                                  ("label", vert_nyu)], mesh.faces, binary=True)
     segs_name = f"{scan_id}_vh_clean_2.0.010000.segs.json"
-    write_json(folder / segs_name, {"params": {"kThresh": "0.0001", "segMinVerts": "20", "minPoints": "750",
-                                               "maxPoints": "30000", "thinThresh": "0.05", "flatThresh": "0.001",
-                                               "minLength": "0.02", "maxLength": "1"},
+    write_json(folder / segs_name, {"params": SEGS_PARAMS,
                                     "sceneId": scan_id, "segIndices": mesh.segment.tolist()})
     groups = [{"id": agg_id[o.id], "objectId": agg_id[o.id], "segments": sorted(set(mesh.segment[mesh.instance == o.id]
                                                                                       .tolist())), "label": o.label}
