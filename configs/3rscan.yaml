@@ -8,3 +8,22 @@ sample:
   frames: 12
   seed: 0
   detail: 2.5
+project:
+  out: out
+  engine: zbuffer
+  resolution: null          # native 960x540 (raw sideways orientation)
+  frame_step: 1
+  patch_grid: [9, 16]       # rows, cols over the raw 960x540 image: 60x60 px patches
+  patch_rule: sgprep
+  patch_threshold: 0.2
+  top_k: 10
+  min_pixels: 1
+  min_visibility: 0.0
+  crop_levels: 3
+  crop_expansion: 0.2
+  visibility_scale: 0.25
+  depth_tolerance_m: 0.05
+  split: all
+  split_scheme: resplit
+  save_id_maps: false
+  jobs: 1

@@ -10,3 +10,22 @@ sample:
   detail: 2.5
   invalid_pose: false
   export: false
+project:
+  out: out
+  engine: zbuffer
+  resolution: [448, 336]    # as SceneGraphLoc: 14x14 px patches
+  frame_step: 1
+  patch_grid: [24, 32]
+  patch_rule: sgprep
+  patch_threshold: 0.2
+  top_k: 10
+  min_pixels: 1
+  min_visibility: 0.0
+  crop_levels: 3
+  crop_expansion: 0.2
+  visibility_scale: 0.5
+  depth_tolerance_m: 0.05
+  split: all
+  split_scheme: resplit
+  save_id_maps: false
+  jobs: 1

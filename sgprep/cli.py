@@ -111,3 +111,50 @@ def check(dataset: str = DatasetOpt,
         console.print(table)
         console.print("[bold green]clean[/]" if report.ok else "[bold red]problems found[/]")
     raise typer.Exit(0 if report.ok else 1)
+
+
+@app.command()
+@_data_errors
+def project(dataset: str = DatasetOpt,
+            root: Optional[Path] = typer.Option(None, "--root", "-r", help="dataset root (default: from the config)"),
+            out: Optional[Path] = typer.Option(None, "--out", "-o", help="output root"),
+            engine: Optional[str] = typer.Option(None, help="zbuffer or embree"),
+            split: Optional[str] = typer.Option(None, help="train, val, test or all"),
+            split_scheme: Optional[str] = typer.Option(None, help="resplit, official, or a folder of split files"),
+            patch_rule: Optional[str] = typer.Option(None, help="sgprep or vlsg"),
+            resolution: Optional[str] = typer.Option(None, help="WIDTHxHEIGHT to project at (default: config)"),
+            save_id_maps: Optional[bool] = typer.Option(None, "--save-id-maps/--no-id-maps",
+                                                        help="also store lossless per-pixel id maps"),
+            jobs: Optional[int] = typer.Option(None, "--jobs", "-j", help="scans in parallel"),
+            config: Optional[Path] = ConfigOpt) -> None:
+    """Project instance meshes into every frame: patch labels, visibility, top-K views, temporal
+    correspondences and pose QA, as Parquet shards with a manifest."""
+    from sgprep.project import run
+
+    size = None
+    if resolution:
+        try:
+            size = [int(v) for v in resolution.lower().split("x")]
+        except ValueError:
+            raise DataError("--resolution", f"'{resolution}' is not WIDTHxHEIGHT", "e.g. --resolution 480x270") from None
+    cfg = load_config(dataset, config, root=str(root) if root else None, **{
+        "project.out": str(out) if out else None, "project.engine": engine, "project.split": split,
+        "project.split_scheme": split_scheme, "project.patch_rule": patch_rule, "project.resolution": size,
+        "project.save_id_maps": save_id_maps, "project.jobs": jobs})
+    failed = []
+    with _progress() as bar:
+        scans = bar.add_task("scans", total=None)
+        frames = bar.add_task("frames", total=None)
+
+        def scan_done(result):
+            bar.advance(scans)
+            if result["report"]["error"]:
+                failed.append(result)
+
+        manifest, results = run(cfg, on_scan=scan_done, on_frame=lambda: bar.advance(frames))
+    projected = sum(r["report"]["projected"] for r in results)
+    skipped = sum(len(v) for r in results for v in r["report"]["skipped"].values())
+    for r in failed:
+        console.print(f"[yellow]skipped scan[/] {r['scan_id']}: {r['report']['error']}", highlight=False)
+    console.print(f"{dataset}: {len(results) - len(failed)} scans, {projected} frames projected, {skipped} frames "
+                  f"skipped, {len(failed)} scans failed → {cfg.project.out / cfg.dataset}; manifest {manifest}")

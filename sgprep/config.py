@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from importlib import resources
 from pathlib import Path
-from typing import Literal
+from typing import Literal, Optional
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -35,12 +35,37 @@ class SampleConfig(_Strict):
     export: bool = Field(False, description="ScanNet only: also write SensReader's color/ depth/ pose/ intrinsic/")
 
 
+class ProjectConfig(_Strict):
+    """``sgprep project``: projecting instance meshes into frames, and the products made from it."""
+
+    out: Path = Field(description="output root: shards go to OUT/<dataset>/<table>/, the manifest to OUT/manifest.json")
+    engine: Literal["zbuffer", "embree"] = Field(description="projection engine (zbuffer is the faster one here)")
+    resolution: Optional[tuple[int, int]] = Field(
+        description="(width, height) to project at, intrinsics scaled about pixel centres; null = native")
+    frame_step: int = Field(ge=1, description="project every n-th frame")
+    patch_grid: tuple[int, int] = Field(description="(rows, cols) of the patch grid, in the stored orientation")
+    patch_rule: Literal["sgprep", "vlsg"] = Field(description="patch label rule (docs/products.md)")
+    patch_threshold: float = Field(ge=0, lt=1, description="winning share of the patch area needed (strict >)")
+    top_k: int = Field(ge=1, description="frames kept per object, most visible pixels first")
+    min_pixels: int = Field(ge=1, description="a frame counts as a view of an object from this many pixels")
+    min_visibility: float = Field(ge=0, le=1, description="… and from this visibility fraction")
+    crop_levels: int = Field(ge=1, description="multi-level crop boxes per view (level 0 = tight box)")
+    crop_expansion: float = Field(ge=0, description="each level grows each side by int(expansion·w|h)")
+    visibility_scale: float = Field(gt=0, le=1, description="resolution factor of the occlusion-aware visibility pass")
+    depth_tolerance_m: float = Field(gt=0, description="pose QA: rendered vs sensor depth agree within this")
+    split: Literal["train", "val", "test", "all"] = Field(description="which split's scans to project")
+    split_scheme: str = Field(description="'resplit', 'official', or a folder with train/val/test.txt")
+    save_id_maps: bool = Field(description="also store lossless per-pixel id maps (16-bit PNG) in table id_maps")
+    jobs: int = Field(ge=1, description="scans processed in parallel (joblib/loky processes)")
+
+
 class Config(_Strict):
     """Everything one dataset's run needs."""
 
     dataset: Dataset = Field(description="which dataset layout the root holds")
     root: Path = Field(description="dataset root (3RScan: folder with 3RScan.json; ScanNet: folder with scans/)")
     sample: SampleConfig
+    project: ProjectConfig
 
 
 def load_config(dataset: str, path: str | Path | None = None, **overrides) -> Config:

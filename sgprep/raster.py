@@ -116,7 +116,8 @@ def _bin_rows(tris, height, bands):
     for t in range(tris.shape[0]):
         ys = max(0, int(np.ceil(min(tris[t, 1], tris[t, 4], tris[t, 7]))))
         ye = min(height - 1, int(np.floor(max(tris[t, 1], tris[t, 4], tris[t, 7]))))
-        first[t], last[t] = ys * bands // height, ye * bands // height
+        # band b holds rows [b·H//B, (b+1)·H//B); the band of row y is ((y+1)·B − 1)//H
+        first[t], last[t] = ((ys + 1) * bands - 1) // height, ((ye + 1) * bands - 1) // height
         if ys > ye:  # covers no pixel-centre row
             first[t], last[t] = 1, 0
         for b in range(first[t], last[t] + 1):
