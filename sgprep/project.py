@@ -39,8 +39,15 @@ def face_labels(instance: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return np.where(b == c, b, a)
 
 
+#: Settings that choose what runs where, not what a shard contains: left out of the config hash, so
+#: the same data projected to another folder, with more jobs or as part of another split is identical.
+_EXECUTION_ONLY = {"out", "jobs", "split", "split_scheme"}
+
+
 def config_hash(cfg: Config) -> str:
-    return hashlib.sha256(cfg.model_dump_json().encode()).hexdigest()[:16]
+    """Hash of every setting that shapes the products (the dataset location and executor excluded)."""
+    product = {"dataset": cfg.dataset, **cfg.project.model_dump(mode="json", exclude=_EXECUTION_ONLY)}
+    return hashlib.sha256(json.dumps(product, sort_keys=True).encode()).hexdigest()[:16]
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,76 @@
+"""Embree raycasting and the z-buffer see the same instance at every pixel centre."""
+
+import numpy as np
+import pytest
+
+from conftest import SAMPLE
+from sgprep import raster
+from sgprep.engines import make_engine
+from sgprep.geometry import Camera
+from sgprep.project import face_labels
+from sgprep.rscan import RScan
+from sgprep.scannet import ScanNet
+
+
+def _scans():
+    ds = RScan(SAMPLE / "3rscan")
+    yield from ((s.mesh(), s.info().color_camera, [f.pose for f in s.frames()][::3]) for s in ds)
+    sn = ScanNet(SAMPLE / "scannet")
+    for s in sn:
+        yield s.mesh(), s.cameras()[0].scaled(448, 336), [f.pose for f in s.frames()][::3]
+
+
+def test_engines_agree_on_instances():
+    total = agree = interior = interior_agree = 0
+    for mesh, cam, poses in _scans():
+        labels = face_labels(mesh.instance.astype(np.int64), mesh.faces)
+        z = make_engine("zbuffer", mesh.points, mesh.faces)
+        e = make_engine("embree", mesh.points, mesh.faces, threads=2)
+        for pose in poses:
+            fz, dz = z.render(cam, pose)
+            fe, de = e.render(cam, pose)
+            iz = np.where(fz >= 0, labels[np.maximum(fz, 0)], 0)
+            ie = np.where(fe >= 0, labels[np.maximum(fe, 0)], 0)
+            total += iz.size
+            agree += (iz == ie).sum()
+            # away from triangle edges: the 3×3 neighbourhood lies on one triangle in Embree's map
+            p = np.pad(fe, 1, mode="edge")
+            same = np.ones_like(fe, bool)
+            for dy in (0, 1, 2):
+                for dx in (0, 1, 2):
+                    same &= p[dy:dy + fe.shape[0], dx:dx + fe.shape[1]] == fe
+            interior += same.sum()
+            interior_agree += (iz == ie)[same].sum()
+            hit = (fz >= 0) & (fe >= 0) & same
+            np.testing.assert_allclose(dz[hit], de[hit], rtol=1e-4, atol=1e-4)
+    assert agree / total >= 0.9995
+    assert interior_agree == interior
+
+
+def test_zbuffer_clips_triangles_through_the_near_plane():
+    # a floor quad running from behind the camera to far in front of it
+    pts = np.array([[-5, 1, -2], [5, 1, -2], [5, 1, 20], [-5, 1, 20]], float)
+    faces = np.array([[0, 1, 2], [0, 2, 3]], np.int32)
+    cam = Camera(np.array([[50, 0, 31.5], [0, 50, 23.5], [0, 0, 1.0]]), 64, 48)
+    fz, dz = make_engine("zbuffer", pts, faces).render(cam, np.eye(4))
+    fe, de = make_engine("embree", pts, faces).render(cam, np.eye(4))
+    assert (fz >= 0).sum() > 0.4 * fz.size
+    assert ((fz >= 0) != (fe >= 0)).sum() <= 3  # pixel centres exactly on the far silhouette edge
+    both = (fz >= 0) & (fe >= 0)
+    np.testing.assert_allclose(dz[both], de[both], rtol=1e-4)
+
+
+def test_coverage_counts_occluded_pixels():
+    # square A (id 0) at z=2 in front of square B (id 1) at z=4, B twice as large on screen
+    quad = lambda s, z: np.array([[-s, -s, z], [s, -s, z], [s, s, z], [-s, s, z]], float)  # noqa: E731
+    pts = np.vstack([quad(0.5, 2.0), quad(2.0, 4.0)])
+    faces = np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]], np.int32)
+    cam = Camera(np.array([[20, 0, 49.5], [0, 20, 49.5], [0, 0, 1.0]]), 100, 100)
+    tris = raster.screen_triangles(pts, faces, cam.K, np.eye(4), 100, 100)
+    obj = np.array([0, 0, 1, 1])[tris[:, 9].astype(int)]
+    cover = raster.coverage(tris, obj, 2, 100, 100)
+    face, _ = raster.zbuffer(tris, 100, 100)
+    seen = np.bincount(obj[np.searchsorted(tris[:, 9], face[face >= 0])], minlength=2)
+    assert cover[0] == seen[0] > 0
+    assert cover[1] == pytest.approx(4 * cover[0], rel=0.1)
+    assert seen[1] == cover[1] - cover[0]
