@@ -73,7 +73,7 @@ class FrameStats:
 
 
 def frame_stats(ids: np.ndarray, patch: np.ndarray, n_patches: int, rule: str = "sgprep",
-                threshold: float = 0.2) -> FrameStats:
+                threshold: float = 0.2, area: np.ndarray | None = None) -> FrameStats:
     """Patch labels and per-object stats of an (H, W) integer id map (0 = unannotated / miss).
 
     Args:
@@ -81,6 +81,7 @@ def frame_stats(ids: np.ndarray, patch: np.ndarray, n_patches: int, rule: str = 
         patch: (H, W) int32 from :func:`patch_index` for the same size.
         rule: ``sgprep`` or ``vlsg`` (module docstring).
         threshold: minimum winning share of the patch area (strict ``>``).
+        area: (P,) pixels per patch, ``bincount(patch)``; pass it to skip recomputing it per frame.
     """
     if rule not in RULES:
         raise ValueError(f"unknown patch rule '{rule}', use one of {RULES}")
@@ -90,7 +91,7 @@ def frame_stats(ids: np.ndarray, patch: np.ndarray, n_patches: int, rule: str = 
     compact = np.zeros(int(present[-1]) + 1, np.int64)
     compact[present] = np.arange(len(present))
     counts, box, hist = _stats(ids, compact, patch, n_patches, len(present))
-    area = np.bincount(patch.ravel(), minlength=n_patches)
+    area = np.bincount(patch.ravel(), minlength=n_patches) if area is None else area
     votes = hist.copy()
     if rule == "sgprep" and present[0] == 0:
         votes[:, 0] = -1  # background never wins; a patch with no labelled pixel falls to 0 below

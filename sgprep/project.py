@@ -19,6 +19,7 @@ import pyarrow as pa
 
 from sgprep import __version__
 from sgprep.config import Config
+from sgprep import raster
 from sgprep.engines import make_engine
 from sgprep.errors import DataError
 from sgprep.geometry import Camera, invert_rigid
@@ -102,21 +103,24 @@ def _project(job: ScanJob, report: dict, on_frame) -> dict:
     instance = mesh.instance.astype(np.int64)
     if instance.max(initial=0) > MAX_ID:
         raise DataError(scan.folder, f"has instance ids above {MAX_ID}", "such ids do not fit the uint16 shards")
+    # Triangles grouped by object (stable), so the visibility pass counts each object's pixels once.
+    order = np.argsort(face_labels(instance, faces), kind="stable")
+    faces = np.ascontiguousarray(faces[order])
     tri_label = face_labels(instance, faces)
     n_ids = int(instance.max(initial=0)) + 1
     color_cam, depth_cam = _cameras(scan, cfg)
-    engine = make_engine(p.engine, points, faces)
-    # Visibility pass: triangles grouped by object so the coverage count sees each object once.
-    order = np.argsort(tri_label, kind="stable")
-    vis_faces, vis_label = np.ascontiguousarray(faces[order]), tri_label[order]
+    # The z-buffer's projection of each frame also serves the visibility pass; --engine embree only
+    # changes who renders the full-resolution id and depth maps.
+    embree = make_engine("embree", points, faces) if p.engine == "embree" else None
     vis_cam = color_cam.scaled(max(1, round(color_cam.width * p.visibility_scale)),
                                max(1, round(color_cam.height * p.visibility_scale)))
-    from sgprep import raster
-
     rows, cols = p.patch_grid
     patch = patch_index(color_cam.height, color_cam.width, rows, cols)
     frames, patches, objects, id_maps = (defaultdict(list) for _ in range(4))
     skipped: dict[str, list[int]] = defaultdict(list)
+    area = np.bincount(patch.ravel(), minlength=rows * cols)
+    # face → instance lookup with a trailing 0, so a miss (face −1) reads 0 in one gather
+    lut = np.append(tri_label, 0).astype(np.uint16)
     for frame in _frames(scan, p.frame_step, skipped):
         report["frames"] += 1
         if on_frame:
@@ -124,22 +128,22 @@ def _project(job: ScanJob, report: dict, on_frame) -> dict:
         if frame.pose_problem:
             skipped["invalid pose"].append(frame.index)
             continue
-        face, _ = engine.render(color_cam, frame.pose)
-        ids = np.where(face >= 0, tri_label[np.maximum(face, 0)], 0).astype(np.uint16)
-        st = frame_stats(ids, patch, rows * cols, p.patch_rule, p.patch_threshold)
-        tris = raster.screen_triangles(points, vis_faces, vis_cam.K, frame.pose, vis_cam.width, vis_cam.height)
-        vface, _ = raster.zbuffer(tris, vis_cam.width, vis_cam.height)
-        seen = np.bincount(vis_label[vface[vface >= 0]], minlength=n_ids)
-        cover = raster.coverage(tris, vis_label[tris[:, 9].astype(np.int64)], n_ids, vis_cam.width, vis_cam.height)
+        # One projection of the whole mesh per frame; the visibility and depth cameras reuse it.
+        tris = raster.screen_triangles(points, faces, color_cam.K, frame.pose, color_cam.width, color_cam.height)
+        face, depth = embree.render(color_cam, frame.pose) if embree else \
+            raster.zbuffer(tris, color_cam.width, color_cam.height)
+        ids = lut[face]
+        st = frame_stats(ids, patch, rows * cols, p.patch_rule, p.patch_threshold, area)
+        seen, cover = raster.visibility(tris, tri_label[tris[:, 9].astype(np.int64)], n_ids, color_cam, vis_cam)
         oid = st.object_ids.astype(np.int64)
         with np.errstate(invalid="ignore", divide="ignore"):
             visibility = np.where(cover[oid] > 0, seen[oid] / cover[oid], np.nan).astype(np.float32)
-        qa = _depth_qa(frame, engine, depth_cam, p.depth_tolerance_m, skipped)
+        qa = _depth_qa(frame, depth, color_cam, depth_cam, p.depth_tolerance_m, skipped)
         report["projected"] += 1
         frames["frame_idx"].append(frame.index)
         frames["pose"].append(frame.pose.reshape(-1))
         frames["visible_objects"].append(len(oid))
-        frames["labelled_fraction"].append(float((ids > 0).mean()))
+        frames["labelled_fraction"].append(float(np.count_nonzero(ids)) / ids.size)
         for k, v in zip(("depth_valid_fraction", "depth_agreement", "depth_median_error_m"), qa):
             frames[k].append(v)
         patches["frame_idx"].append(frame.index)
@@ -172,18 +176,27 @@ def _frames(scan, step: int, skipped: dict) -> Iterator:
             yield frame
 
 
-def _depth_qa(frame, engine, depth_cam: Camera, tolerance: float, skipped) -> tuple:
-    """(valid fraction, agreement within tolerance, median |error|) of rendered vs sensor depth."""
+def _depth_qa(frame, rendered: np.ndarray, color_cam: Camera, depth_cam: Camera, tolerance: float, skipped) -> tuple:
+    """(valid fraction, agreement within tolerance, median |error|) of rendered vs sensor depth.
+
+    The rendered depth at each depth pixel is the full-resolution render's at the nearest colour
+    pixel centre (≤ 0.5 colour px away: exact on surfaces, approximate only on depth edges).
+    """
     try:
         sensor = frame.depth().astype(np.float32) / 1000.0
     except DataError:
         skipped["unreadable depth (no pose QA)"].append(frame.index)
         return None, None, None
-    _, rendered = engine.render(depth_cam, frame.pose)
-    valid = (sensor > 0) & (rendered > 0)
+    v, u = np.mgrid[0:depth_cam.height, 0:depth_cam.width]
+    uc = np.rint(color_cam.fx * (u - depth_cam.cx) / depth_cam.fx + color_cam.cx).astype(np.int64)
+    vc = np.rint(color_cam.fy * (v - depth_cam.cy) / depth_cam.fy + color_cam.cy).astype(np.int64)
+    inside = (uc >= 0) & (uc < color_cam.width) & (vc >= 0) & (vc < color_cam.height)
+    at = np.zeros(sensor.shape, np.float32)
+    at[inside] = rendered[vc[inside], uc[inside]]
+    valid = (sensor > 0) & (at > 0)
     if not valid.any():
         return 0.0, None, None
-    err = np.abs(rendered[valid] - sensor[valid])
+    err = np.abs(at[valid] - sensor[valid])
     return float(valid.mean()), float((err < tolerance).mean()), float(np.median(err))
 
 

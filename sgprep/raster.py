@@ -147,25 +147,47 @@ def _zbuffer(tris, width, height, threads):
 
 
 @njit(cache=True)
-def _coverage(tris, tri_object, n_objects, width, height):
-    """Pixels each object would cover with nothing in front (triangles must be grouped by object)."""
+def _visibility(tris, tri_object, n_objects, ax, bx, ay, by, width, height):
+    """Per object: pixels visible (z-buffered) and pixels covered with nothing in front, on a camera
+    whose pixels are an affine map of the triangles' (``u' = ax·u + bx``, ``v' = ay·v + by``).
+
+    Triangles must come grouped by object, so the no-occlusion count sees each object's pixel once.
+    """
     stamp = np.full((height, width), -1, np.int64)
-    counts = np.zeros(n_objects, np.int64)
+    owner = np.full((height, width), -1, np.int64)
+    iz_buf = np.zeros((height, width))
+    cover = np.zeros(n_objects, np.int64)
+    seen = np.zeros(n_objects, np.int64)
     for t in range(tris.shape[0]):
-        u0, v0, u1, v1, u2, v2 = tris[t, 0], tris[t, 1], tris[t, 3], tris[t, 4], tris[t, 6], tris[t, 7]
+        u0, v0, w0 = ax * tris[t, 0] + bx, ay * tris[t, 1] + by, tris[t, 2]
+        u1, v1, w1 = ax * tris[t, 3] + bx, ay * tris[t, 4] + by, tris[t, 5]
+        u2, v2, w2 = ax * tris[t, 6] + bx, ay * tris[t, 7] + by, tris[t, 8]
         o = tri_object[t]
         ys, ye = max(0, int(np.ceil(min(v0, v1, v2)))), min(height - 1, int(np.floor(max(v0, v1, v2))))
         xs, xe = max(0, int(np.ceil(min(u0, u1, u2)))), min(width - 1, int(np.floor(max(u0, u1, u2))))
-        inv = 1.0 / _edge(u0, v0, u1, v1, u2, v2)
+        area = _edge(u0, v0, u1, v1, u2, v2)
+        if area == 0.0:
+            continue
+        inv = 1.0 / area
         for y in range(ys, ye + 1):
             for x in range(xs, xe + 1):
                 b0 = _edge(u1, v1, u2, v2, x, y) * inv
                 b1 = _edge(u2, v2, u0, v0, x, y) * inv
-                if b0 < 0.0 or b1 < 0.0 or 1.0 - b0 - b1 < 0.0 or stamp[y, x] == o:
+                b2 = 1.0 - b0 - b1
+                if b0 < 0.0 or b1 < 0.0 or b2 < 0.0:
                     continue
-                stamp[y, x] = o
-                counts[o] += 1
-    return counts
+                if stamp[y, x] != o:
+                    stamp[y, x] = o
+                    cover[o] += 1
+                iz = b0 * w0 + b1 * w1 + b2 * w2
+                if iz > iz_buf[y, x]:
+                    iz_buf[y, x] = iz
+                    owner[y, x] = o
+    for y in range(height):
+        for x in range(width):
+            if owner[y, x] >= 0:
+                seen[owner[y, x]] += 1
+    return seen, cover
 
 
 def screen_triangles(points: np.ndarray, faces: np.ndarray, K: np.ndarray, pose: np.ndarray, width: int,
@@ -190,6 +212,18 @@ def zbuffer(tris: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.n
     return face, depth
 
 
-def coverage(tris: np.ndarray, tri_object: np.ndarray, n_objects: int, width: int, height: int) -> np.ndarray:
-    """(n_objects,) pixels each object covers unoccluded; ``tri_object`` (N,) int64 must be grouped."""
-    return _coverage(tris, tri_object, n_objects, width, height)
+def visibility(tris: np.ndarray, tri_object: np.ndarray, n_objects: int, src, dst) -> tuple[np.ndarray, np.ndarray]:
+    """Occlusion-aware visibility counts on camera ``dst`` from :func:`screen_triangles` made for ``src``.
+
+    ``dst`` is another pinhole at the same pose (e.g. ``src.scaled(...)``): pixels map affinely,
+    ``u_dst = fx_dst (u_src − cx_src)/fx_src + cx_dst``, which is exact. ``dst``'s view must lie
+    within ``src``'s (triangles culled for ``src`` are gone).
+
+    Args:
+        tri_object: (N,) int64 object of each triangle row; rows must be grouped by object.
+    Returns:
+        (seen, cover): (n_objects,) pixels visible, and pixels covered if nothing were in front.
+    """
+    ax, ay = dst.fx / src.fx, dst.fy / src.fy
+    return _visibility(tris, tri_object, n_objects, ax, dst.cx - ax * src.cx, ay, dst.cy - ay * src.cy,
+                       dst.width, dst.height)

@@ -60,17 +60,17 @@ def test_zbuffer_clips_triangles_through_the_near_plane():
     np.testing.assert_allclose(dz[both], de[both], rtol=1e-4)
 
 
-def test_coverage_counts_occluded_pixels():
-    # square A (id 0) at z=2 in front of square B (id 1) at z=4, B twice as large on screen
+def test_visibility_counts_occluded_pixels():
+    # square A (object 0) at z=2 in front of square B (object 1) at z=4, B twice as large on screen
     quad = lambda s, z: np.array([[-s, -s, z], [s, -s, z], [s, s, z], [-s, s, z]], float)  # noqa: E731
     pts = np.vstack([quad(0.5, 2.0), quad(2.0, 4.0)])
     faces = np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]], np.int32)
-    cam = Camera(np.array([[20, 0, 49.5], [0, 20, 49.5], [0, 0, 1.0]]), 100, 100)
-    tris = raster.screen_triangles(pts, faces, cam.K, np.eye(4), 100, 100)
+    cam = Camera(np.array([[40, 0, 99.5], [0, 40, 99.5], [0, 0, 1.0]]), 200, 200)
+    tris = raster.screen_triangles(pts, faces, cam.K, np.eye(4), 200, 200)
     obj = np.array([0, 0, 1, 1])[tris[:, 9].astype(int)]
-    cover = raster.coverage(tris, obj, 2, 100, 100)
-    face, _ = raster.zbuffer(tris, 100, 100)
-    seen = np.bincount(obj[np.searchsorted(tris[:, 9], face[face >= 0])], minlength=2)
-    assert cover[0] == seen[0] > 0
-    assert cover[1] == pytest.approx(4 * cover[0], rel=0.1)
-    assert seen[1] == cover[1] - cover[0]
+    for dst in (cam, cam.scaled(100, 100)):
+        seen, cover = raster.visibility(tris, obj, 2, cam, dst)
+        side = dst.fx * 0.5 / 2.0 * 2  # A spans ±0.5 m at 2 m: fx/2 pixels
+        assert cover[0] == seen[0] == pytest.approx(side ** 2, rel=0.05)
+        assert cover[1] == pytest.approx(4 * cover[0], rel=0.05)
+        assert seen[1] == cover[1] - cover[0]  # B loses exactly what A hides
