@@ -30,7 +30,7 @@ def patch_index(height: int, width: int, rows: int, cols: int) -> np.ndarray:
     return (r[:, None] * cols + c[None, :]).astype(np.int32)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _stats(ids, compact, patch, n_patches, k):
     """One pass: per compact id pixel count and bbox; per (patch, compact id) pixel count."""
     h, w = ids.shape

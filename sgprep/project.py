@@ -81,7 +81,7 @@ def _cameras(scan, cfg: Config) -> tuple[Camera, Camera]:
     return color, depth
 
 
-def project_scan(job: ScanJob, on_frame: Callable[[], None] | None = None) -> dict:
+def project_scan(job: ScanJob, on_frame: Callable[[], None] | None = None, threads: int = 1) -> dict:
     """Project one scan and write its shards; returns its manifest entry (shards + report).
 
     Bad data never raises: a scan that cannot be read is reported with the reason, bad frames are
@@ -89,76 +89,114 @@ def project_scan(job: ScanJob, on_frame: Callable[[], None] | None = None) -> di
     """
     report: dict = {"frames": 0, "projected": 0, "skipped": {}, "never_visible": [], "error": None}
     try:
-        return _project(job, report, on_frame)
+        return _project(job, report, on_frame, threads)
     except DataError as err:
         report["error"] = str(err)
         return {"scan_id": job.scan_id, "shards": {}, "report": report}
 
 
-def _project(job: ScanJob, report: dict, on_frame) -> dict:
-    cfg, p = job.cfg, job.cfg.project
-    scan = _open_scan(cfg, job.scan_id)
-    mesh = scan.mesh()
-    points, faces = mesh.points, mesh.faces
-    instance = mesh.instance.astype(np.int64)
-    if instance.max(initial=0) > MAX_ID:
-        raise DataError(scan.folder, f"has instance ids above {MAX_ID}", "such ids do not fit the uint16 shards")
-    # Triangles grouped by object (stable), so the visibility pass counts each object's pixels once.
-    order = np.argsort(face_labels(instance, faces), kind="stable")
-    faces = np.ascontiguousarray(faces[order])
-    tri_label = face_labels(instance, faces)
-    n_ids = int(instance.max(initial=0)) + 1
-    color_cam, depth_cam = _cameras(scan, cfg)
-    # The z-buffer's projection of each frame also serves the visibility pass; --engine embree only
-    # changes who renders the full-resolution id and depth maps.
-    embree = make_engine("embree", points, faces) if p.engine == "embree" else None
-    vis_cam = color_cam.scaled(max(1, round(color_cam.width * p.visibility_scale)),
-                               max(1, round(color_cam.height * p.visibility_scale)))
-    rows, cols = p.patch_grid
-    patch = patch_index(color_cam.height, color_cam.width, rows, cols)
-    frames, patches, objects, id_maps = (defaultdict(list) for _ in range(4))
-    skipped: dict[str, list[int]] = defaultdict(list)
-    area = np.bincount(patch.ravel(), minlength=rows * cols)
-    # face → instance lookup with a trailing 0, so a miss (face −1) reads 0 in one gather
-    lut = np.append(tri_label, 0).astype(np.uint16)
-    for frame in _frames(scan, p.frame_step, skipped):
-        report["frames"] += 1
-        if on_frame:
-            on_frame()
+class _Projector:
+    """One scan's mesh and cameras, ready to turn a frame into its products (thread-safe)."""
+
+    def __init__(self, scan, cfg: Config, threads: int):
+        p = self.p = cfg.project
+        mesh = scan.mesh()
+        instance = mesh.instance.astype(np.int64)
+        if instance.max(initial=0) > MAX_ID:
+            raise DataError(scan.folder, f"has instance ids above {MAX_ID}", "such ids do not fit the uint16 shards")
+        # Triangles grouped by object (stable), so the visibility pass counts each object's pixels once.
+        order = np.argsort(face_labels(instance, mesh.faces), kind="stable")
+        self.points, self.faces = mesh.points, np.ascontiguousarray(mesh.faces[order])
+        self.tri_label = face_labels(instance, self.faces)
+        self.lut = np.append(self.tri_label, 0).astype(np.uint16)  # face −1 (a miss) reads 0
+        self.n_ids = int(instance.max(initial=0)) + 1
+        self.color_cam, self.depth_cam = _cameras(scan, cfg)
+        self.vis_cam = self.color_cam.scaled(max(1, round(self.color_cam.width * p.visibility_scale)),
+                                             max(1, round(self.color_cam.height * p.visibility_scale)))
+        # Each frame is projected once by the z-buffer's projection step; it also feeds the visibility
+        # pass. --engine embree only changes who renders the full-resolution id and depth maps.
+        self.embree = make_engine("embree", self.points, self.faces) if p.engine == "embree" else None
+        rows, cols = p.patch_grid
+        self.patch = patch_index(self.color_cam.height, self.color_cam.width, rows, cols)
+        self.area = np.bincount(self.patch.ravel(), minlength=rows * cols)
+        self.parallel_kernels = threads == 1  # frames in threads: each frame single-threaded
+        self.mesh = mesh
+
+    def __call__(self, frame) -> dict:
+        p, cam = self.p, self.color_cam
         if frame.pose_problem:
-            skipped["invalid pose"].append(frame.index)
-            continue
-        # One projection of the whole mesh per frame; the visibility and depth cameras reuse it.
-        tris = raster.screen_triangles(points, faces, color_cam.K, frame.pose, color_cam.width, color_cam.height)
-        face, depth = embree.render(color_cam, frame.pose) if embree else \
-            raster.zbuffer(tris, color_cam.width, color_cam.height)
-        ids = lut[face]
-        st = frame_stats(ids, patch, rows * cols, p.patch_rule, p.patch_threshold, area)
-        seen, cover = raster.visibility(tris, tri_label[tris[:, 9].astype(np.int64)], n_ids, color_cam, vis_cam)
+            return {"skip": "invalid pose"}
+        tris = raster.screen_triangles(self.points, self.faces, cam.K, frame.pose, cam.width, cam.height)
+        face, depth = self.embree.render(cam, frame.pose) if self.embree else \
+            raster.zbuffer(tris, cam.width, cam.height, parallel=self.parallel_kernels)
+        ids = self.lut[face]
+        st = frame_stats(ids, self.patch, len(self.area), p.patch_rule, p.patch_threshold, self.area)
+        seen, cover = raster.visibility(tris, self.tri_label[tris[:, 9].astype(np.int64)], self.n_ids, cam,
+                                        self.vis_cam)
         oid = st.object_ids.astype(np.int64)
         with np.errstate(invalid="ignore", divide="ignore"):
             visibility = np.where(cover[oid] > 0, seen[oid] / cover[oid], np.nan).astype(np.float32)
-        qa = _depth_qa(frame, depth, color_cam, depth_cam, p.depth_tolerance_m, skipped)
+        qa = _depth_qa(frame, depth, cam, self.depth_cam, p.depth_tolerance_m)
+        return {"stats": st, "visibility": visibility, "qa": qa, "labelled": float(np.count_nonzero(ids)) / ids.size,
+                "png16": encode_png(ids) if p.save_id_maps else None}
+
+
+def _ordered_map(fn, items, threads: int) -> Iterator:
+    """``map(fn, items)`` over ``threads`` threads, in order, holding at most 2·threads results."""
+    if threads == 1:
+        yield from map(fn, items)
+        return
+    from collections import deque
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(threads) as pool:
+        pending: deque = deque()
+        for item in items:
+            pending.append(pool.submit(fn, item))
+            if len(pending) >= 2 * threads:
+                yield pending.popleft().result()
+        while pending:
+            yield pending.popleft().result()
+
+
+def _project(job: ScanJob, report: dict, on_frame, threads: int = 1) -> dict:
+    cfg = job.cfg
+    scan = _open_scan(cfg, job.scan_id)
+    proj = _Projector(scan, cfg, threads)
+    frames, patches, objects, id_maps = (defaultdict(list) for _ in range(4))
+    skipped: dict[str, list[int]] = defaultdict(list)
+    todo = list(_frames(scan, cfg.project.frame_step, skipped))
+    for frame, out in zip(todo, _ordered_map(proj, todo, threads)):
+        report["frames"] += 1
+        if on_frame:
+            on_frame()
+        if "skip" in out:
+            skipped[out["skip"]].append(frame.index)
+            continue
+        st = out["stats"]
+        if out["qa"] is None:
+            skipped["unreadable depth (no pose QA)"].append(frame.index)
+        qa = out["qa"] or (None, None, None)
         report["projected"] += 1
         frames["frame_idx"].append(frame.index)
         frames["pose"].append(frame.pose.reshape(-1))
-        frames["visible_objects"].append(len(oid))
-        frames["labelled_fraction"].append(float(np.count_nonzero(ids)) / ids.size)
+        frames["visible_objects"].append(len(st.object_ids))
+        frames["labelled_fraction"].append(out["labelled"])
         for k, v in zip(("depth_valid_fraction", "depth_agreement", "depth_median_error_m"), qa):
             frames[k].append(v)
         patches["frame_idx"].append(frame.index)
         patches["labels"].append(st.labels)
         patches["coverage"].append(st.coverage)
-        objects["frame_idx"].append(np.full(len(oid), frame.index, np.int32))
+        objects["frame_idx"].append(np.full(len(st.object_ids), frame.index, np.int32))
         objects["object_id"].append(st.object_ids)
         objects["pixels"].append(st.pixels.astype(np.int32))
         objects["bbox"].append(st.boxes.astype(np.int32))
-        objects["visibility"].append(visibility)
-        if p.save_id_maps:
+        objects["visibility"].append(out["visibility"])
+        if out["png16"] is not None:
             id_maps["frame_idx"].append(frame.index)
-            id_maps["png16"].append(encode_png(ids))
+            id_maps["png16"].append(out["png16"])
     report["skipped"] = {k: v for k, v in sorted(skipped.items())}
-    return _write(job, scan, mesh, color_cam, frames, patches, objects, id_maps, report)
+    return _write(job, scan, proj.mesh, proj.color_cam, frames, patches, objects, id_maps, report)
 
 
 def _frames(scan, step: int, skipped: dict) -> Iterator:
@@ -176,8 +214,9 @@ def _frames(scan, step: int, skipped: dict) -> Iterator:
             yield frame
 
 
-def _depth_qa(frame, rendered: np.ndarray, color_cam: Camera, depth_cam: Camera, tolerance: float, skipped) -> tuple:
-    """(valid fraction, agreement within tolerance, median |error|) of rendered vs sensor depth.
+def _depth_qa(frame, rendered: np.ndarray, color_cam: Camera, depth_cam: Camera, tolerance: float) -> tuple | None:
+    """(valid fraction, agreement within tolerance, median |error|) of rendered vs sensor depth;
+    None when the depth image cannot be read.
 
     The rendered depth at each depth pixel is the full-resolution render's at the nearest colour
     pixel centre (≤ 0.5 colour px away: exact on surfaces, approximate only on depth edges).
@@ -185,8 +224,7 @@ def _depth_qa(frame, rendered: np.ndarray, color_cam: Camera, depth_cam: Camera,
     try:
         sensor = frame.depth().astype(np.float32) / 1000.0
     except DataError:
-        skipped["unreadable depth (no pose QA)"].append(frame.index)
-        return None, None, None
+        return None
     v, u = np.mgrid[0:depth_cam.height, 0:depth_cam.width]
     uc = np.rint(color_cam.fx * (u - depth_cam.cx) / depth_cam.fx + color_cam.cx).astype(np.int64)
     vc = np.rint(color_cam.fy * (v - depth_cam.cy) / depth_cam.fy + color_cam.cy).astype(np.int64)
@@ -359,9 +397,9 @@ def _worker(job: ScanJob, threads: int) -> dict:
     import numba
     from threadpoolctl import threadpool_limits
 
-    numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
+    numba.set_num_threads(1)
     with threadpool_limits(1):
-        return project_scan(job)
+        return project_scan(job, threads=threads)
 
 
 def run(cfg: Config, on_scan: Callable[[dict], None] | None = None,
@@ -378,10 +416,10 @@ def run(cfg: Config, on_scan: Callable[[dict], None] | None = None,
         import numba
         from threadpoolctl import threadpool_limits
 
-        numba.set_num_threads(min(cores, numba.config.NUMBA_NUM_THREADS))
+        numba.set_num_threads(1)  # parallelism comes from frames in threads, not from inside kernels
         with threadpool_limits(1):
             for job in jobs:
-                results.append(project_scan(job, on_frame))
+                results.append(project_scan(job, on_frame, threads=cores))
                 if on_scan:
                     on_scan(results[-1])
     else:

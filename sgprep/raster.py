@@ -15,7 +15,7 @@ from numba import njit, prange
 NEAR = 0.01  # metres; geometry closer to the camera than this is clipped
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _emit(out, n, f, x0, y0, z0, x1, y1, z1, x2, y2, z2, fx, fy, cx, cy, width, height):
     """Project one camera-space triangle (all z ≥ near) and append it if it touches the image."""
     u0, v0 = fx * x0 / z0 + cx, fy * y0 / z0 + cy
@@ -35,7 +35,7 @@ def _emit(out, n, f, x0, y0, z0, x1, y1, z1, x2, y2, z2, fx, fy, cx, cy, width, 
     return n + 1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _project(points, faces, rot, trans, fx, fy, cx, cy, width, height, near):
     """Screen-space triangles: (N, 10) rows ``u0 v0 1/z0 u1 v1 1/z1 u2 v2 1/z2 face``."""
     nv = points.shape[0]
@@ -82,7 +82,7 @@ def _edge(ax, ay, bx, by, px, py):
     return (bx - ax) * (py - ay) - (by - ay) * (px - ax)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _raster_band(tris, order, row0, row1, width, face_out, iz_out):
     for t in order:
         u0, v0, w0 = tris[t, 0], tris[t, 1], tris[t, 2]
@@ -107,7 +107,7 @@ def _raster_band(tris, order, row0, row1, width, face_out, iz_out):
                     face_out[y, x] = f
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _bin_rows(tris, height, bands):
     """CSR lists of the triangles overlapping each band of rows (triangle order kept)."""
     first = np.empty(tris.shape[0], np.int64)
@@ -132,6 +132,14 @@ def _bin_rows(tris, height, bands):
     return offsets, items
 
 
+@njit(cache=True, nogil=True)
+def _zbuffer_serial(tris, width, height):
+    face = np.full((height, width), -1, np.int32)
+    iz = np.zeros((height, width))
+    _raster_band(tris, np.arange(tris.shape[0]), 0, height, width, face, iz)
+    return face, iz
+
+
 @njit(cache=True, parallel=True)
 def _zbuffer(tris, width, height, threads):
     face = np.full((height, width), -1, np.int32)
@@ -146,7 +154,7 @@ def _zbuffer(tris, width, height, threads):
     return face, iz
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _visibility(tris, tri_object, n_objects, ax, bx, ay, by, width, height):
     """Per object: pixels visible (z-buffered) and pixels covered with nothing in front, on a camera
     whose pixels are an affine map of the triangles' (``u' = ax·u + bx``, ``v' = ay·v + by``).
@@ -204,9 +212,15 @@ def screen_triangles(points: np.ndarray, faces: np.ndarray, K: np.ndarray, pose:
                     K[0, 0], K[1, 1], K[0, 2], K[1, 2], width, height, near)
 
 
-def zbuffer(tris: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
-    """Rasterize :func:`screen_triangles` output: (H, W) int32 face (−1 = miss), (H, W) float32 z (0 = miss)."""
-    face, iz = _zbuffer(tris, width, height, numba.get_num_threads())
+def zbuffer(tris: np.ndarray, width: int, height: int, parallel: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Rasterize :func:`screen_triangles` output: (H, W) int32 face (−1 = miss), (H, W) float32 z (0 = miss).
+
+    ``parallel`` splits rows over numba's threads; pass False when the caller runs several frames
+    in threads of its own (the serial kernel releases the GIL).
+    """
+    threads = numba.get_num_threads()
+    face, iz = _zbuffer(tris, width, height, threads) if parallel and threads > 1 else \
+        _zbuffer_serial(tris, width, height)
     depth = np.zeros((height, width), np.float32)
     np.divide(1.0, iz, out=depth, where=iz > 0, casting="unsafe")
     return face, depth

@@ -17,6 +17,7 @@ reported immediately with the frame where it breaks; payloads are read on demand
 from __future__ import annotations
 
 import struct
+import threading
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -59,6 +60,7 @@ class SensFile:
         if not self.path.is_file():
             raise DataError(self.path, "is missing", "re-download the scene's .sens file")
         self._fh: BinaryIO | None = None
+        self._lock = threading.Lock()  # frames may be read from several threads: seek + read as one step
         self.header, self.poses, self._offsets = self._index()
 
     def _file(self) -> BinaryIO:
@@ -118,10 +120,14 @@ class SensFile:
             fh.seek(pos)
         return header, poses, offsets
 
+    def _payload(self, offset: int, n: int, what: str) -> bytes:
+        with self._lock:
+            self._file().seek(offset)
+            return self._read(n, what)
+
     def color_bytes(self, index: int) -> bytes:
         off, n, _, _ = self._offsets[index]
-        self._file().seek(off)
-        return self._read(int(n), f"frame {index}'s colour")
+        return self._payload(int(off), int(n), f"frame {index}'s colour")
 
     def color(self, index: int) -> np.ndarray:
         """(H, W, 3) uint8 RGB of frame ``index``."""
@@ -133,10 +139,10 @@ class SensFile:
     def depth(self, index: int) -> np.ndarray:
         """(h, w) uint16 depth (units of 1/depth_shift m) of frame ``index``."""
         _, _, off, n = self._offsets[index]
-        self._file().seek(off)
         h = self.header
+        data = self._payload(int(off), int(n), f"frame {index}'s depth")
         try:
-            raw = zlib.decompress(self._read(int(n), f"frame {index}'s depth"))
+            raw = zlib.decompress(data)
         except zlib.error as err:
             raise DataError(self.path, f"frame {index}'s depth is corrupt ({err})") from None
         if len(raw) != 2 * h.depth_width * h.depth_height:
