@@ -105,7 +105,7 @@ def main() -> None:
                 for f in frames:
                     engine.render(cam, f.pose)
                 rows.append((f"raw engine: {name} ({cores} threads)", time.perf_counter() - t0))
-        cfg = load_config("3rscan", root=str(tmp / "data"), **{"project.out": str(tmp / "out")})
+        cfg = load_config("3rscan", root=str(tmp / "data"), out=str(tmp / "out"))
         run(cfg)  # warm-up: numba loads its cache once per process
         t0 = time.perf_counter()
         run(cfg)

@@ -2,6 +2,10 @@
 # CLI flags override them, and `--config FILE` replaces this file.
 dataset: 3rscan
 root: sample_data/3rscan
+out: out               # shards in out/3rscan/<table>/, manifest out/manifest.json
+split: all             # train | val | test | all
+split_scheme: resplit  # resplit | official | a folder with train/val/test.txt
+jobs: 1                # scans in parallel (each runs its frames on all cores)
 sample:
   rooms: 2
   rescans: 2
@@ -9,7 +13,6 @@ sample:
   seed: 0
   detail: 2.5
 project:
-  out: out
   engine: zbuffer
   resolution: null          # native 960x540 (raw sideways orientation)
   frame_step: 1
@@ -23,7 +26,11 @@ project:
   crop_expansion: 0.2
   visibility_scale: 0.25
   depth_tolerance_m: 0.05
-  split: all
-  split_scheme: resplit
   save_id_maps: false
-  jobs: 1
+graphs:
+  min_points: 50
+  resolutions: [512, 256, 128, 64]
+  seed: 0
+  predicate_map: null
+  close_by_m: 0.5
+  contact_m: 0.05

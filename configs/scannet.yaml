@@ -2,6 +2,10 @@
 # CLI flags override them, and `--config FILE` replaces this file.
 dataset: scannet
 root: sample_data/scannet
+out: out               # shards in out/scannet/<table>/, manifest out/manifest.json
+split: all             # train | val | test | all
+split_scheme: resplit  # resplit | official | a folder with train/val/test.txt
+jobs: 1                # scans in parallel (each runs its frames on all cores)
 sample:
   rooms: 2
   rescans: 1
@@ -11,7 +15,6 @@ sample:
   invalid_pose: false
   export: false
 project:
-  out: out
   engine: zbuffer
   resolution: [448, 336]    # as SceneGraphLoc: 14x14 px patches
   frame_step: 1
@@ -25,7 +28,11 @@ project:
   crop_expansion: 0.2
   visibility_scale: 0.5
   depth_tolerance_m: 0.05
-  split: all
-  split_scheme: resplit
   save_id_maps: false
-  jobs: 1
+graphs:
+  min_points: 50
+  resolutions: [512, 256, 128, 64]
+  seed: 0
+  predicate_map: null
+  close_by_m: 0.5
+  contact_m: 0.05

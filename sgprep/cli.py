@@ -138,9 +138,9 @@ def project(dataset: str = DatasetOpt,
         except ValueError:
             raise DataError("--resolution", f"'{resolution}' is not WIDTHxHEIGHT", "e.g. --resolution 480x270") from None
     cfg = load_config(dataset, config, root=str(root) if root else None, **{
-        "project.out": str(out) if out else None, "project.engine": engine, "project.split": split,
-        "project.split_scheme": split_scheme, "project.patch_rule": patch_rule, "project.resolution": size,
-        "project.save_id_maps": save_id_maps, "project.jobs": jobs})
+        "out": str(out) if out else None, "split": split, "split_scheme": split_scheme, "jobs": jobs,
+        "project.engine": engine, "project.patch_rule": patch_rule, "project.resolution": size,
+        "project.save_id_maps": save_id_maps})
     failed = []
     with _progress() as bar:
         scans = bar.add_task("scans", total=None)
@@ -157,4 +157,4 @@ def project(dataset: str = DatasetOpt,
     for r in failed:
         console.print(f"[yellow]skipped scan[/] {r['scan_id']}: {r['report']['error']}", highlight=False)
     console.print(f"{dataset}: {len(results) - len(failed)} scans, {projected} frames projected, {skipped} frames "
-                  f"skipped, {len(failed)} scans failed → {cfg.project.out / cfg.dataset}; manifest {manifest}")
+                  f"skipped, {len(failed)} scans failed → {cfg.out / cfg.dataset}; manifest {manifest}")

@@ -38,7 +38,6 @@ class SampleConfig(_Strict):
 class ProjectConfig(_Strict):
     """``sgprep project``: projecting instance meshes into frames, and the products made from it."""
 
-    out: Path = Field(description="output root: shards go to OUT/<dataset>/<table>/, the manifest to OUT/manifest.json")
     engine: Literal["zbuffer", "embree"] = Field(description="projection engine (zbuffer is the faster one here)")
     resolution: Optional[tuple[int, int]] = Field(
         description="(width, height) to project at, intrinsics scaled about pixel centres; null = native")
@@ -53,10 +52,18 @@ class ProjectConfig(_Strict):
     crop_expansion: float = Field(ge=0, description="each level grows each side by int(expansion·w|h)")
     visibility_scale: float = Field(gt=0, le=1, description="resolution factor of the occlusion-aware visibility pass")
     depth_tolerance_m: float = Field(gt=0, description="pose QA: rendered vs sensor depth agree within this")
-    split: Literal["train", "val", "test", "all"] = Field(description="which split's scans to project")
-    split_scheme: str = Field(description="'resplit', 'official', or a folder with train/val/test.txt")
     save_id_maps: bool = Field(description="also store lossless per-pixel id maps (16-bit PNG) in table id_maps")
-    jobs: int = Field(ge=1, description="scans processed in parallel (joblib/loky processes)")
+
+
+class GraphsConfig(_Strict):
+    """``sgprep graphs``: one 3D scene graph per scan."""
+
+    min_points: int = Field(ge=1, description="objects with fewer mesh vertices get no node")
+    resolutions: tuple[int, ...] = Field(description="points per node, sampled by FPS cascaded from the largest")
+    seed: int = Field(description="seed of the FPS starts and of padding; same seed → identical shards")
+    predicate_map: Optional[Path] = Field(description="JSON {predicate: coarse predicate} adding coarse ids; null = none")
+    close_by_m: float = Field(gt=0, description="ScanNet relation extractor: 'close by' below this gap (metres)")
+    contact_m: float = Field(gt=0, description="ScanNet relation extractor: support / wall contact tolerance (metres)")
 
 
 class Config(_Strict):
@@ -64,8 +71,13 @@ class Config(_Strict):
 
     dataset: Dataset = Field(description="which dataset layout the root holds")
     root: Path = Field(description="dataset root (3RScan: folder with 3RScan.json; ScanNet: folder with scans/)")
+    out: Path = Field(description="output root: shards go to OUT/<dataset>/<table>/, the manifest to OUT/manifest.json")
+    split: Literal["train", "val", "test", "all"] = Field(description="which split's scans to process")
+    split_scheme: str = Field(description="'resplit', 'official', or a folder with train/val/test.txt")
+    jobs: int = Field(ge=1, description="scans processed in parallel (joblib/loky processes)")
     sample: SampleConfig
     project: ProjectConfig
+    graphs: GraphsConfig
 
 
 def load_config(dataset: str, path: str | Path | None = None, **overrides) -> Config:

@@ -18,14 +18,14 @@ import numpy as np
 import pyarrow as pa
 
 from sgprep import __version__
-from sgprep.config import Config
 from sgprep import raster
+from sgprep.config import Config
 from sgprep.engines import make_engine
 from sgprep.errors import DataError
-from sgprep.geometry import Camera, invert_rigid
+from sgprep.geometry import Camera
 from sgprep.images import encode_png
 from sgprep.patches import frame_stats, patch_index
-from sgprep.shards import schemas, write_json_atomic, write_shard
+from sgprep.shards import schemas, write_shard
 from sgprep.views import crop_boxes, top_k, upright_boxes
 
 MAX_ID = 65535  # ids are uint16 in the shards, as in the 3RScan PLY
@@ -40,14 +40,10 @@ def face_labels(instance: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return np.where(b == c, b, a)
 
 
-#: Settings that choose what runs where, not what a shard contains: left out of the config hash, so
-#: the same data projected to another folder, with more jobs or as part of another split is identical.
-_EXECUTION_ONLY = {"out", "jobs", "split", "split_scheme"}
-
-
 def config_hash(cfg: Config) -> str:
-    """Hash of every setting that shapes the products (the dataset location and executor excluded)."""
-    product = {"dataset": cfg.dataset, **cfg.project.model_dump(mode="json", exclude=_EXECUTION_ONLY)}
+    """Hash of every setting that shapes the products: the dataset and the ``project`` section
+    (not the data location, output folder, split selection or executor)."""
+    product = {"dataset": cfg.dataset, **cfg.project.model_dump(mode="json")}
     return hashlib.sha256(json.dumps(product, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -282,9 +278,9 @@ def _write(job, scan, mesh, cam: Camera, frames, patches, objects, id_maps, repo
                                       "png16": id_maps["png16"]}, sch["id_maps"])
     shards = {}
     for name, table in tables.items():
-        path = Path(p.out) / cfg.dataset / name / f"part-{scan_id}.parquet"
+        path = Path(cfg.out) / cfg.dataset / name / f"part-{scan_id}.parquet"
         entry = write_shard(table, path, {**job.metadata, "table": name})
-        shards[name] = {"path": str(path.relative_to(Path(p.out))), **entry}
+        shards[name] = {"path": str(path.relative_to(Path(cfg.out))), **entry}
     return {"scan_id": scan_id, "shards": shards, "report": report}
 
 
@@ -342,7 +338,7 @@ def _correspondences(scan, scan_id, mesh, reference_ids, cfg: Config, sch) -> pa
                     sch["correspondences"])
 
 
-def run_metadata(cfg: Config, splits: dict) -> dict:
+def run_metadata(cfg: Config) -> dict:
     """Schema metadata every shard of a run carries."""
     p = cfg.project
     return {"sgprep_version": __version__, "dataset": cfg.dataset, "engine": p.engine,
@@ -352,83 +348,12 @@ def run_metadata(cfg: Config, splits: dict) -> dict:
             "id_zero": "unannotated or no surface"}
 
 
-def write_manifest(cfg: Config, splits: dict, results: list[dict]) -> Path:
-    """Merge this run into OUT/manifest.json (one section per dataset)."""
-    path = Path(cfg.project.out) / "manifest.json"
-    manifest = json.loads(path.read_text()) if path.is_file() else {"datasets": {}}
-    results = sorted(results, key=lambda r: r["scan_id"])
-    totals = defaultdict(int)
-    for r in results:
-        totals["frames"] += r["report"]["frames"]
-        totals["projected"] += r["report"]["projected"]
-        totals["skipped_frames"] += sum(len(v) for v in r["report"]["skipped"].values())
-        totals["never_visible_objects"] += len(r["report"]["never_visible"])
-        totals["failed_scans"] += r["report"]["error"] is not None
-    manifest["sgprep_version"] = __version__
-    manifest["datasets"][cfg.dataset] = {
-        "config": json.loads(cfg.model_dump_json()), "config_hash": config_hash(cfg), "splits": splits,
-        "totals": dict(totals), "scans": {r["scan_id"]: {"shards": r["shards"], "report": r["report"]} for r in results}}
-    write_json_atomic(path, manifest)
-    return path
-
-
-def select_scans(cfg: Config) -> tuple[dict[str, list[str]], list[str]]:
-    """(splits of the dataset, the scans of ``cfg.project.split`` in a stable order)."""
-    from sgprep.splits import rscan_splits, scannet_splits
-
-    if cfg.dataset == "3rscan":
-        from sgprep.rscan import RScan
-
-        ds = RScan(cfg.root)
-        splits = rscan_splits(ds, cfg.project.split_scheme)
-        every = ds.scan_ids()
-    else:
-        from sgprep.scannet import ScanNet
-
-        ds = ScanNet(cfg.root)
-        splits = scannet_splits(ds, cfg.project.split_scheme)
-        every = ds.scan_ids()
-    wanted = set(every) if cfg.project.split == "all" else set(splits[cfg.project.split])
-    return splits, [s for s in every if s in wanted]
-
-
-def _worker(job: ScanJob, threads: int) -> dict:
-    """Process entry point: cap numba/BLAS threads first (oversubscription costs more than it gives)."""
-    import numba
-    from threadpoolctl import threadpool_limits
-
-    numba.set_num_threads(1)
-    with threadpool_limits(1):
-        return project_scan(job, threads=threads)
-
-
 def run(cfg: Config, on_scan: Callable[[dict], None] | None = None,
         on_frame: Callable[[], None] | None = None) -> tuple[Path, list[dict]]:
-    """Project every selected scan (``cfg.project.jobs`` processes) and write the manifest."""
-    import os
+    """Project every selected scan (``cfg.jobs`` processes) and write the manifest."""
+    from sgprep.pipeline import run_scans, select_scans, write_manifest
 
     splits, scans = select_scans(cfg)
-    meta = run_metadata(cfg, splits)
-    jobs = [ScanJob(cfg, s, meta) for s in scans]
-    cores = os.cpu_count() or 1
-    results = []
-    if cfg.project.jobs == 1:
-        import numba
-        from threadpoolctl import threadpool_limits
-
-        numba.set_num_threads(1)  # parallelism comes from frames in threads, not from inside kernels
-        with threadpool_limits(1):
-            for job in jobs:
-                results.append(project_scan(job, on_frame, threads=cores))
-                if on_scan:
-                    on_scan(results[-1])
-    else:
-        from joblib import Parallel, delayed
-
-        threads = max(1, cores // cfg.project.jobs)
-        parallel = Parallel(n_jobs=cfg.project.jobs, backend="loky", return_as="generator_unordered")
-        for result in parallel(delayed(_worker)(job, threads) for job in jobs):
-            results.append(result)
-            if on_scan:
-                on_scan(result)
-    return write_manifest(cfg, splits, results), results
+    meta = run_metadata(cfg)
+    results = run_scans(project_scan, [ScanJob(cfg, s, meta) for s in scans], cfg.jobs, on_scan, on_frame=on_frame)
+    return write_manifest(cfg, "project", splits, results, {"config_hash": config_hash(cfg)}), results

@@ -20,8 +20,12 @@ from sgprep.shards import sha256
 from test_patches import brute
 
 
-def _run(dataset, root, out, **project):
-    cfg = load_config(dataset, root=str(root), **{"project.out": str(out), **{f"project.{k}": v for k, v in project.items()}})
+RUN_LEVEL = {"split", "split_scheme", "jobs"}
+
+
+def _run(dataset, root, out, **settings):
+    cfg = load_config(dataset, root=str(root), out=str(out),
+                      **{k if k in RUN_LEVEL else f"project.{k}": v for k, v in settings.items()})
     return run(cfg)
 
 
@@ -38,7 +42,8 @@ def projected(rscan_root, tmp_path_factory):
 
 def test_tables_and_manifest(projected, rscan_root):
     out, manifest_path, results = projected
-    manifest = json.loads(manifest_path.read_text())["datasets"]["3rscan"]
+    section = json.loads(manifest_path.read_text())["datasets"]["3rscan"]
+    manifest = section["project"]
     assert set(manifest["scans"]) == set(RScan(rscan_root).scan_ids())
     for entry in manifest["scans"].values():
         assert entry["report"]["error"] is None
@@ -51,7 +56,7 @@ def test_tables_and_manifest(projected, rscan_root):
     frames = _table(out, "3rscan", "frames")
     assert frames.num_rows == 6 * 5
     assert min(frames.column("depth_agreement").to_pylist()) > 0.99
-    assert set(manifest["splits"]) == {"train", "val", "test"}
+    assert set(section["splits"]) == {"train", "val", "test"}
 
 
 def test_vlsg_labels_reproduce_the_rule_on_the_stored_id_maps(projected):
@@ -151,8 +156,8 @@ def test_pose_qa_flags_a_perturbed_pose_and_bad_poses_are_skipped(rscan_copy, tm
     assert 4 not in rows
     assert rows[2]["depth_agreement"] < 0.5
     assert all(rows[i]["depth_agreement"] > 0.99 for i in (0, 1, 3))
-    totals = json.loads(manifest.read_text())["datasets"]["3rscan"]["totals"]
-    assert totals["skipped_frames"] == 1
+    totals = json.loads(manifest.read_text())["datasets"]["3rscan"]["project"]["totals"]
+    assert totals["skipped"] == 1 and totals["projected"] == 5 * 3 - 1
 
 
 def test_unreadable_scan_is_reported_not_raised(rscan_copy, tmp_path):
