@@ -11,6 +11,7 @@ from typer.testing import CliRunner
 
 from sgprep.check import check_rscan, check_scannet
 from sgprep.cli import app
+from conftest import REPO
 from sgprep.rscan import RScan
 
 
@@ -186,7 +187,7 @@ def test_cli_exit_codes_and_json(rscan_root, rscan_copy):
 
 def test_cli_bad_input_is_one_line_not_a_traceback(tmp_path):
     cfg = tmp_path / "bad.yaml"
-    cfg.write_text("dataset: 3rscan\nroot: x\nsample: {rooms: 0, rescans: 1, frames: 2, seed: 0, detail: 2}\n")
+    cfg.write_text((REPO / "configs" / "3rscan.yaml").read_text().replace("rooms: 2", "rooms: 0"))
     result = CliRunner().invoke(app, ["sample", "--dataset", "3rscan", "--out", str(tmp_path / "o"),
                                       "--config", str(cfg)])
     assert result.exit_code == 2
