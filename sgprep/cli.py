@@ -158,3 +158,40 @@ def project(dataset: str = DatasetOpt,
         console.print(f"[yellow]skipped scan[/] {r['scan_id']}: {r['report']['error']}", highlight=False)
     console.print(f"{dataset}: {len(results) - len(failed)} scans, {projected} frames projected, {skipped} frames "
                   f"skipped, {len(failed)} scans failed → {cfg.out / cfg.dataset}; manifest {manifest}")
+
+
+@app.command()
+@_data_errors
+def graphs(dataset: str = DatasetOpt,
+           root: Optional[Path] = typer.Option(None, "--root", "-r", help="dataset root (default: from the config)"),
+           out: Optional[Path] = typer.Option(None, "--out", "-o", help="output root"),
+           split: Optional[str] = typer.Option(None, help="train, val, test or all"),
+           split_scheme: Optional[str] = typer.Option(None, help="resplit, official, or a folder of split files"),
+           export: Optional[str] = typer.Option(None, help="also write per-scan graphs as 'graphml' or 'json'"),
+           rebuild_vocabulary: bool = typer.Option(False, "--rebuild-vocabulary",
+                                                   help="rebuild OUT/<dataset>/vocabulary.json from the training split"),
+           jobs: Optional[int] = typer.Option(None, "--jobs", "-j", help="scans in parallel"),
+           config: Optional[Path] = ConfigOpt) -> None:
+    """Build one 3D scene graph per scan (nodes, edges, multi-resolution node point clouds) as Parquet."""
+    from sgprep.graphs import run
+
+    if export not in (None, "graphml", "json"):
+        raise DataError("--export", f"unknown format '{export}'", "use graphml or json")
+    cfg = load_config(dataset, config, root=str(root) if root else None, out=str(out) if out else None,
+                      split=split, split_scheme=split_scheme, jobs=jobs)
+    failed = []
+    with _progress() as bar:
+        task = bar.add_task("scene graphs", total=None)
+
+        def scan_done(result):
+            bar.advance(task)
+            if result["report"]["error"]:
+                failed.append(result)
+
+        manifest, results = run(cfg, rebuild_vocabulary, export, on_scan=scan_done)
+    for r in failed:
+        console.print(f"[yellow]skipped scan[/] {r['scan_id']}: {r['report']['error']}", highlight=False)
+    nodes = sum(r["report"]["nodes"] for r in results)
+    edges = sum(r["report"]["edges"] for r in results)
+    console.print(f"{dataset}: {len(results) - len(failed)} graphs, {nodes} nodes, {edges} edges, {len(failed)} scans "
+                  f"failed → {cfg.out / cfg.dataset}; manifest {manifest}")

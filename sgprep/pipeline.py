@@ -89,8 +89,10 @@ def write_manifest(cfg: Config, stage: str, splits: dict, results: list[dict], e
                 totals[f"{key}_scans"] += bool(value)
             elif isinstance(value, int):
                 totals[key] += value
-            elif isinstance(value, (list, dict)):
-                totals[key] += sum(len(v) for v in value.values()) if isinstance(value, dict) else len(value)
+            elif isinstance(value, dict):  # e.g. {reason: [frames]} or {reason: count}
+                totals[key] += sum(v if isinstance(v, int) else len(v) for v in value.values())
+            elif isinstance(value, list):
+                totals[key] += len(value)
             elif isinstance(value, str):
                 totals[f"{key}_scans"] += 1
     manifest["sgprep_version"] = __version__

@@ -87,13 +87,3 @@ ROOM_TYPES = {
                ("window", (1, 1), "wall"), ("door", (1, 1), "wall"), ("picture", (0, 1), "wall"),
                ("plant", (1, 1), "floor"), ("box", (0, 1), "floor")],
 }
-
-#: 3DSSG ``relationships.txt`` (41 predicates); a predicate id is its line index.
-PREDICATES = [
-    "none", "supported by", "left", "right", "front", "behind", "close by", "inside", "bigger than",
-    "smaller than", "higher than", "lower than", "same symmetry as", "same as", "attached to", "standing on",
-    "lying on", "hanging on", "connected to", "leaning against", "part of", "belonging to", "build in",
-    "standing in", "cover", "lying in", "hanging in", "same color", "same material", "same texture",
-    "same shape", "same state", "same object type", "messier than", "cleaner than", "fuller than",
-    "more closed", "more open", "brighter than", "darker than", "more comfortable than",
-]

@@ -12,7 +12,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from sgprep.sample.catalog import CLASSES, COLOR_RGB, PREDICATES, ROOM_TYPES
+from sgprep.relations import PREDICATES
+from sgprep.sample.catalog import CLASSES, COLOR_RGB, ROOM_TYPES
 
 WALL_THICKNESS = 0.1
 CAMERA_RING = 0.7  # cameras move on a loop this far from the walls
@@ -135,9 +136,9 @@ class _Placer:
                    for a2, b2, z2, z3 in self.wall_taken[wall])
 
 
-def _new_object(oid, label, rng, scale=True) -> SceneObject:
+def _new_object(oid, label, rng, scale: float = 1.0) -> SceneObject:
     cls = CLASSES[label]
-    w, d, h = (np.array(cls.size) * (rng.uniform(0.9, 1.1, 3) if scale else 1.0)).tolist()
+    w, d, h = (np.array(cls.size) * scale * rng.uniform(0.9, 1.1, 3)).tolist()
     return SceneObject(oid, label, str(rng.choice(cls.colors)), str(rng.choice(cls.states or ("clean",))),
                        shape_parts(label, w, d, h), np.zeros(3))
 
@@ -200,8 +201,26 @@ def place(obj: SceneObject, how: str, room: Room, placer: _Placer, rng) -> bool:
     return False
 
 
-def make_room(rng: np.random.Generator, kind: str | None = None) -> Room:
-    """A furnished room of a random (or given) type."""
+def _furnish(room: Room, placer: _Placer, specs, next_id: int, rng, scale: float) -> int:
+    """Place ``(label, count range, placement)`` specs; returns the next free id."""
+    for label, (lo, hi), how in specs:
+        for _ in range(int(rng.integers(lo, hi + 1))):
+            obj = _new_object(next_id, label, rng, scale)
+            target = how
+            if how.startswith("on:"):
+                parents = [o for o in room.objects if o.label == how[3:]]
+                if not parents:
+                    continue
+                target = f"on:{parents[int(rng.integers(len(parents)))].id}"
+            if place(obj, target, room, placer, rng):
+                obj.placement = target
+                room.objects.append(obj)
+                next_id += int(rng.integers(1, 3))  # ids need not be contiguous, as in 3RScan
+    return next_id
+
+
+def make_room(rng: np.random.Generator, kind: str | None = None, extra_boxes: int = 0) -> Room:
+    """A furnished room of a random (or given) type, plus ``extra_boxes`` boxes on the floor (stress tests)."""
     kind = kind or str(rng.choice(sorted(ROOM_TYPES)))
     size = np.array([rng.uniform(4.8, 7.0), rng.uniform(4.6, 6.0), rng.uniform(2.5, 2.9)])
     W, D, H = size
@@ -219,20 +238,8 @@ def make_room(rng: np.random.Generator, kind: str | None = None) -> Room:
                                    placement="structure", wall=i - 1 if label == "wall" else -1))
     room = Room(size, kind, objects)
     placer = _Placer(size, rng)
-    next_id = len(objects) + 1
-    for label, (lo, hi), how in ROOM_TYPES[kind]:
-        for _ in range(int(rng.integers(lo, hi + 1))):
-            obj = _new_object(next_id, label, rng)
-            targets = [how]
-            if how.startswith("on:"):
-                parents = [o for o in room.objects if o.label == how[3:]]
-                if not parents:
-                    continue
-                targets = [f"on:{parents[int(rng.integers(len(parents)))].id}"]
-            if place(obj, targets[0], room, placer, rng):
-                obj.placement = targets[0]
-                room.objects.append(obj)
-                next_id += int(rng.integers(1, 3))  # ids need not be contiguous, as in 3RScan
+    next_id = _furnish(room, placer, ROOM_TYPES[kind], len(objects) + 1, rng, 1.0)
+    _furnish(room, placer, [("box", (extra_boxes, extra_boxes), "floor")], next_id, rng, 0.5)
     # Unannotated clutter (instance 0) against a wall corner: real scans have unlabelled vertices.
     clutter = SceneObject(0, "", "gray", "", [_box((0, 0, 0.1), (0.3, 0.25, 0.2))],
                           np.array([0.3, 0.3, 0.0]), placement="clutter")
@@ -321,8 +328,9 @@ def _box_faces(centre, half, detail):
     for axis in range(3):
         u_ax, v_ax = [a for a in range(3) if a != axis]
         for sign in (-1.0, 1.0):
-            nu = max(1, math.ceil(2 * half[u_ax] * detail))
-            nv = max(1, math.ceil(2 * half[v_ax] * detail))
+            # at least 2×2 cells: even a one-box object keeps ≥ 50 vertices, like real scanned objects
+            nu = max(2, math.ceil(2 * half[u_ax] * detail))
+            nv = max(2, math.ceil(2 * half[v_ax] * detail))
             us = np.linspace(-half[u_ax], half[u_ax], nu + 1)
             vs = np.linspace(-half[v_ax], half[v_ax], nv + 1)
             gu, gv = np.meshgrid(us, vs, indexing="ij")

@@ -15,7 +15,8 @@ from sgprep.geometry import RAW_TO_UPRIGHT, Camera, invert_rigid, to_column_majo
 from sgprep.images import encode_jpeg, encode_pgm16, encode_png
 from sgprep.obj import write_obj
 from sgprep.ply import write_ply
-from sgprep.sample.catalog import CLASSES, PREDICATES
+from sgprep.relations import PREDICATES
+from sgprep.sample.catalog import CLASSES
 from sgprep.sample.common import (SEGS_PARAMS, instance_color, obb, object_axes, random_frame, rounded, scan_points,
                                   write_json)
 from sgprep.sample.render import Renderer
@@ -139,7 +140,7 @@ def _write_sequence(path: Path, renderer: Renderer, room: Room, to_scan: np.ndar
 
 
 def write_rscan(out: str | Path, rooms: int = 2, rescans: int = 2, frames: int = 12, seed: int = 0,
-                detail: float = 4.0, on_frame: Callable[[], None] | None = None) -> list[str]:
+                detail: float = 4.0, on_frame: Callable[[], None] | None = None, extra_boxes: int = 0) -> list[str]:
     """Generate a 3RScan-layout dataset under ``out``; returns the scan ids written.
 
     Args:
@@ -148,13 +149,14 @@ def write_rscan(out: str | Path, rooms: int = 2, rescans: int = 2, frames: int =
         frames: frames per scan (960×540 colour, 224×172 depth, as the real sensor).
         seed: same seed → byte-identical files.
         detail: mesh grid cells per metre (triangle count grows with its square).
+        extra_boxes: boxes added to every room's floor (for stress tests and benchmarks).
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
     meta, objects, rels, written = [], [], [], []
     for r in range(rooms):
-        room = make_room(rng)
+        room = make_room(rng, extra_boxes=extra_boxes)
         ref_id = _scan_id(rng)
         scene = {"reference": ref_id, "type": "validation" if r % 3 == 1 else "train", "ambiguity": [], "scans": []}
         versions: list[tuple[str, Room, np.ndarray, RescanChanges | None]] = [(ref_id, room, np.eye(4), None)]
