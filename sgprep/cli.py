@@ -22,6 +22,11 @@ console = Console(stderr=True)
 
 DatasetOpt = typer.Option(..., "--dataset", "-d", help="3rscan or scannet")
 ConfigOpt = typer.Option(None, "--config", help="YAML config (default: the bundled configs/<dataset>.yaml)")
+RootOpt = typer.Option(None, "--root", "-r", help="dataset root (default: from the config)")
+OutOpt = typer.Option(None, "--out", "-o", help="output root")
+SplitOpt = typer.Option(None, help="train, val, test or all")
+SchemeOpt = typer.Option(None, help="resplit, official, or a folder of split files")
+JobsOpt = typer.Option(None, "--jobs", "-j", help="scans in parallel")
 
 
 def _data_errors(fn):
@@ -41,6 +46,26 @@ def _data_errors(fn):
 def _progress() -> Progress:
     return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                     console=console, transient=not sys.stderr.isatty())
+
+
+def _run_stage(label: str, run, frames: bool = False, **kwargs) -> tuple:
+    """Run a stage with a progress bar over scans; print the scans it had to skip."""
+    failed = []
+    with _progress() as bar:
+        scans = bar.add_task(label, total=None)
+
+        def scan_done(result):
+            bar.advance(scans)
+            if result["report"]["error"]:
+                failed.append(result)
+
+        if frames:
+            frame_task = bar.add_task("frames", total=None)
+            kwargs["on_frame"] = lambda: bar.advance(frame_task)
+        manifest, results = run(on_scan=scan_done, **kwargs)
+    for r in failed:
+        console.print(f"[yellow]skipped scan[/] {r['scan_id']}: {r['report']['error']}", highlight=False)
+    return manifest, results, failed
 
 
 @app.callback(invoke_without_command=True)
@@ -84,8 +109,7 @@ def sample(dataset: str = DatasetOpt,
 
 @app.command()
 @_data_errors
-def check(dataset: str = DatasetOpt,
-          root: Optional[Path] = typer.Option(None, "--root", "-r", help="dataset root (default: from the config)"),
+def check(dataset: str = DatasetOpt, root: Optional[Path] = RootOpt,
           as_json: bool = typer.Option(False, "--json", help="print the report as JSON on stdout"),
           config: Optional[Path] = ConfigOpt) -> None:
     """Validate a dataset before any long job; exit code 0 only when nothing is wrong."""
@@ -116,17 +140,14 @@ def check(dataset: str = DatasetOpt,
 @app.command()
 @_data_errors
 def project(dataset: str = DatasetOpt,
-            root: Optional[Path] = typer.Option(None, "--root", "-r", help="dataset root (default: from the config)"),
-            out: Optional[Path] = typer.Option(None, "--out", "-o", help="output root"),
+            root: Optional[Path] = RootOpt, out: Optional[Path] = OutOpt,
             engine: Optional[str] = typer.Option(None, help="zbuffer or embree"),
-            split: Optional[str] = typer.Option(None, help="train, val, test or all"),
-            split_scheme: Optional[str] = typer.Option(None, help="resplit, official, or a folder of split files"),
+            split: Optional[str] = SplitOpt, split_scheme: Optional[str] = SchemeOpt,
             patch_rule: Optional[str] = typer.Option(None, help="sgprep or vlsg"),
             resolution: Optional[str] = typer.Option(None, help="WIDTHxHEIGHT to project at (default: config)"),
             save_id_maps: Optional[bool] = typer.Option(None, "--save-id-maps/--no-id-maps",
                                                         help="also store lossless per-pixel id maps"),
-            jobs: Optional[int] = typer.Option(None, "--jobs", "-j", help="scans in parallel"),
-            config: Optional[Path] = ConfigOpt) -> None:
+            jobs: Optional[int] = JobsOpt, config: Optional[Path] = ConfigOpt) -> None:
     """Project instance meshes into every frame: patch labels, visibility, top-K views, temporal
     correspondences and pose QA, as Parquet shards with a manifest."""
     from sgprep.project import run
@@ -141,21 +162,9 @@ def project(dataset: str = DatasetOpt,
         "out": str(out) if out else None, "split": split, "split_scheme": split_scheme, "jobs": jobs,
         "project.engine": engine, "project.patch_rule": patch_rule, "project.resolution": size,
         "project.save_id_maps": save_id_maps})
-    failed = []
-    with _progress() as bar:
-        scans = bar.add_task("scans", total=None)
-        frames = bar.add_task("frames", total=None)
-
-        def scan_done(result):
-            bar.advance(scans)
-            if result["report"]["error"]:
-                failed.append(result)
-
-        manifest, results = run(cfg, on_scan=scan_done, on_frame=lambda: bar.advance(frames))
+    manifest, results, failed = _run_stage("scans", run, frames=True, cfg=cfg)
     projected = sum(r["report"]["projected"] for r in results)
     skipped = sum(len(v) for r in results for v in r["report"]["skipped"].values())
-    for r in failed:
-        console.print(f"[yellow]skipped scan[/] {r['scan_id']}: {r['report']['error']}", highlight=False)
     console.print(f"{dataset}: {len(results) - len(failed)} scans, {projected} frames projected, {skipped} frames "
                   f"skipped, {len(failed)} scans failed → {cfg.out / cfg.dataset}; manifest {manifest}")
 
@@ -163,15 +172,12 @@ def project(dataset: str = DatasetOpt,
 @app.command()
 @_data_errors
 def graphs(dataset: str = DatasetOpt,
-           root: Optional[Path] = typer.Option(None, "--root", "-r", help="dataset root (default: from the config)"),
-           out: Optional[Path] = typer.Option(None, "--out", "-o", help="output root"),
-           split: Optional[str] = typer.Option(None, help="train, val, test or all"),
-           split_scheme: Optional[str] = typer.Option(None, help="resplit, official, or a folder of split files"),
+           root: Optional[Path] = RootOpt, out: Optional[Path] = OutOpt,
+           split: Optional[str] = SplitOpt, split_scheme: Optional[str] = SchemeOpt,
            export: Optional[str] = typer.Option(None, help="also write per-scan graphs as 'graphml' or 'json'"),
            rebuild_vocabulary: bool = typer.Option(False, "--rebuild-vocabulary",
                                                    help="rebuild OUT/<dataset>/vocabulary.json from the training split"),
-           jobs: Optional[int] = typer.Option(None, "--jobs", "-j", help="scans in parallel"),
-           config: Optional[Path] = ConfigOpt) -> None:
+           jobs: Optional[int] = JobsOpt, config: Optional[Path] = ConfigOpt) -> None:
     """Build one 3D scene graph per scan (nodes, edges, multi-resolution node point clouds) as Parquet."""
     from sgprep.graphs import run
 
@@ -179,18 +185,8 @@ def graphs(dataset: str = DatasetOpt,
         raise DataError("--export", f"unknown format '{export}'", "use graphml or json")
     cfg = load_config(dataset, config, root=str(root) if root else None, out=str(out) if out else None,
                       split=split, split_scheme=split_scheme, jobs=jobs)
-    failed = []
-    with _progress() as bar:
-        task = bar.add_task("scene graphs", total=None)
-
-        def scan_done(result):
-            bar.advance(task)
-            if result["report"]["error"]:
-                failed.append(result)
-
-        manifest, results = run(cfg, rebuild_vocabulary, export, on_scan=scan_done)
-    for r in failed:
-        console.print(f"[yellow]skipped scan[/] {r['scan_id']}: {r['report']['error']}", highlight=False)
+    manifest, results, failed = _run_stage("scene graphs", run, cfg=cfg, rebuild_vocabulary=rebuild_vocabulary,
+                                           export_format=export)
     nodes = sum(r["report"]["nodes"] for r in results)
     edges = sum(r["report"]["edges"] for r in results)
     console.print(f"{dataset}: {len(results) - len(failed)} graphs, {nodes} nodes, {edges} edges, {len(failed)} scans "

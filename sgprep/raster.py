@@ -82,6 +82,14 @@ def _edge(ax, ay, bx, by, px, py):
     return (bx - ax) * (py - ay) - (by - ay) * (px - ax)
 
 
+@njit(cache=True, inline="always")
+def _barycentric(u0, v0, u1, v1, u2, v2, inv_area, x, y):
+    """Barycentric coordinates of pixel centre (x, y); all ≥ 0 inside or on the edges."""
+    b0 = _edge(u1, v1, u2, v2, x, y) * inv_area
+    b1 = _edge(u2, v2, u0, v0, x, y) * inv_area
+    return b0, b1, 1.0 - b0 - b1
+
+
 @njit(cache=True, nogil=True)
 def _raster_band(tris, order, row0, row1, width, face_out, iz_out):
     for t in order:
@@ -96,9 +104,7 @@ def _raster_band(tris, order, row0, row1, width, face_out, iz_out):
         f = int(tris[t, 9])
         for y in range(ys, ye + 1):
             for x in range(xs, xe + 1):
-                b0 = _edge(u1, v1, u2, v2, x, y) * inv
-                b1 = _edge(u2, v2, u0, v0, x, y) * inv
-                b2 = 1.0 - b0 - b1
+                b0, b1, b2 = _barycentric(u0, v0, u1, v1, u2, v2, inv, x, y)
                 if b0 < 0.0 or b1 < 0.0 or b2 < 0.0:
                     continue
                 iz = b0 * w0 + b1 * w1 + b2 * w2  # 1/z is affine in screen space
@@ -179,9 +185,7 @@ def _visibility(tris, tri_object, n_objects, ax, bx, ay, by, width, height):
         inv = 1.0 / area
         for y in range(ys, ye + 1):
             for x in range(xs, xe + 1):
-                b0 = _edge(u1, v1, u2, v2, x, y) * inv
-                b1 = _edge(u2, v2, u0, v0, x, y) * inv
-                b2 = 1.0 - b0 - b1
+                b0, b1, b2 = _barycentric(u0, v0, u1, v1, u2, v2, inv, x, y)
                 if b0 < 0.0 or b1 < 0.0 or b2 < 0.0:
                     continue
                 if stamp[y, x] != o:
