@@ -28,6 +28,7 @@ project:
   depth_tolerance_m: 0.05
   save_id_maps: false
 graphs:
+  source: annotations       # or sgfusion: <scan>/scene_graph_fusion/{inseg.ply,predictions.json}
   min_points: 50
   resolutions: [512, 256, 128, 64]
   seed: 0

@@ -58,6 +58,8 @@ class ProjectConfig(_Strict):
 class GraphsConfig(_Strict):
     """``sgprep graphs``: one 3D scene graph per scan."""
 
+    source: Literal["annotations", "sgfusion"] = Field(
+        description="annotations (3RScan/3DSSG, ScanNet GT) or SceneGraphFusion predictions in <scan>/scene_graph_fusion/")
     min_points: int = Field(ge=1, description="objects with fewer mesh vertices get no node")
     resolutions: tuple[int, ...] = Field(description="points per node, sampled by FPS cascaded from the largest")
     seed: int = Field(description="seed of the FPS starts and of padding; same seed → identical shards")

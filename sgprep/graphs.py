@@ -133,9 +133,82 @@ def graph_scan(job: GraphJob, threads: int = 1) -> dict:
             "frames": "points in the scan's own frame; *_reference: in its reference scan's frame (3RScan)"}
     shards = {}
     for name, table in tables.items():
-        path = Path(cfg.out) / cfg.dataset / name / f"part-{job.scan_id}.parquet"
+        path = Path(cfg.out) / cfg.dataset / table_name(name, cfg.graphs.source) / f"part-{job.scan_id}.parquet"
         shards[name] = {"path": str(path.relative_to(Path(cfg.out))), **write_shard(table, path, {**meta, "table": name})}
     return {"scan_id": job.scan_id, "shards": shards, "report": report}
+
+
+@dataclass
+class _Scene:
+    """What a graph is built from, whatever the source: labelled points, object records, edges."""
+
+    points: np.ndarray  # (V, 3) scan frame
+    instance: np.ndarray  # (V,) object / segment id, 0 = none
+    records: dict  # id → record with .label, .nyu40 (and 3RScan's other classes, attributes)
+    edges: list | None  # [(subject, object, predicate id, name)], None = extract geometrically
+    obbs: dict  # id → annotated semseg obb
+    to_ref: np.ndarray | None  # scan → reference frame (3RScan)
+    align: np.ndarray  # scan → room-axis-aligned frame
+
+
+@dataclass(frozen=True)
+class _Predicted:
+    label: str
+    nyu40: int
+
+
+SGF_FOLDER = "scene_graph_fusion"  # <scan folder>/scene_graph_fusion/{inseg.ply, predictions.json}
+
+
+def _annotated(scan, cfg: Config, report: dict) -> _Scene:
+    mesh = scan.mesh()
+    if cfg.dataset == "3rscan":
+        raw = [(r.subject, r.object, r.predicate, r.name) for r in scan.relationships()]
+        report["no_relationships"] = not raw
+        obbs = {int(gr["id"]): gr["obb"] for gr in scan.seg_groups() if "obb" in gr}
+        return _Scene(mesh.points, mesh.instance, scan.objects(), raw, obbs, scan.to_reference, np.eye(4))
+    return _Scene(mesh.points, mesh.instance, scan.objects(), None, {}, None, scan.axis_alignment())
+
+
+def _sgfusion(scan, cfg: Config, vocab: dict, report: dict) -> _Scene:
+    """SceneGraphFusion output: surfels labelled by segment, predicted node labels and edge predicates.
+
+    SceneGraphFusion writes 3RScan rescans in their reference scan's frame (it applies the
+    ``3RScan.json`` transform); sgprep moves them back so that every table keeps its frame convention.
+    """
+    from sgprep.ply import read_ply
+    from sgprep.text import load_json
+
+    folder = scan.folder / SGF_FOLDER
+    ply = read_ply(folder / "inseg.ply")
+    if "label" not in ply.vertex:
+        raise DataError(folder / "inseg.ply", "has no 'label' (segment id) property", "use SceneGraphFusion's inseg.ply")
+    pred = load_json(folder / "predictions.json")
+    entry = pred.get(scan.scan_id) or (next(iter(pred.values())) if len(pred) == 1 else None)
+    if entry is None:
+        raise DataError(folder / "predictions.json", f"has no entry for scan {scan.scan_id}", "rerun SceneGraphFusion")
+    argmax = lambda v: max(v, key=v.get) if isinstance(v, dict) else v  # noqa: E731  (full_prop: log-probs)
+    nyu = _label_to_nyu40(scan, cfg)
+    records = {int(k): _Predicted(argmax(v), nyu.get(argmax(v), 0)) for k, v in entry["nodes"].items()}
+    index = {name: i for i, name in enumerate(vocab["predicates"])}
+    edges = []
+    for key, value in entry["edges"].items():
+        s, o = (int(x) for x in key.split("_"))
+        names = [n for n, lp in value.items() if lp >= np.log(0.5)] if isinstance(value, dict) else list(value)
+        edges += [(s, o, index.get(n, len(index)), n) for n in names if n != "none"]
+    points = ply.points
+    to_ref = scan.to_reference if cfg.dataset == "3rscan" else None
+    if to_ref is not None:
+        points = transform_points(np.linalg.inv(to_ref), points)
+    align = np.eye(4) if cfg.dataset == "3rscan" else scan.axis_alignment()
+    return _Scene(points, ply.vertex["label"].astype(np.int64), records, sorted(edges), {}, to_ref, align)
+
+
+def _label_to_nyu40(scan, cfg: Config) -> dict[str, int]:
+    if cfg.dataset == "scannet":
+        return {k: int(r["nyu40id"] or 0) for k, r in scan.dataset.label_map.items()}
+    mapping = scan.dataset.class_mapping or {}
+    return {label: nyu for label, nyu, _, _ in mapping.values()}
 
 
 def _tables(job: GraphJob, report: dict) -> dict[str, pa.Table]:
@@ -143,16 +216,11 @@ def _tables(job: GraphJob, report: dict) -> dict[str, pa.Table]:
 
     cfg, g, vocab = job.cfg, job.cfg.graphs, job.vocab
     scan = open_dataset(cfg).scan(job.scan_id)
-    mesh = scan.mesh()
-    order = np.argsort(mesh.instance, kind="stable")
-    ids_sorted = mesh.instance[order]
-    present, starts = np.unique(ids_sorted, return_index=True)
+    scene = _sgfusion(scan, cfg, vocab, report) if g.source == "sgfusion" else _annotated(scan, cfg, report)
+    order = np.argsort(scene.instance, kind="stable")
+    present, starts = np.unique(scene.instance[order], return_index=True)
     bounds = dict(zip(present.tolist(), zip(starts, np.r_[starts[1:], len(order)])))
-    objects = scan.objects()
-    rscan = cfg.dataset == "3rscan"
-    to_ref = scan.to_reference if rscan else None
-    groups = {int(gr["id"]): gr for gr in scan.seg_groups()} if rscan else {}
-    align = np.eye(4) if rscan else scan.axis_alignment()
+    objects, to_ref, align, rscan = scene.records, scene.to_ref, scene.align, cfg.dataset == "3rscan"
     nodes = []
     for oid in sorted(set(present.tolist()) - {0}):
         a, b = bounds[oid]
@@ -162,16 +230,13 @@ def _tables(job: GraphJob, report: dict) -> dict[str, pa.Table]:
         if b - a < g.min_points:
             report["too_few_points"].append(oid)
             continue
-        nodes.append((oid, mesh.points[order[a:b]]))
+        nodes.append((oid, scene.points[order[a:b]]))
     if not nodes:
-        raise DataError(scan.folder, f"has no object with ≥ {g.min_points} vertices", "lower graphs.min_points")
+        raise DataError(scan.folder, f"has no object with ≥ {g.min_points} points", "lower graphs.min_points")
     node_ids = [n for n, _ in nodes]
     num_points = {n: len(p) for n, p in nodes}
-    # edges
-    if rscan:
-        raw = [(r.subject, r.object, r.predicate, r.name) for r in scan.relationships()]
-        report["no_relationships"] = not raw
-    else:
+    raw = scene.edges
+    if raw is None:  # no annotated relations (ScanNet): derive them from the geometry
         boxes = {n: (transform_points(align, p).min(0), transform_points(align, p).max(0)) for n, p in nodes}
         raw = extract(boxes, {n: objects[n].label for n in node_ids}, g.close_by_m, g.contact_m)
     keep, dropped = [], Counter()
@@ -205,8 +270,8 @@ def _tables(job: GraphJob, report: dict) -> dict[str, pa.Table]:
                     bow[word_index[w]] += 1
                 else:
                     oov.add(w)
-        if rscan and oid in groups and "obb" in groups[oid]:
-            box = groups[oid]["obb"]
+        if oid in scene.obbs:
+            box = scene.obbs[oid]
             obb = (np.asarray(box["centroid"], float), np.asarray(box["normalizedAxes"], float).reshape(3, 3),
                    np.asarray(box["axesLengths"], float))
         else:  # no annotated box: a gravity-aligned one, found in the room-aligned frame
@@ -273,11 +338,16 @@ def graph_schemas(cfg: Config, vocab: dict) -> dict[str, pa.Schema]:
     return {"nodes": pa.schema(nodes), "edges": pa.schema(edge_fields), "node_points": pa.schema(point_fields)}
 
 
+def table_name(table: str, source: str) -> str:
+    """``nodes`` for annotated graphs, ``nodes_sgfusion`` for SceneGraphFusion predictions, etc."""
+    return table if source == "annotations" else f"{table}_{source}"
+
+
 # ---------------------------------------------------------------------------------------------
 # reading back
 # ---------------------------------------------------------------------------------------------
-def _read(out: Path, dataset: str, table: str, scan_id: str) -> list[dict]:
-    path = Path(out) / dataset / table / f"part-{scan_id}.parquet"
+def _read(out: Path, dataset: str, table: str, scan_id: str, source: str = "annotations") -> list[dict]:
+    path = Path(out) / dataset / table_name(table, source) / f"part-{scan_id}.parquet"
     if not path.is_file():
         raise DataError(path, "is missing", f"run `sgprep graphs --dataset {dataset}` first")
     return pq.read_table(path).to_pylist()
@@ -298,16 +368,17 @@ def graph_from_rows(scan_id: str, nodes: list[dict], edges: list[dict]) -> nx.Mu
     return graph
 
 
-def load_graph(out: str | Path, dataset: str, scan_id: str) -> nx.MultiDiGraph:
-    """One scan's scene graph, read back from ``OUT/<dataset>/{nodes,edges}``."""
-    return graph_from_rows(scan_id, _read(out, dataset, "nodes", scan_id), _read(out, dataset, "edges", scan_id))
+def load_graph(out: str | Path, dataset: str, scan_id: str, source: str = "annotations") -> nx.MultiDiGraph:
+    """One scan's scene graph, read back from ``OUT/<dataset>/{nodes,edges}`` (or ``*_sgfusion``)."""
+    return graph_from_rows(scan_id, _read(out, dataset, "nodes", scan_id, source),
+                           _read(out, dataset, "edges", scan_id, source))
 
 
 def load_points(out: str | Path, dataset: str, scan_id: str, resolution: int = 512,
-                reference_frame: bool = False) -> dict[int, np.ndarray]:
+                reference_frame: bool = False, source: str = "annotations") -> dict[int, np.ndarray]:
     """Node id → (resolution, 3) float32 points (scan frame, or the reference scan's frame)."""
     column = f"points_{resolution}" + ("_reference" if reference_frame else "")
-    rows = _read(out, dataset, "node_points", scan_id)
+    rows = _read(out, dataset, "node_points", scan_id, source)
     if rows and column not in rows[0]:
         raise DataError(Path(out) / dataset / "node_points", f"has no column {column}", "check the resolution")
     return {r["node_id"]: np.asarray(r[column], np.float32).reshape(-1, 3) for r in rows if r[column] is not None}
@@ -343,7 +414,8 @@ def run(cfg: Config, rebuild_vocabulary: bool = False, export_format: str | None
     if export_format:
         for r in results:
             if not r["report"]["error"]:
-                graph = load_graph(cfg.out, cfg.dataset, r["scan_id"])
-                export(graph, Path(cfg.out) / cfg.dataset / "graphs" / f"{r['scan_id']}.{export_format}", export_format)
+                graph = load_graph(cfg.out, cfg.dataset, r["scan_id"], cfg.graphs.source)
+                folder = table_name("graphs", cfg.graphs.source)
+                export(graph, Path(cfg.out) / cfg.dataset / folder / f"{r['scan_id']}.{export_format}", export_format)
     extra = {"vocabulary": f"{cfg.dataset}/{VOCAB_FILE}"}
-    return write_manifest(cfg, "graphs", splits, results, extra), results
+    return write_manifest(cfg, table_name("graphs", cfg.graphs.source), splits, results, extra), results

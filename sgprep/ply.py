@@ -113,20 +113,22 @@ def read_ply(path: str | Path) -> PlyMesh:
     return PlyMesh(vertex, faces.astype(np.int32), props, fmt)
 
 
-def write_ply(path: str | Path, vertex: list[tuple[str, np.ndarray]], faces: np.ndarray,
+def write_ply(path: str | Path, vertex: list[tuple[str, np.ndarray]], faces: np.ndarray | None,
               binary: bool = False) -> None:
-    """Write a triangle PLY.
+    """Write a triangle PLY (or a point cloud, with no face element, when ``faces`` is None).
 
     Args:
         vertex: ``(name, (V,) array)`` in file order; each array's dtype picks the PLY type.
-        faces: (F, 3) vertex indices.
+        faces: (F, 3) vertex indices, or None.
         binary: ``binary_little_endian`` instead of ASCII.
     """
     n = len(vertex[0][1])
-    faces = np.asarray(faces, dtype=np.int32).reshape(-1, 3)
     header = ["ply", f"format {'binary_little_endian' if binary else 'ascii'} 1.0", f"element vertex {n}"]
     header += [f"property {_NAMES[np.dtype(a.dtype).str[1:]]} {name}" for name, a in vertex]
-    header += [f"element face {len(faces)}", "property list uchar int vertex_indices", "end_header"]
+    if faces is not None:
+        header += [f"element face {len(faces)}", "property list uchar int vertex_indices"]
+    header.append("end_header")
+    faces = np.zeros((0, 3), np.int32) if faces is None else np.asarray(faces, dtype=np.int32).reshape(-1, 3)
     with open(path, "wb") as fh:
         fh.write(("\n".join(header) + "\n").encode("ascii"))
         if binary:

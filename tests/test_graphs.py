@@ -201,3 +201,32 @@ def test_scannet_graphs(scannet_root, tmp_path):
     assert all(d["scannet20"] in range(21) for _, d in graph.nodes(data=True))
     assert nx.read_graphml(tmp_path / "scannet" / "graphs" / "scene0000_00.graphml").number_of_nodes() == \
         graph.number_of_nodes()
+
+
+@pytest.mark.parametrize("full_prop", [False, True])
+def test_sgfusion_predictions_are_imported(rscan_copy, tmp_path, full_prop):
+    from sgprep.geometry import transform_points
+    from sgprep.sample.sgfusion import write_sgfusion
+
+    ds = RScan(rscan_copy)
+    scan = ds.scan(ds.meta[0]["scans"][0]["reference"])  # a rescan: SceneGraphFusion writes it in the reference frame
+    mesh, objects = scan.mesh(), scan.objects()
+    edges = [(r.subject, r.object, r.name) for r in scan.relationships()]
+    write_sgfusion(scan.folder / "scene_graph_fusion", scan.scan_id, transform_points(scan.to_reference, mesh.points),
+                   mesh.instance, {i: o.label for i, o in objects.items()}, edges, full_prop)
+    cfg = _cfg("3rscan", rscan_copy, tmp_path, **{"graphs.source": "sgfusion"})
+    run(_cfg("3rscan", rscan_copy, tmp_path))  # the annotated graphs, for comparison
+    _, results = run(cfg)
+    by = {r["scan_id"]: r for r in results}
+    assert by[scan.scan_id]["report"]["error"] is None
+    assert "scene_graph_fusion" in by[ds.scan_ids()[0]]["report"]["error"]  # absent elsewhere: reported
+    predicted = load_graph(tmp_path, "3rscan", scan.scan_id, "sgfusion")
+    truth = load_graph(tmp_path, "3rscan", scan.scan_id)
+    assert set(predicted) == set(truth)
+    assert sorted((a, b, d["predicate_id"]) for a, b, d in predicted.edges(data=True)) == \
+        sorted((a, b, d["predicate_id"]) for a, b, d in truth.edges(data=True))
+    assert all(predicted.nodes[n]["label"] == truth.nodes[n]["label"] for n in truth)
+    p_pts = load_points(tmp_path, "3rscan", scan.scan_id, 64, source="sgfusion")
+    for n in truth:  # back in the rescan's own frame: on the object's own vertices
+        d = np.linalg.norm(p_pts[n][:, None] - mesh.points[mesh.instance == n][None], axis=2).min(1)
+        assert d.max() < 1e-4
