@@ -38,6 +38,7 @@ class Frame:
     color_camera: Camera
     depth_camera: Camera
     source: FrameSource
+    depth_shift: float = 1000.0  # depth units per metre (``m_depthShift`` / the .sens header)
     sideways: bool = False
     turned: bool = False  # images rotated 90° clockwise on decode (set by upright())
 
@@ -52,9 +53,14 @@ class Frame:
         return np.ascontiguousarray(np.rot90(img, -1)) if self.turned else img
 
     def depth(self) -> np.ndarray:
-        """(h, w) uint16 depth in millimetres, registered to colour; 0 = no measurement."""
+        """(h, w) uint16 depth in 1/``depth_shift`` metres (millimetres in both datasets), registered
+        to colour; 0 = no measurement."""
         img = self.source.depth(self.index)
         return np.ascontiguousarray(np.rot90(img, -1)) if self.turned else img
+
+    def depth_m(self) -> np.ndarray:
+        """(h, w) float32 depth in metres; 0 = no measurement."""
+        return self.depth().astype(np.float32) / np.float32(self.depth_shift)
 
     def upright(self) -> Frame:
         """This frame seen upright: 3RScan frames rotated 90° clockwise with matching intrinsics and

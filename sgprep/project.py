@@ -218,7 +218,7 @@ def _depth_qa(frame, rendered: np.ndarray, color_cam: Camera, depth_cam: Camera,
     pixel centre (≤ 0.5 colour px away: exact on surfaces, approximate only on depth edges).
     """
     try:
-        sensor = frame.depth().astype(np.float32) / 1000.0
+        sensor = frame.depth_m()
     except DataError:
         return None
     v, u = np.mgrid[0:depth_cam.height, 0:depth_cam.width]

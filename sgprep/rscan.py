@@ -392,4 +392,5 @@ class RScanScan:
         """Stream the frames in raw (sideways) orientation; ``frame.upright()`` rotates them."""
         info = self.info()
         for i in self.frame_indices():
-            yield Frame(i, self.pose(i), info.color_camera, info.depth_camera, self.sequence, sideways=True)
+            yield Frame(i, self.pose(i), info.color_camera, info.depth_camera, self.sequence, info.depth_shift,
+                        sideways=True)

@@ -196,10 +196,14 @@ class ScanNetScan:
         segments = np.asarray(load_json(segs_path)["segIndices"], dtype=np.int64)
         if len(segments) != ply.num_vertices:
             raise DataError(segs_path, f"has {len(segments)} segIndices for {ply.num_vertices} vertices", _REDOWNLOAD)
+        objects = self.objects()
+        if objects and max(objects) > 65535:
+            raise DataError(self.path(".aggregation.json"), f"has objectId {max(objects) - 1}: instance ids above "
+                            "65535 do not fit sgprep's uint16 ids", "split the scan's annotation")
         instance = np.zeros(len(segments), np.uint16)
         order = np.argsort(segments, kind="stable")
         seg_sorted = segments[order]
-        for obj in self.objects().values():
+        for obj in objects.values():
             lo = np.searchsorted(seg_sorted, obj.segments, "left")
             hi = np.searchsorted(seg_sorted, obj.segments, "right")
             for a, b in zip(lo, hi):
@@ -247,5 +251,6 @@ class ScanNetScan:
         """Stream the frames (from ``.sens`` when present, else from the export folders)."""
         color_cam, depth_cam = self.cameras()
         source = self.sens if self.has_sens else ExportFolder(self.folder)
+        shift = self.sens.header.depth_shift if self.has_sens else 1000.0  # SensReader exports millimetres
         for i in self.frame_indices():
-            yield Frame(i, self.pose(i), color_cam, depth_cam, source)
+            yield Frame(i, self.pose(i), color_cam, depth_cam, source, shift)

@@ -82,3 +82,15 @@ def test_export_folders_read_like_the_sens(ds, scannet_copy):
         assert i == f.index
         np.testing.assert_allclose(f.pose, pose, atol=1e-5)
         assert (f.color() == color).all() and (f.depth() == depth).all()
+
+
+def test_instance_ids_above_uint16_are_refused_not_wrapped(scannet_copy):
+    from sgprep.errors import DataError
+
+    scan = ScanNet(scannet_copy).scan("scene0000_00")
+    path = scan.path(".aggregation.json")
+    agg = json.loads(path.read_text())
+    agg["segGroups"][2]["id"] = agg["segGroups"][2]["objectId"] = 70000
+    path.write_text(json.dumps(agg))
+    with pytest.raises(DataError, match="above 65535"):
+        scan.mesh()
