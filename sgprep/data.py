@@ -1,0 +1,159 @@
+"""Training-side readers of the shards: a torch ``IterableDataset`` (and a map-style twin) of query
+frames, and the per-scan scene-graph tensors they are matched against.
+
+Each item is one projected frame: its patch labels (and, for 3RScan, the labels against the
+reference scan), optional patch features, the scan it shows, a temporal counterpart (another scan
+of the same room) and ``candidates`` scans (the target plus scans of other rooms). Shards are
+split across ranks and DataLoader workers **by file**, so each frame is yielded exactly once per
+epoch whatever the worker count. torch is only needed here (``pip install sgprep[train]``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from sgprep.errors import DataError
+
+
+def _stable_int(*parts) -> int:
+    return int.from_bytes(hashlib.sha256("/".join(map(str, parts)).encode()).digest()[:8], "little")
+
+
+class ShardIndex:
+    """The shards of one dataset under ``OUT``: splits, rooms and per-scan files."""
+
+    def __init__(self, out: str | Path, dataset: str):
+        self.out, self.dataset = Path(out), dataset
+        manifest = self.out / "manifest.json"
+        if not manifest.is_file():
+            raise DataError(manifest, "is missing", f"run `sgprep project --dataset {dataset}` first")
+        section = json.loads(manifest.read_text())["datasets"].get(dataset)
+        if not section or "project" not in section:
+            raise DataError(manifest, f"has no '{dataset}' projection", f"run `sgprep project --dataset {dataset}`")
+        self.splits: dict[str, list[str]] = section["splits"]
+        self.scans = sorted(s for s, e in section["project"]["scans"].items() if e["shards"])
+        self.room_of = self._rooms()
+
+    def _rooms(self) -> dict[str, str]:
+        table = pq.read_table(self.out / self.dataset / "correspondences", columns=None).to_pylist()
+        key = "reference_id" if self.dataset == "3rscan" else "room_id"
+        return {r["scan_id"]: r[key] for r in table}
+
+    def split_scans(self, split: str) -> list[str]:
+        wanted = set(self.scans) if split == "all" else set(self.splits[split])
+        return [s for s in self.scans if s in wanted]
+
+    def shard(self, table: str, scan_id: str) -> Path:
+        return self.out / self.dataset / table / f"part-{scan_id}.parquet"
+
+
+class _Frames:
+    """Shared item logic of the two dataset flavours."""
+
+    def __init__(self, out, dataset: str, split: str = "train", features: str | Path | None = None,
+                 candidates: int = 10, seed: int = 0, rank: int = 0, world_size: int = 1):
+        self.index = ShardIndex(out, dataset)
+        self.scans = self.index.split_scans(split)
+        if not self.scans:
+            raise DataError(self.index.out / "manifest.json", f"split '{split}' has no projected scans",
+                            "project that split or choose another")
+        self.features = Path(features) if features else None
+        self.candidates, self.seed = candidates, seed
+        self.mine = self.scans[rank::world_size]  # shards are per scan: ranks get whole shards
+        rooms: dict[str, list[str]] = {}
+        for s in self.scans:
+            rooms.setdefault(self.index.room_of[s], []).append(s)
+        self.rooms = rooms
+
+    def _read(self, scan_id: str) -> list[dict]:
+        rows = pq.read_table(self.index.shard("patches", scan_id)).to_pylist()
+        feats = {}
+        if self.features is not None:
+            path = self.features / f"part-{scan_id}.parquet"
+            if not path.is_file():
+                raise DataError(path, "is missing", "supply features for every scan: columns scan_id, frame_idx, "
+                                "features (list<float32>, patches × dims)")
+            feats = {r["frame_idx"]: r["features"] for r in pq.read_table(path).to_pylist()}
+        return [self._item(scan_id, r, feats.get(r["frame_idx"])) for r in rows]
+
+    def _item(self, scan_id: str, row: dict, feats) -> dict:
+        import torch
+
+        room = self.index.room_of[scan_id]
+        others = [s for s in self.rooms[room] if s != scan_id]
+        pick = _stable_int(self.seed, scan_id, row["frame_idx"])
+        foreign = [s for s in self.scans if self.index.room_of[s] != room]
+        rng = np.random.default_rng(pick)
+        negatives = [foreign[i] for i in rng.permutation(len(foreign))[: self.candidates - 1]]
+        item = {"scan_id": scan_id, "frame_idx": row["frame_idx"],
+                "patch_labels": torch.tensor(row["labels"], dtype=torch.int64),
+                "temporal_scan": others[pick % len(others)] if others else None,
+                "candidates": [scan_id] + negatives}
+        if "labels_reference" in row:
+            item["labels_reference"] = torch.tensor(row["labels_reference"], dtype=torch.int64)
+        if feats is not None:
+            item["patch_features"] = torch.tensor(feats, dtype=torch.float32).reshape(len(row["labels"]), -1)
+        return item
+
+
+def _torch_base(kind: str):
+    try:
+        from torch.utils import data
+    except ImportError as err:
+        raise ImportError("sgprep.data needs torch: pip install 'sgprep[train]'") from err
+    return getattr(data, kind)
+
+
+def FrameDataset(*args, **kwargs):  # noqa: N802 - a class factory, so that importing sgprep needs no torch
+    """Iterable dataset of query frames (see module docstring); arguments as :class:`_Frames`."""
+    base = _torch_base("IterableDataset")
+
+    class _Iterable(_Frames, base):
+        def __iter__(self):
+            from torch.utils.data import get_worker_info
+
+            info = get_worker_info()
+            scans = self.mine if info is None else self.mine[info.id::info.num_workers]
+            for scan_id in scans:
+                yield from self._read(scan_id)
+
+    return _Iterable(*args, **kwargs)
+
+
+def FrameMapDataset(*args, **kwargs):  # noqa: N802
+    """Map-style dataset of the same items (frames of this rank's shards, in scan order)."""
+    base = _torch_base("Dataset")
+
+    class _Map(_Frames, base):
+        def __init__(self, *a, **k):
+            super().__init__(*a, **k)
+            self._rows = [(s, i) for s in self.mine
+                          for i in range(pq.ParquetFile(self.index.shard("patches", s)).metadata.num_rows)]
+            self._cache: tuple[str, list] | None = None
+
+        def __len__(self):
+            return len(self._rows)
+
+        def __getitem__(self, k):
+            scan_id, i = self._rows[k]
+            if self._cache is None or self._cache[0] != scan_id:
+                self._cache = (scan_id, self._read(scan_id))
+            return self._cache[1][i]
+
+    return _Map(*args, **kwargs)
+
+
+def collate(items: list[dict]) -> dict:
+    """Stack tensors, keep strings and scan lists as lists."""
+    import torch
+
+    out = {}
+    for key in items[0]:
+        values = [it[key] for it in items]
+        out[key] = torch.stack(values) if hasattr(values[0], "shape") else values
+    return out
