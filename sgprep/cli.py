@@ -191,3 +191,51 @@ def graphs(dataset: str = DatasetOpt,
     edges = sum(r["report"]["edges"] for r in results)
     console.print(f"{dataset}: {len(results) - len(failed)} graphs, {nodes} nodes, {edges} edges, {len(failed)} scans "
                   f"failed → {cfg.out / cfg.dataset}; manifest {manifest}")
+
+
+@app.command("train-minimal")
+@_data_errors
+def train_minimal(dataset: str = typer.Option("3rscan", "--dataset", "-d", help="3rscan or scannet"),
+                  root: Optional[Path] = RootOpt, out: Optional[Path] = OutOpt,
+                  epochs: int = typer.Option(40, help="training epochs"),
+                  modalities: str = typer.Option("PASR", help="node modalities: any of P, A, S, R"),
+                  seed: int = typer.Option(0, help="random seed (same seed → same metrics)"),
+                  report: Optional[Path] = typer.Option(None, help="JSON report path (default OUT/<dataset>/train/report.json)"),
+                  config: Optional[Path] = ConfigOpt) -> None:
+    """Train a small SceneGraphLoc-style model on the shards and report room retrieval (runs the
+    project, graphs and patch-feature stages first when their outputs are missing)."""
+    import json
+
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        raise DataError("torch", "is not installed", "pip install 'sgprep[train]' (a CPU build of torch is enough)") \
+            from None
+    from sgprep import graphs as graphs_stage
+    from sgprep import project as project_stage
+    from sgprep.features import write_patch_features
+    from sgprep.pipeline import select_scans
+    from sgprep.train import MODALITIES, TrainSettings, train
+
+    if not modalities or set(modalities) - set(MODALITIES):
+        raise DataError("--modalities", f"'{modalities}' is not a combination of {''.join(MODALITIES)}", "e.g. PASR")
+    cfg = load_config(dataset, config, root=str(root) if root else None, out=str(out) if out else None)
+    manifest = cfg.out / "manifest.json"
+    section = json.loads(manifest.read_text())["datasets"].get(dataset, {}) if manifest.is_file() else {}
+    if "project" not in section:
+        _run_stage("projecting", project_stage.run, frames=True, cfg=cfg)
+    if "graphs" not in section:
+        _run_stage("scene graphs", graphs_stage.run, cfg=cfg)
+    _, scans = select_scans(cfg)
+    missing = [s for s in scans if not (cfg.out / dataset / "patch_features" / f"part-{s}.parquet").is_file()]
+    if missing:
+        write_patch_features(cfg, missing)
+    report_path = report or cfg.out / dataset / "train" / "report.json"
+    result = train(cfg.out, dataset, TrainSettings(epochs=epochs, modalities=modalities, seed=seed), report_path)
+    table = Table(title=f"room retrieval ({dataset}, modalities {modalities})")
+    for col in ("setting", "queries", "R@1", "R@3", "R@5", "oracle R@1", "chance R@1"):
+        table.add_column(col)
+    for name, r in result["retrieval"].items():
+        table.add_row(name, str(r["queries"]), *(f"{r[k]:.3f}" for k in ("R@1", "R@3", "R@5", "oracle_R@1", "chance_R@1")))
+    console.print(table)
+    console.print(f"report {report_path}, checkpoint {report_path.with_suffix('.pt')}")

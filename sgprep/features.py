@@ -1,0 +1,57 @@
+"""The built-in patch descriptor: what each grid patch of a frame looks like, computed offline.
+
+Per patch, the colour image (stored orientation) is reduced to a 4×4 grid of mean RGB cells plus
+the patch's RGB standard deviation: 51 numbers in [0, 1]. It is no DINOv2, but it needs no model
+download and carries what the synthetic scenes differ by (object colours and textures); real
+features go in through ``FrameDataset(features=...)`` with the same layout.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow as pa
+
+from sgprep.config import Config
+from sgprep.shards import write_shard
+
+CELLS = 4
+DIMS = 3 * CELLS * CELLS + 3
+
+
+def patch_descriptors(rgb: np.ndarray, rows: int, cols: int) -> np.ndarray:
+    """(rows·cols, DIMS) float32 descriptors of an (H, W, 3) uint8 image, patches row-major."""
+    img = rgb.astype(np.float32) / 255.0
+    cells = cv2.resize(img, (cols * CELLS, rows * CELLS), interpolation=cv2.INTER_AREA)
+    cells = cells.reshape(rows, CELLS, cols, CELLS, 3).transpose(0, 2, 1, 3, 4).reshape(rows * cols, -1)
+    small = cv2.resize(img, (cols * 8, rows * 8), interpolation=cv2.INTER_AREA)
+    std = small.reshape(rows, 8, cols, 8, 3).std(axis=(1, 3)).reshape(rows * cols, 3)
+    return np.concatenate([cells, std], 1).astype(np.float32)
+
+
+def write_patch_features(cfg: Config, scan_ids: list[str]) -> Path:
+    """``OUT/<dataset>/patch_features/part-<scan>.parquet`` for the frames ``project`` kept."""
+    import pyarrow.parquet as pq
+
+    from sgprep.pipeline import open_dataset
+
+    ds = open_dataset(cfg)
+    rows, cols = cfg.project.patch_grid
+    folder = Path(cfg.out) / cfg.dataset / "patch_features"
+    for scan_id in scan_ids:
+        kept = set(pq.read_table(Path(cfg.out) / cfg.dataset / "patches" / f"part-{scan_id}.parquet",
+                                 columns=["frame_idx"]).column("frame_idx").to_pylist())
+        frames, feats = [], []
+        for frame in ds.scan(scan_id).frames():
+            if frame.index in kept:
+                rgb = frame.color()
+                if cfg.project.resolution is not None:
+                    rgb = cv2.resize(rgb, tuple(cfg.project.resolution), interpolation=cv2.INTER_AREA)
+                frames.append(frame.index)
+                feats.append(patch_descriptors(rgb, rows, cols).reshape(-1))
+        table = pa.table({"scan_id": [scan_id] * len(frames), "frame_idx": pa.array(frames, pa.int32()),
+                          "features": pa.array(feats, pa.list_(pa.float32(), rows * cols * DIMS))})
+        write_shard(table, folder / f"part-{scan_id}.parquet", {"descriptor": "sgprep builtin v1", "dims": DIMS})
+    return folder

@@ -1,0 +1,41 @@
+"""End to end: generate 12 rooms → project → graphs → train-minimal, and what it must reach."""
+
+import json
+
+import pytest
+
+pytest.importorskip("torch")
+
+from typer.testing import CliRunner  # noqa: E402
+
+from sgprep.cli import app  # noqa: E402
+from sgprep.sample import write_rscan  # noqa: E402
+from sgprep.train import TrainSettings, train  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("train")
+    write_rscan(tmp / "data", rooms=12, rescans=1, frames=6, seed=3, detail=2.0)
+    result = CliRunner().invoke(app, ["train-minimal", "--root", str(tmp / "data"), "--out", str(tmp / "out")])
+    assert result.exit_code == 0, result.output
+    return tmp, json.loads((tmp / "out" / "3rscan" / "train" / "report.json").read_text())
+
+
+def test_retrieval_beats_chance_and_the_oracle_is_near_perfect(trained):
+    _, report = trained
+    temporal, static = report["retrieval"]["N10_temporal"], report["retrieval"]["N10_static"]
+    assert temporal["queries"] > 20
+    assert temporal["R@1"] >= 3 * temporal["chance_R@1"]
+    assert static["R@1"] >= 3 * static["chance_R@1"]
+    assert temporal["oracle_R@1"] >= 0.95 and static["oracle_R@1"] >= 0.95
+    assert report["loss"][-1] < report["loss"][0]
+
+
+def test_seeded_runs_reproduce_and_modalities_switch(trained):
+    tmp, _ = trained
+    a = train(tmp / "out", "3rscan", TrainSettings(epochs=2, seed=4))
+    b = train(tmp / "out", "3rscan", TrainSettings(epochs=2, seed=4))
+    assert a == b
+    only_points = train(tmp / "out", "3rscan", TrainSettings(epochs=1, modalities="P"))
+    assert only_points["retrieval"]["N10_static"]["queries"] == a["retrieval"]["N10_static"]["queries"]
