@@ -52,6 +52,35 @@ class ShardIndex:
         return self.out / self.dataset / table / f"part-{scan_id}.parquet"
 
 
+def load_graphs(out: Path, dataset: str, scan_ids: list[str], resolution: int = 64) -> dict[str, dict]:
+    """Per scan the node encoder's inputs, as float32 arrays over its nodes (in ``nodes`` order).
+
+    ``ids`` (N,) instance ids; ``P`` (N, resolution, 3) points centred on each node (the shape;
+    where the object is lives in ``S``); ``A`` (N, |attributes|) and ``R`` (N, |predicates|) bags
+    of words; ``S`` (N, 3) translation to the root; ``views`` object id → its top-K view records
+    (frame, pixels, visibility, crop boxes) for image-view features (I).
+    """
+    graphs = {}
+    for scan_id in scan_ids:
+        path = Path(out) / dataset / "nodes" / f"part-{scan_id}.parquet"
+        if not path.is_file():
+            raise DataError(path, "is missing", f"run `sgprep graphs --dataset {dataset}` first")
+        nodes = pq.read_table(path).to_pylist()
+        points = {r["node_id"]: np.asarray(r[f"points_{resolution}"], np.float32).reshape(-1, 3) for r in
+                  pq.read_table(Path(out) / dataset / "node_points" / f"part-{scan_id}.parquet").to_pylist()}
+        pts = np.stack([points[n["node_id"]] for n in nodes])
+        views_path = Path(out) / dataset / "object_views" / f"part-{scan_id}.parquet"
+        views = {r["object_id"]: r["views"] for r in pq.read_table(views_path).to_pylist()} if views_path.is_file() \
+            else {}
+        graphs[scan_id] = {
+            "ids": np.array([n["node_id"] for n in nodes]), "P": pts - pts.mean(1, keepdims=True),
+            "S": np.array([n["rel_translation"] for n in nodes], np.float32),
+            "A": np.array([n.get("attr_bow", [0.0]) for n in nodes], np.float32),
+            "R": np.array([n["rel_bow"] for n in nodes], np.float32),
+            "views": {int(n["node_id"]): views.get(n["node_id"], []) for n in nodes}}
+    return graphs
+
+
 class _Frames:
     """Shared item logic of the two dataset flavours."""
 
@@ -148,12 +177,18 @@ def FrameMapDataset(*args, **kwargs):  # noqa: N802
     return _Map(*args, **kwargs)
 
 
-def collate(items: list[dict]) -> dict:
-    """Stack tensors, keep strings and scan lists as lists."""
+def collate(items: list[dict], graphs: dict[str, dict] | None = None) -> dict:
+    """Stack tensors, keep strings and scan lists as lists; with ``graphs`` (from :func:`load_graphs`),
+    add ``graphs``: scan id → torch tensors of every scan the batch refers to (targets, temporal
+    counterparts, candidates). Use ``functools.partial(collate, graphs=...)`` as ``collate_fn``."""
     import torch
 
     out = {}
     for key in items[0]:
         values = [it[key] for it in items]
         out[key] = torch.stack(values) if hasattr(values[0], "shape") else values
+    if graphs is not None:
+        wanted = sorted({s for it in items for s in [it["scan_id"], it["temporal_scan"], *it["candidates"]]} - {None})
+        out["graphs"] = {s: {k: torch.from_numpy(v) if isinstance(v, np.ndarray) else v for k, v in graphs[s].items()}
+                         for s in wanted}
     return out

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
-from sgprep.data import FrameMapDataset, ShardIndex, _stable_int
+from sgprep.data import FrameMapDataset, ShardIndex, _stable_int, load_graphs
 from sgprep.errors import DataError
 
 MODALITIES = ("P", "A", "S", "R")
@@ -37,26 +37,6 @@ class TrainSettings:
     resolution: int = 64
     candidates: int = 10
     seed: int = 0
-
-
-def load_graphs(out: Path, dataset: str, scan_ids: list[str], resolution: int) -> dict[str, dict]:
-    """Per scan: node ids and the P, A, S, R inputs of its nodes as float32 arrays."""
-    graphs = {}
-    for scan_id in scan_ids:
-        path = Path(out) / dataset / "nodes" / f"part-{scan_id}.parquet"
-        if not path.is_file():
-            raise DataError(path, "is missing", f"run `sgprep graphs --dataset {dataset}` first")
-        nodes = pq.read_table(path).to_pylist()
-        points = {r["node_id"]: np.asarray(r[f"points_{resolution}"], np.float32).reshape(-1, 3) for r in
-                  pq.read_table(Path(out) / dataset / "node_points" / f"part-{scan_id}.parquet").to_pylist()}
-        pts = np.stack([points[n["node_id"]] for n in nodes])
-        pts = pts - pts.mean(1, keepdims=True)  # shape in P; where the object is lives in S
-        graphs[scan_id] = {
-            "ids": np.array([n["node_id"] for n in nodes]),
-            "P": pts, "S": np.array([n["rel_translation"] for n in nodes], np.float32),
-            "A": np.array([n.get("attr_bow", [0.0]) for n in nodes], np.float32),
-            "R": np.array([n["rel_bow"] for n in nodes], np.float32)}
-    return graphs
 
 
 def _models(feat_dim: int, a_dim: int, r_dim: int, s: TrainSettings):
@@ -146,7 +126,7 @@ def train(out: Path, dataset: str, s: TrainSettings, report_path: Path | None = 
     patch_enc, node_enc = _models(first["patch_features"].shape[1], a_dim, r_dim, s)
     params = list(patch_enc.parameters()) + list(node_enc.parameters())
     opt = torch.optim.Adam(params, lr=s.lr)
-    tensors = {k: {m: torch.from_numpy(v) for m, v in g.items() if m != "ids"} for k, g in graphs.items()}
+    tensors = {k: {m: torch.from_numpy(g[m]) for m in MODALITIES} for k, g in graphs.items()}
     rng = np.random.default_rng(s.seed)
     history = []
     for epoch in range(s.epochs):
@@ -201,7 +181,7 @@ def evaluate(out, dataset, index: ShardIndex, graphs, patch_enc, node_enc, s: Tr
     if not held_out:
         raise DataError(index.out / "manifest.json", "has no val/test scans to evaluate on", "use more rooms")
     with torch.no_grad():
-        node_emb = {k: node_enc({m: torch.from_numpy(v) for m, v in g.items() if m != "ids"}) for k, g in graphs.items()}
+        node_emb = {k: node_enc({m: torch.from_numpy(g[m]) for m in MODALITIES}) for k, g in graphs.items()}
     node_sets = {k: {(index.room_of[k], int(i)) for i in g["ids"]} for k, g in graphs.items()}
     results = {}
     # N candidates need N − 1 scans of other rooms; a small dataset falls back to what it has

@@ -27,6 +27,28 @@ def test_two_workers_yield_every_frame_exactly_once(out):
     assert len(mapped) == 30 and {(mapped[i]["scan_id"], mapped[i]["frame_idx"]) for i in range(30)} == set(seen)
 
 
+def test_batches_carry_the_candidate_graphs(out, rscan_root):
+    from functools import partial
+
+    from sgprep.data import load_graphs
+    from sgprep.graphs import run as build_graphs
+    from sgprep.pipeline import select_scans
+
+    cfg = load_config("3rscan", root=str(rscan_root), out=str(out))
+    build_graphs(cfg)
+    graphs = load_graphs(out, "3rscan", select_scans(cfg)[1])
+    loader = DataLoader(FrameDataset(out, "3rscan", split="all", candidates=3), batch_size=5,
+                        collate_fn=partial(collate, graphs=graphs))
+    batch = next(iter(loader))
+    needed = {s for c in batch["candidates"] for s in c} | set(batch["scan_id"])
+    assert needed <= set(batch["graphs"])
+    g = batch["graphs"][batch["scan_id"][0]]
+    n = len(g["ids"])
+    assert g["P"].shape == (n, 64, 3) and g["R"].shape == (n, 41) and g["S"].shape == (n, 3) and len(g["A"]) == n
+    viewed = [v for v in g["views"].values() if v]
+    assert viewed and len(viewed[0][0]["crops"]) == 3
+
+
 def test_items_ranks_and_candidates(out):
     a = list(FrameDataset(out, "3rscan", split="all", rank=0, world_size=2))
     b = list(FrameDataset(out, "3rscan", split="all", rank=1, world_size=2))
