@@ -15,7 +15,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 
 from sgprep.data import FrameMapDataset, ShardIndex, _stable_int, load_graphs
 from sgprep.errors import DataError
@@ -129,7 +128,7 @@ def train(out: Path, dataset: str, s: TrainSettings, report_path: Path | None = 
     tensors = {k: {m: torch.from_numpy(g[m]) for m in MODALITIES} for k, g in graphs.items()}
     rng = np.random.default_rng(s.seed)
     history = []
-    for epoch in range(s.epochs):
+    for _ in range(s.epochs):
         order = rng.permutation(len(train_set))
         total = 0.0
         for start in range(0, len(order), s.batch):

@@ -120,7 +120,7 @@ class _Placer:
         self.wall_taken: dict[int, list[tuple[float, float, float, float]]] = {k: [] for k in range(4)}
 
     def free(self, lo, hi, margin=0.08) -> bool:
-        return all((lo - margin > h).any() or (hi + margin < l).any() for l, h in self.taken)
+        return all((lo - margin > h).any() or (hi + margin < lo2).any() for lo2, h in self.taken)
 
     def wall_frame(self, wall: int, t: float) -> tuple[np.ndarray, float]:
         """Point at distance ``t`` along ``wall`` (on its inner face) and the yaw facing into the room."""
