@@ -198,7 +198,7 @@ def graphs(dataset: str = DatasetOpt,
 def train_minimal(dataset: str = typer.Option("3rscan", "--dataset", "-d", help="3rscan or scannet"),
                   root: Optional[Path] = RootOpt, out: Optional[Path] = OutOpt,
                   epochs: int = typer.Option(40, help="training epochs"),
-                  modalities: str = typer.Option("PASR", help="node modalities: any of P, A, S, R"),
+                  modalities: str = typer.Option("PIASR", help="node modalities: any of P, I, A, S, R"),
                   seed: int = typer.Option(0, help="random seed (same seed → same metrics)"),
                   report: Optional[Path] = typer.Option(None, help="JSON report path (default OUT/<dataset>/train/report.json)"),
                   config: Optional[Path] = ConfigOpt) -> None:
@@ -213,7 +213,7 @@ def train_minimal(dataset: str = typer.Option("3rscan", "--dataset", "-d", help=
             from None
     from sgprep import graphs as graphs_stage
     from sgprep import project as project_stage
-    from sgprep.features import write_patch_features
+    from sgprep.features import write_patch_features, write_view_features
     from sgprep.pipeline import select_scans
     from sgprep.train import MODALITIES, TrainSettings, train
 
@@ -227,9 +227,10 @@ def train_minimal(dataset: str = typer.Option("3rscan", "--dataset", "-d", help=
     if "graphs" not in section:
         _run_stage("scene graphs", graphs_stage.run, cfg=cfg)
     _, scans = select_scans(cfg)
-    missing = [s for s in scans if not (cfg.out / dataset / "patch_features" / f"part-{s}.parquet").is_file()]
-    if missing:
-        write_patch_features(cfg, missing)
+    for table, write in (("patch_features", write_patch_features), ("object_view_features", write_view_features)):
+        missing = [s for s in scans if not (cfg.out / dataset / table / f"part-{s}.parquet").is_file()]
+        if missing:
+            write(cfg, missing)
     report_path = report or cfg.out / dataset / "train" / "report.json"
     result = train(cfg.out, dataset, TrainSettings(epochs=epochs, modalities=modalities, seed=seed), report_path)
     table = Table(title=f"room retrieval ({dataset}, modalities {modalities})")

@@ -52,13 +52,17 @@ class ShardIndex:
         return self.out / self.dataset / table / f"part-{scan_id}.parquet"
 
 
-def load_graphs(out: Path, dataset: str, scan_ids: list[str], resolution: int = 64) -> dict[str, dict]:
+def load_graphs(out: Path, dataset: str, scan_ids: list[str], resolution: int = 64,
+                view_features: str | Path | None = None) -> dict[str, dict]:
     """Per scan the node encoder's inputs, as float32 arrays over its nodes (in ``nodes`` order).
 
     ``ids`` (N,) instance ids; ``P`` (N, resolution, 3) points centred on each node (the shape;
     where the object is lives in ``S``); ``A`` (N, |attributes|) and ``R`` (N, |predicates|) bags
     of words; ``S`` (N, 3) translation to the root; ``views`` object id → its top-K view records
-    (frame, pixels, visibility, crop boxes) for image-view features (I).
+    (frame, pixels, visibility, crop boxes); with ``view_features`` (a folder of
+    ``part-<scan>.parquet`` with ``scan_id``, ``object_id``, ``features``, e.g. DINOv2 CLS tokens of
+    the crops, or sgprep's built-in ``object_view_features``) also ``I`` (N, dims), zeros for
+    objects never seen, as SceneGraphLoc does.
     """
     graphs = {}
     for scan_id in scan_ids:
@@ -78,6 +82,13 @@ def load_graphs(out: Path, dataset: str, scan_ids: list[str], resolution: int = 
             "A": np.array([n.get("attr_bow", [0.0]) for n in nodes], np.float32),
             "R": np.array([n["rel_bow"] for n in nodes], np.float32),
             "views": {int(n["node_id"]): views.get(n["node_id"], []) for n in nodes}}
+        if view_features is not None:
+            path = Path(view_features) / f"part-{scan_id}.parquet"
+            if not path.is_file():
+                raise DataError(path, "is missing", "supply view features for every scan (scan_id, object_id, features)")
+            rows = {r["object_id"]: r["features"] for r in pq.read_table(path).to_pylist()}
+            dims = len(next(iter(rows.values()))) if rows else 1
+            graphs[scan_id]["I"] = np.array([rows.get(n["node_id"], [0.0] * dims) for n in nodes], np.float32)
     return graphs
 
 

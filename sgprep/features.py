@@ -55,3 +55,45 @@ def write_patch_features(cfg: Config, scan_ids: list[str]) -> Path:
                           "features": pa.array(feats, pa.list_(pa.float32(), rows * cols * DIMS))})
         write_shard(table, folder / f"part-{scan_id}.parquet", {"descriptor": "sgprep builtin v1", "dims": DIMS})
     return folder
+
+
+def view_descriptor(rgb: np.ndarray, crops) -> np.ndarray:
+    """(3·CELLS², ) float32: the mean over crop levels of each crop's 4×4 grid of mean RGB."""
+    img = rgb.astype(np.float32) / 255.0
+    cells = []
+    for x0, y0, x1, y1 in crops:
+        crop = img[y0:max(y1, y0 + 1), x0:max(x1, x0 + 1)]
+        cells.append(cv2.resize(crop, (CELLS, CELLS), interpolation=cv2.INTER_AREA).reshape(-1))
+    return np.mean(cells, 0).astype(np.float32)
+
+
+def write_view_features(cfg: Config, scan_ids: list[str]) -> Path:
+    """``OUT/<dataset>/object_view_features/part-<scan>.parquet``: per object, the mean descriptor of
+    its top-K views' multi-level crops (the image modality I; objects never seen get no row)."""
+    import pyarrow.parquet as pq
+
+    from sgprep.pipeline import open_dataset
+
+    ds = open_dataset(cfg)
+    folder = Path(cfg.out) / cfg.dataset / "object_view_features"
+    for scan_id in scan_ids:
+        views = pq.read_table(Path(cfg.out) / cfg.dataset / "object_views" / f"part-{scan_id}.parquet").to_pylist()
+        wanted: dict[int, list] = {}
+        for row in views:
+            for v in row["views"]:
+                wanted.setdefault(v["frame_idx"], []).append((row["object_id"], v["crops"]))
+        per_object: dict[int, list] = {}
+        for frame in ds.scan(scan_id).frames():
+            if frame.index not in wanted:
+                continue
+            rgb = frame.color()
+            if cfg.project.resolution is not None:
+                rgb = cv2.resize(rgb, tuple(cfg.project.resolution), interpolation=cv2.INTER_AREA)
+            for oid, crops in wanted[frame.index]:
+                per_object.setdefault(oid, []).append(view_descriptor(rgb, crops))
+        ids = sorted(per_object)
+        table = pa.table({"scan_id": [scan_id] * len(ids), "object_id": pa.array(ids, pa.uint16()),
+                          "features": pa.array([np.mean(per_object[i], 0) for i in ids],
+                                               pa.list_(pa.float32(), 3 * CELLS * CELLS))})
+        write_shard(table, folder / f"part-{scan_id}.parquet", {"descriptor": "sgprep builtin view v1"})
+    return folder

@@ -2,8 +2,9 @@
 
 Patches (built-in descriptors or user features) and scene-graph nodes are embedded into one
 space; a query frame retrieves the scan whose graph its patches match best. The models follow the
-paper in small: a patch MLP; a node encoder fusing point cloud (PointNet), attribute and
-relationship bags of words and structure (relative translation to the root) with learned softmax
+paper in small: a patch MLP; a node encoder fusing point cloud (PointNet), image views (a
+descriptor of the top-K view crops), attribute and relationship bags of words and structure
+(relative translation to the root) with learned softmax
 modality weights and a fusion MLP; cosine similarity; the bi-directional N-pair loss, static +
 temporal (α = 0.5), temperature τ, negatives from the other scans of the batch.
 """
@@ -19,7 +20,7 @@ import numpy as np
 from sgprep.data import FrameMapDataset, ShardIndex, _stable_int, load_graphs
 from sgprep.errors import DataError
 
-MODALITIES = ("P", "A", "S", "R")
+MODALITIES = ("P", "I", "A", "S", "R")
 
 
 @dataclass
@@ -32,13 +33,13 @@ class TrainSettings:
     lr: float = 3e-3
     tau: float = 0.07
     alpha: float = 0.5  # weight of the temporal loss
-    modalities: str = "PASR"
+    modalities: str = "PIASR"
     resolution: int = 64
     candidates: int = 10
     seed: int = 0
 
 
-def _models(feat_dim: int, a_dim: int, r_dim: int, s: TrainSettings):
+def _models(feat_dim: int, dims: dict[str, int], s: TrainSettings):
     import torch
     from torch import nn
 
@@ -50,7 +51,7 @@ def _models(feat_dim: int, a_dim: int, r_dim: int, s: TrainSettings):
             super().__init__()
             self.mods = [m for m in MODALITIES if m in s.modalities]
             self.point = nn.Sequential(nn.Linear(3, 64), nn.ReLU(), nn.Linear(64, s.dim))
-            self.enc = nn.ModuleDict({"A": mlp(a_dim, s.dim), "R": mlp(r_dim, s.dim), "S": mlp(3, s.dim)})
+            self.enc = nn.ModuleDict({m: mlp(dims[m], s.dim) for m in self.mods if m != "P"})
             self.weights = nn.Parameter(torch.zeros(len(self.mods)))  # learned softmax modality weights
             self.fuse = mlp(s.dim, s.dim)
 
@@ -119,13 +120,15 @@ def train(out: Path, dataset: str, s: TrainSettings, report_path: Path | None = 
     index = ShardIndex(out, dataset)
     features = out / dataset / "patch_features"
     train_set = FrameMapDataset(out, dataset, "train", features, s.candidates, s.seed)
-    graphs = load_graphs(out, dataset, index.scans, s.resolution)
+    views = out / dataset / "object_view_features" if "I" in s.modalities else None
+    graphs = load_graphs(out, dataset, index.scans, s.resolution, views)
     first = train_set[0]
-    a_dim, r_dim = graphs[index.scans[0]]["A"].shape[1], graphs[index.scans[0]]["R"].shape[1]
-    patch_enc, node_enc = _models(first["patch_features"].shape[1], a_dim, r_dim, s)
+    mods = [m for m in MODALITIES if m in s.modalities]
+    dims = {m: graphs[index.scans[0]][m].shape[-1] for m in mods}
+    patch_enc, node_enc = _models(first["patch_features"].shape[1], dims, s)
     params = list(patch_enc.parameters()) + list(node_enc.parameters())
     opt = torch.optim.Adam(params, lr=s.lr)
-    tensors = {k: {m: torch.from_numpy(g[m]) for m in MODALITIES} for k, g in graphs.items()}
+    tensors = {k: {m: torch.from_numpy(g[m]) for m in mods} for k, g in graphs.items()}
     rng = np.random.default_rng(s.seed)
     history = []
     for _ in range(s.epochs):
@@ -180,7 +183,7 @@ def evaluate(out, dataset, index: ShardIndex, graphs, patch_enc, node_enc, s: Tr
     if not held_out:
         raise DataError(index.out / "manifest.json", "has no val/test scans to evaluate on", "use more rooms")
     with torch.no_grad():
-        node_emb = {k: node_enc({m: torch.from_numpy(g[m]) for m in MODALITIES}) for k, g in graphs.items()}
+        node_emb = {k: node_enc({m: torch.from_numpy(g[m]) for m in node_enc.mods}) for k, g in graphs.items()}
     node_sets = {k: {(index.room_of[k], int(i)) for i in g["ids"]} for k, g in graphs.items()}
     results = {}
     # N candidates need N − 1 scans of other rooms; a small dataset falls back to what it has

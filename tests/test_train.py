@@ -39,3 +39,18 @@ def test_seeded_runs_reproduce_and_modalities_switch(trained):
     assert a == b
     only_points = train(tmp / "out", "3rscan", TrainSettings(epochs=1, modalities="P"))
     assert only_points["retrieval"]["N10_static"]["queries"] == a["retrieval"]["N10_static"]["queries"]
+
+
+def test_view_features_feed_the_image_modality(trained):
+    from sgprep.data import load_graphs
+
+    tmp, report = trained
+    out = tmp / "out"
+    scans = sorted(p.stem[5:] for p in (out / "3rscan" / "object_view_features").glob("part-*.parquet"))
+    graphs = load_graphs(out, "3rscan", scans[:2], view_features=out / "3rscan" / "object_view_features")
+    for g in graphs.values():
+        assert g["I"].shape == (len(g["ids"]), 48)
+        seen = [oid for oid, views in g["views"].items() if views]
+        rows = [list(g["ids"]).index(o) for o in seen]
+        assert (g["I"][rows].sum(1) > 0).all()
+    assert report["settings"]["modalities"] == "PIASR"
