@@ -237,7 +237,8 @@ def _tables(job: GraphJob, report: dict) -> dict[str, pa.Table]:
     num_points = {n: len(p) for n, p in nodes}
     raw = scene.edges
     if raw is None:  # no annotated relations (ScanNet): derive them from the geometry
-        boxes = {n: (transform_points(align, p).min(0), transform_points(align, p).max(0)) for n, p in nodes}
+        aligned = {n: transform_points(align, p) for n, p in nodes}
+        boxes = {n: (q.min(0), q.max(0)) for n, q in aligned.items()}
         raw = extract(boxes, {n: objects[n].label for n in node_ids}, g.close_by_m, g.contact_m)
     keep, dropped = [], Counter()
     for s, o, pid, name in raw:

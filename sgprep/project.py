@@ -25,6 +25,7 @@ from sgprep.errors import DataError
 from sgprep.geometry import Camera
 from sgprep.images import encode_png
 from sgprep.patches import frame_stats, patch_index
+from sgprep.pipeline import open_dataset
 from sgprep.shards import schemas, write_shard
 from sgprep.views import crop_boxes, top_k, upright_boxes
 
@@ -54,16 +55,6 @@ class ScanJob:
     cfg: Config
     scan_id: str
     metadata: dict
-
-
-def _open_scan(cfg: Config, scan_id: str):
-    if cfg.dataset == "3rscan":
-        from sgprep.rscan import RScan
-
-        return RScan(cfg.root).scan(scan_id)
-    from sgprep.scannet import ScanNet
-
-    return ScanNet(cfg.root).scan(scan_id)
 
 
 def _cameras(scan, cfg: Config) -> tuple[Camera, Camera]:
@@ -101,9 +92,9 @@ class _Projector:
         if instance.max(initial=0) > MAX_ID:
             raise DataError(scan.folder, f"has instance ids above {MAX_ID}", "such ids do not fit the uint16 shards")
         # Triangles grouped by object (stable), so the visibility pass counts each object's pixels once.
-        order = np.argsort(face_labels(instance, mesh.faces), kind="stable")
-        self.points, self.faces = mesh.points, np.ascontiguousarray(mesh.faces[order])
-        self.tri_label = face_labels(instance, self.faces)
+        labels = face_labels(instance, mesh.faces)
+        order = np.argsort(labels, kind="stable")
+        self.points, self.faces, self.tri_label = mesh.points, np.ascontiguousarray(mesh.faces[order]), labels[order]
         self.lut = np.append(self.tri_label, 0).astype(np.uint16)  # face −1 (a miss) reads 0
         self.n_ids = int(instance.max(initial=0)) + 1
         self.color_cam, self.depth_cam = _cameras(scan, cfg)
@@ -157,7 +148,7 @@ def _ordered_map(fn, items, threads: int) -> Iterator:
 
 def _project(job: ScanJob, report: dict, on_frame, threads: int = 1) -> dict:
     cfg = job.cfg
-    scan = _open_scan(cfg, job.scan_id)
+    scan = open_dataset(cfg).scan(job.scan_id)
     proj = _Projector(scan, cfg, threads)
     frames, patches, objects, id_maps = (defaultdict(list) for _ in range(4))
     skipped: dict[str, list[int]] = defaultdict(list)
