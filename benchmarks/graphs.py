@@ -23,8 +23,9 @@ def main() -> None:
     from threadpoolctl import threadpool_limits
 
     from sgprep.config import load_config
-    from sgprep.graphs import GraphJob, graph_scan, vocabulary
-    from sgprep.pipeline import select_scans
+    from sgprep.graphs.build import GraphJob, graph_scan
+    from sgprep.graphs.vocabulary import vocabulary
+    from sgprep.store.runner import select_scans
     from sgprep.sample import write_rscan
 
     numba.set_num_threads(1)

@@ -78,9 +78,9 @@ def main() -> None:
     from threadpoolctl import threadpool_limits
 
     from sgprep.config import load_config
-    from sgprep.engines import make_engine
-    from sgprep.project import run
-    from sgprep.rscan import RScan
+    from sgprep.geometry.engines import make_engine
+    from sgprep.products.project import run
+    from sgprep.datasets.rscan import RScan
     from sgprep.sample import write_rscan
 
     cores = os.cpu_count() or 1

@@ -90,7 +90,7 @@ def sample(dataset: str = DatasetOpt,
                                                  help="ScanNet: also write the SensReader export folders"),
            config: Optional[Path] = ConfigOpt) -> None:
     """Generate a synthetic dataset in the exact 3RScan(+3DSSG) or ScanNet release layout."""
-    from sgprep.sample import write_rscan, write_scannet
+    from sgprep.sample import write_sample
 
     cfg = load_config(dataset, config, **{"sample.rooms": rooms, "sample.rescans": rescans, "sample.frames": frames,
                                          "sample.seed": seed, "sample.detail": detail,
@@ -98,12 +98,7 @@ def sample(dataset: str = DatasetOpt,
     total = cfg.rooms * (1 + cfg.rescans) * cfg.frames
     with _progress() as bar:
         task = bar.add_task(f"rendering {dataset} frames", total=total)
-        step = lambda: bar.advance(task)  # noqa: E731
-        if dataset == "3rscan":
-            scans = write_rscan(out, cfg.rooms, cfg.rescans, cfg.frames, cfg.seed, cfg.detail, on_frame=step)
-        else:
-            scans = write_scannet(out, cfg.rooms, cfg.rescans, cfg.frames, cfg.seed, cfg.detail, cfg.invalid_pose,
-                                  cfg.export, on_frame=step)
+        scans = write_sample(dataset, out, cfg, on_frame=lambda: bar.advance(task))
     console.print(f"wrote {len(scans)} {dataset} scans ({total} frames) to {out}")
 
 
@@ -113,13 +108,12 @@ def check(dataset: str = DatasetOpt, root: Optional[Path] = RootOpt,
           as_json: bool = typer.Option(False, "--json", help="print the report as JSON on stdout"),
           config: Optional[Path] = ConfigOpt) -> None:
     """Validate a dataset before any long job; exit code 0 only when nothing is wrong."""
-    from sgprep.check import check_rscan, check_scannet
+    from sgprep.datasets.check import check_dataset
 
     cfg = load_config(dataset, config, root=str(root) if root else None)
-    run = check_rscan if dataset == "3rscan" else check_scannet
     with _progress() as bar:
         task = bar.add_task(f"checking {cfg.root}", total=None)
-        report = run(cfg.root, on_scan=lambda _: bar.advance(task))
+        report = check_dataset(dataset, cfg.root, on_scan=lambda _: bar.advance(task))
     if as_json:
         print(report.to_json())
     else:
@@ -150,7 +144,7 @@ def project(dataset: str = DatasetOpt,
             jobs: Optional[int] = JobsOpt, config: Optional[Path] = ConfigOpt) -> None:
     """Project instance meshes into every frame: patch labels, visibility, top-K views, temporal
     correspondences and pose QA, as Parquet shards with a manifest."""
-    from sgprep.project import run
+    from sgprep.products.project import run
 
     size = None
     if resolution:
@@ -179,7 +173,7 @@ def graphs(dataset: str = DatasetOpt,
                                                    help="rebuild OUT/<dataset>/vocabulary.json from the training split"),
            jobs: Optional[int] = JobsOpt, config: Optional[Path] = ConfigOpt) -> None:
     """Build one 3D scene graph per scan (nodes, edges, multi-resolution node point clouds) as Parquet."""
-    from sgprep.graphs import run
+    from sgprep.graphs.build import run
 
     if export not in (None, "graphml", "json"):
         raise DataError("--export", f"unknown format '{export}'", "use graphml or json")
@@ -211,11 +205,12 @@ def train_minimal(dataset: str = typer.Option("3rscan", "--dataset", "-d", help=
     except ImportError:
         raise DataError("torch", "is not installed", "pip install 'sgprep[train]' (a CPU build of torch is enough)") \
             from None
-    from sgprep import graphs as graphs_stage
-    from sgprep import project as project_stage
-    from sgprep.features import write_patch_features, write_view_features
-    from sgprep.pipeline import select_scans
-    from sgprep.train import MODALITIES, TrainSettings, train
+    from sgprep.graphs import build as graphs_stage
+    from sgprep.products import project as project_stage
+    from sgprep.store.runner import select_scans
+    from sgprep.train.features import write_patch_features, write_view_features
+    from sgprep.train.settings import MODALITIES, TrainSettings
+    from sgprep.train.trainer import train
 
     if not modalities or set(modalities) - set(MODALITIES):
         raise DataError("--modalities", f"'{modalities}' is not a combination of {''.join(MODALITIES)}", "e.g. PASR")

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from sgprep.check import check_rscan, check_scannet
+from sgprep.datasets.check import check_rscan, check_scannet
 from sgprep.cli import app
 from conftest import REPO
-from sgprep.rscan import RScan
+from sgprep.datasets.rscan import RScan
 
 
 def _first_rescan(root: Path):
@@ -148,7 +148,7 @@ SCANNET_EXPECTED = {
 
 @pytest.mark.parametrize("name", sorted(SCANNET_CORRUPTIONS))
 def test_each_scannet_corruption_is_reported_with_its_file(scannet_copy, name):
-    from sgprep.scannet import ScanNet
+    from sgprep.datasets.scannet import ScanNet
 
     scan = ScanNet(scannet_copy).scan("scene0000_01")
     if name == "truncated":

@@ -7,8 +7,8 @@ torch = pytest.importorskip("torch")
 from torch.utils.data import DataLoader  # noqa: E402
 
 from sgprep.config import load_config  # noqa: E402
-from sgprep.data import FrameDataset, FrameMapDataset, collate  # noqa: E402
-from sgprep.project import run  # noqa: E402
+from sgprep.train.data import FrameDataset, FrameMapDataset, collate  # noqa: E402
+from sgprep.products.project import run  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -30,9 +30,9 @@ def test_two_workers_yield_every_frame_exactly_once(out):
 def test_batches_carry_the_candidate_graphs(out, rscan_root):
     from functools import partial
 
-    from sgprep.data import load_graphs
-    from sgprep.graphs import run as build_graphs
-    from sgprep.pipeline import select_scans
+    from sgprep.train.data import load_graphs
+    from sgprep.graphs.build import run as build_graphs
+    from sgprep.store.runner import select_scans
 
     cfg = load_config("3rscan", root=str(rscan_root), out=str(out))
     build_graphs(cfg)

@@ -4,12 +4,12 @@ import numpy as np
 import pytest
 
 from conftest import SAMPLE
-from sgprep import raster
-from sgprep.engines import make_engine
-from sgprep.geometry import Camera
-from sgprep.project import face_labels
-from sgprep.rscan import RScan
-from sgprep.scannet import ScanNet
+from sgprep.geometry import raster
+from sgprep.geometry.engines import make_engine
+from sgprep.geometry.camera import Camera
+from sgprep.products.frame import face_labels
+from sgprep.datasets.rscan import RScan
+from sgprep.datasets.scannet import ScanNet
 
 
 def _scans():

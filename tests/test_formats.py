@@ -2,10 +2,10 @@ import numpy as np
 import pytest
 
 from sgprep.errors import DataError
-from sgprep.images import decode_pgm16, encode_pgm16
-from sgprep.obj import read_obj, write_obj
-from sgprep.ply import read_ply, write_ply
-from sgprep.sens import SensFile, SensHeader, write_sens
+from sgprep.io.images import decode_pgm16, encode_pgm16
+from sgprep.io.obj import read_obj, write_obj
+from sgprep.io.ply import read_ply, write_ply
+from sgprep.io.sens import SensFile, SensHeader, write_sens
 
 
 def _mesh():

@@ -1,8 +1,9 @@
 import numpy as np
 import pytest
 
-from sgprep.geometry import (RAW_TO_UPRIGHT, Camera, invert_rigid, matrix_from_column_major, rigid_problem,
-                             to_column_major, transform_points)
+from sgprep.geometry.camera import RAW_TO_UPRIGHT, Camera
+from sgprep.geometry.transforms import (invert_rigid, matrix_from_column_major, rigid_problem, to_column_major,
+                                        transform_points)
 
 
 def _rigid(rng):

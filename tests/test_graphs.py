@@ -8,10 +8,11 @@ import pyarrow.parquet as pq
 import pytest
 
 from sgprep.config import load_config
-from sgprep.graphs import GraphJob, _tables, graph_from_rows, load_graph, load_points, run, structure_edges
-from sgprep.relations import extract
-from sgprep.rscan import RScan
-from sgprep.sampling import cascade, farthest_points
+from sgprep.graphs import graph_from_rows, load_graph, load_points, structure_edges
+from sgprep.graphs.build import GraphJob, run, scan_tables
+from sgprep.graphs.relations import extract
+from sgprep.datasets.rscan import RScan
+from sgprep.graphs.sampling import cascade, farthest_points
 
 
 def _cfg(dataset, root, out, **settings):
@@ -110,7 +111,7 @@ def test_round_trip_and_exports(built):
     cfg, out, results = built
     for r in results:
         sid = r["scan_id"]
-        tables = _tables(GraphJob(cfg, sid, json.loads((out / "3rscan" / "vocabulary.json").read_text())),
+        tables = scan_tables(GraphJob(cfg, sid, json.loads((out / "3rscan" / "vocabulary.json").read_text())),
                          {"dropped_edges": {}, "too_few_points": [], "missing_from_objects_json": [],
                           "padded_nodes": 0})
         built_graph = graph_from_rows(sid, tables["nodes"].to_pylist(), tables["edges"].to_pylist())
@@ -205,7 +206,7 @@ def test_scannet_graphs(scannet_root, tmp_path):
 
 @pytest.mark.parametrize("full_prop", [False, True])
 def test_sgfusion_predictions_are_imported(rscan_copy, tmp_path, full_prop):
-    from sgprep.geometry import transform_points
+    from sgprep.geometry.transforms import transform_points
     from sgprep.sample.sgfusion import write_sgfusion
 
     ds = RScan(rscan_copy)

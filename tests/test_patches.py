@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from sgprep.patches import frame_stats, patch_index
+from sgprep.products.patches import frame_stats, patch_index
 
 
 def brute(ids, rows, cols, rule, th=0.2):

@@ -13,10 +13,10 @@ from typer.testing import CliRunner
 from conftest import SAMPLE
 from sgprep.cli import app
 from sgprep.config import load_config
-from sgprep.images import decode_png16
-from sgprep.project import run
-from sgprep.rscan import RScan
-from sgprep.shards import sha256
+from sgprep.io.images import decode_png16
+from sgprep.products.project import run
+from sgprep.datasets.rscan import RScan
+from sgprep.store.shards import sha256
 from test_patches import brute
 
 

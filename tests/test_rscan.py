@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from geometry_helpers import backproject, point_triangle_distance
-from sgprep.geometry import invert_rigid, transform_points
-from sgprep.rscan import RScan
+from sgprep.geometry.transforms import invert_rigid, transform_points
+from sgprep.datasets.rscan import RScan
 
 
 @pytest.fixture(scope="module")

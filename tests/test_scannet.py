@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from geometry_helpers import backproject, point_triangle_distance
-from sgprep.scannet import ScanNet
+from sgprep.datasets.scannet import ScanNet
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,8 @@ from typer.testing import CliRunner  # noqa: E402
 
 from sgprep.cli import app  # noqa: E402
 from sgprep.sample import write_rscan  # noqa: E402
-from sgprep.train import TrainSettings, train  # noqa: E402
+from sgprep.train.settings import TrainSettings
+from sgprep.train.trainer import train  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -42,7 +43,7 @@ def test_seeded_runs_reproduce_and_modalities_switch(trained):
 
 
 def test_view_features_feed_the_image_modality(trained):
-    from sgprep.data import load_graphs
+    from sgprep.train.data import load_graphs
 
     tmp, report = trained
     out = tmp / "out"

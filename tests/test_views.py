@@ -2,7 +2,8 @@
 
 import numpy as np
 
-from sgprep.views import crop_boxes, top_k, upright_boxes
+from sgprep.geometry.camera import upright_boxes
+from sgprep.products.views import crop_boxes, top_k
 
 
 def test_top_k_orders_by_pixels_then_frame_and_filters():

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sgprep.geometry import Camera
+from sgprep.geometry.camera import Camera
 from sgprep.sample.room import RoomMesh
 
 BACKGROUND = np.array([18, 18, 22], np.uint8)

@@ -10,12 +10,13 @@ from typing import Callable
 
 import numpy as np
 
-from sgprep import rscan as fmt
-from sgprep.geometry import RAW_TO_UPRIGHT, Camera, invert_rigid, to_column_major
-from sgprep.images import encode_jpeg, encode_pgm16, encode_png
-from sgprep.obj import write_obj
-from sgprep.ply import write_ply
-from sgprep.relations import PREDICATES
+import sgprep.datasets.rscan as layout
+from sgprep.datasets.rscan import PREDICATES
+from sgprep.geometry.camera import RAW_TO_UPRIGHT, Camera
+from sgprep.geometry.transforms import invert_rigid, to_column_major
+from sgprep.io.images import encode_jpeg, encode_pgm16, encode_png
+from sgprep.io.obj import write_obj
+from sgprep.io.ply import write_ply
 from sgprep.sample.catalog import CLASSES
 from sgprep.sample.common import (SEGS_PARAMS, instance_color, obb, object_axes, random_frame, rounded, scan_points,
                                   write_json)
@@ -79,7 +80,7 @@ def _write_scan(folder: Path, scan_id: str, room: Room, to_scan: np.ndarray, fra
         return lut[ids]
 
     colors = np.array([instance_color(i) if i else (0, 0, 0) for i in range(ids.max() + 1)], np.uint8)[ids]
-    write_ply(folder / fmt.LABELS_FILE, [
+    write_ply(folder / layout.LABELS_FILE, [
         ("x", points[:, 0].astype(np.float32)), ("y", points[:, 1].astype(np.float32)),
         ("z", points[:, 2].astype(np.float32)), ("red", colors[:, 0]), ("green", colors[:, 1]),
         ("blue", colors[:, 2]), ("objectId", ids), ("globalId", per_vertex("global_id", np.uint16)),
@@ -94,10 +95,10 @@ def _write_scan(folder: Path, scan_id: str, room: Room, to_scan: np.ndarray, fra
         atlas[16 * (k // tiles):16 * (k // tiles + 1), 16 * (k % tiles):16 * (k % tiles + 1)] = \
             mesh.rgb[mesh.instance == oid][0]
     uv = np.stack([(tile_of % tiles + 0.5) / tiles, 1 - (tile_of // tiles + 0.5) / tiles], 1)
-    write_obj(folder / fmt.OBJ_FILE, points, mesh.faces, uv, fmt.MTL_FILE)
-    (folder / fmt.MTL_FILE).write_text(f"newmtl material_0\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nmap_Kd {fmt.TEXTURE_FILE}\n")
-    (folder / fmt.TEXTURE_FILE).write_bytes(encode_png(atlas))
-    write_json(folder / fmt.SEGS_FILE, {"params": SEGS_PARAMS,
+    write_obj(folder / layout.OBJ_FILE, points, mesh.faces, uv, layout.MTL_FILE)
+    (folder / layout.MTL_FILE).write_text(f"newmtl material_0\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nmap_Kd {layout.TEXTURE_FILE}\n")
+    (folder / layout.TEXTURE_FILE).write_bytes(encode_png(atlas))
+    write_json(folder / layout.SEGS_FILE, {"params": SEGS_PARAMS,
                                         "sceneId": scan_id, "segIndices": mesh.segment.tolist()})
     groups = []
     for k, (oid, o) in enumerate(sorted(records.items())):
@@ -107,9 +108,9 @@ def _write_scan(folder: Path, scan_id: str, room: Room, to_scan: np.ndarray, fra
         groups.append({"id": oid, "objectId": oid, "partId": oid, "index": k, "label": o.label,
                        "dominantNormal": rounded(normal), "segments": sorted(set(mesh.segment[sel].tolist())),
                        "obb": obb(points[sel], axes)})
-    write_json(folder / fmt.SEMSEG_FILE, {"scan_id": scan_id, "sceneId": f"3RScan.{scan_id}", "appId": "sgprep.sample",
+    write_json(folder / layout.SEMSEG_FILE, {"scan_id": scan_id, "sceneId": f"3RScan.{scan_id}", "appId": "sgprep.sample",
                                           "segGroups": groups, "segmentsFile": f"3RScan.{scan_id}.segs.v2.json"})
-    _write_sequence(folder / fmt.SEQUENCE_ZIP, Renderer(replace(mesh, vertices=points)), room, to_scan, frames, rng, on_frame)
+    _write_sequence(folder / layout.SEQUENCE_ZIP, Renderer(replace(mesh, vertices=points)), room, to_scan, frames, rng, on_frame)
     objects = [{"id": str(oid), "global_id": str(table[oid].global_id), "label": o.label,
                 "ply_color": "#{:02x}{:02x}{:02x}".format(*instance_color(oid)), "nyu40": str(table[oid].nyu40),
                 "eigen13": str(table[oid].eigen13), "rio27": str(table[oid].rio27),
@@ -128,7 +129,7 @@ def _write_sequence(path: Path, renderer: Renderer, room: Room, to_scan: np.ndar
     raw_poses = [to_scan @ p @ invert_rigid(RAW_TO_UPRIGHT) for p in camera_path(room, frames, rng)]
     tmp = path.with_suffix(".zip.tmp")
     with zipfile.ZipFile(tmp, "w") as zf:
-        _zip_write(zf, fmt.INFO_FILE, info_text(color, depth, frames).encode("ascii"))
+        _zip_write(zf, layout.INFO_FILE, info_text(color, depth, frames).encode("ascii"))
         for i, pose in enumerate(raw_poses):
             _zip_write(zf, f"frame-{i:06d}.color.jpg", encode_jpeg(renderer.color(color, pose)))
             _zip_write(zf, f"frame-{i:06d}.depth.pgm", encode_pgm16(renderer.depth(depth, pose)))
@@ -176,13 +177,13 @@ def write_rscan(out: str | Path, rooms: int = 2, rescans: int = 2, frames: int =
                     "rigid": [{"instance_reference": i, "instance_rescan": i, "symmetry": 0,
                                "transform": rounded(to_column_major(t))} for i, t in sorted(changes.rigid.items())]})
         meta.append(scene)
-    write_json(out / fmt.META_FILE, meta)
-    write_json(out / fmt.OBJECTS_FILE, {"scans": objects})
-    write_json(out / fmt.RELATIONSHIPS_FILE, {"scans": rels})
-    (out / fmt.PREDICATES_FILE).write_text("\n".join(PREDICATES) + "\n")
+    write_json(out / layout.META_FILE, meta)
+    write_json(out / layout.OBJECTS_FILE, {"scans": objects})
+    write_json(out / layout.RELATIONSHIPS_FILE, {"scans": rels})
+    (out / layout.PREDICATES_FILE).write_text("\n".join(PREDICATES) + "\n")
     (out / "classes.txt").write_text("".join(f"{c.global_id}\t{c.label}\t{c.label} (synthetic sample class)\t"
                                              f"{c.material}\n" for c in CLASSES.values()))
-    (out / fmt.MAPPING_FILE).write_text(
+    (out / layout.MAPPING_FILE).write_text(
         "Global ID,Label,NYU40 ID,NYU40 Mapping,Eigen13 ID,Eigen13 Mapping,RIO27 ID,RIO27 Mapping,RIO7 ID,"
         "RIO7 Mapping,#sum,#train,#test,#val\n"
         + "".join(f"{c.global_id},{c.label},{c.nyu40},{c.label},{c.eigen13},{c.label},{c.rio27},{c.label},0,-,0,0,0,0\n"

@@ -8,15 +8,16 @@ from typing import Callable
 
 import numpy as np
 
-from sgprep.geometry import Camera, invert_rigid
-from sgprep.images import encode_jpeg, encode_png
-from sgprep.ply import write_ply
+from sgprep.datasets.scannet import LABEL_MAP_FILE
+from sgprep.geometry.camera import Camera
+from sgprep.geometry.transforms import invert_rigid
+from sgprep.io.images import encode_jpeg, encode_png
+from sgprep.io.ply import write_ply
+from sgprep.io.sens import SensHeader, write_sens
 from sgprep.sample.catalog import CLASSES
 from sgprep.sample.common import SEGS_PARAMS, random_frame, scan_points, write_json
 from sgprep.sample.render import Renderer
 from sgprep.sample.room import build_mesh, camera_path, make_rescan, make_room
-from sgprep.scannet import LABEL_MAP_FILE
-from sgprep.sens import SensHeader, write_sens
 
 #: ScanNet's usual colour calibration; depth K = colour K scaled to 640×480 about pixel centres.
 COLOR_K = np.array([[1170.187988, 0, 647.75], [0, 1170.187988, 483.75], [0, 0, 1.0]])
@@ -41,6 +42,26 @@ def _write_scan(folder: Path, scan_id: str, room, to_scan: np.ndarray, frames: i
     folder.mkdir(parents=True, exist_ok=True)
     mesh = build_mesh(room, detail, rng)
     points = scan_points(mesh, to_scan).astype(np.float32)
+    _write_annotated_mesh(folder, scan_id, room, mesh, points, rng)
+    color = Camera(COLOR_K, *COLOR_SIZE)
+    depth = color.scaled(*DEPTH_SIZE)
+    poses = np.array([to_scan @ p for p in camera_path(room, frames, rng)])
+    stored = [np.full((4, 4), -np.inf) if invalid_pose and i == frames // 2 else pose for i, pose in enumerate(poses)]
+    renderer = Renderer(replace(mesh, vertices=points.astype(np.float64)))
+    images = _write_sens(folder / f"{scan_id}.sens", renderer, color, depth, poses, stored, export, on_frame)
+    meta = {"axisAlignment": _mat(invert_rigid(to_scan)), "colorHeight": COLOR_SIZE[1], "colorToDepthExtrinsics":
+            _mat(np.eye(4)), "colorWidth": COLOR_SIZE[0], "depthHeight": DEPTH_SIZE[1], "depthWidth": DEPTH_SIZE[0],
+            "fx_color": f"{color.fx:.6f}", "fx_depth": f"{depth.fx:.6f}", "fy_color": f"{color.fy:.6f}",
+            "fy_depth": f"{depth.fy:.6f}", "mx_color": f"{color.cx:.6f}", "mx_depth": f"{depth.cx:.6f}",
+            "my_color": f"{color.cy:.6f}", "my_depth": f"{depth.cy:.6f}", "numColorFrames": frames,
+            "numDepthFrames": frames, "numIMUmeasurements": 0, "sceneType": room.kind.title()}
+    (folder / f"{scan_id}.txt").write_text("".join(f"{k} = {v}\n" for k, v in meta.items()))
+    if export:
+        _write_export(folder, images, stored, color, depth)
+
+
+def _write_annotated_mesh(folder: Path, scan_id: str, room, mesh, points: np.ndarray, rng) -> None:
+    """``_vh_clean_2.ply``, its ``labels.ply``, the segs file and the aggregation."""
     # ScanNet instance ids differ between scans of a room: number the objects in a fresh random order.
     objs = [o for o in room.objects if o.id]
     order = rng.permutation(len(objs))
@@ -65,44 +86,46 @@ def _write_scan(folder: Path, scan_id: str, room, to_scan: np.ndarray, frames: i
               for o in sorted(objs, key=lambda o: agg_id[o.id])]
     write_json(folder / f"{scan_id}.aggregation.json", {"sceneId": f"scannet.{scan_id}", "appId": "sgprep.sample",
                                                        "segGroups": groups, "segmentsFile": f"scannet.{segs_name}"})
-    color = Camera(COLOR_K, *COLOR_SIZE)
-    depth = color.scaled(*DEPTH_SIZE)
-    poses = np.array([to_scan @ p for p in camera_path(room, frames, rng)])
-    renderer = Renderer(replace(mesh, vertices=points.astype(np.float64)))
+
+
+def _homogeneous(camera: Camera) -> np.ndarray:
+    """The (4, 4) intrinsics ScanNet stores."""
+    k = np.eye(4)
+    k[:3, :3] = camera.K
+    return k
+
+
+def _write_sens(path: Path, renderer: Renderer, color: Camera, depth: Camera, poses, stored, keep: bool,
+                on_frame) -> list[tuple[bytes, np.ndarray]]:
+    """Render every frame into the ``.sens`` file; returns the (JPEG, depth) images when ``keep``."""
     images = []
 
     def stream():
-        for i, pose in enumerate(poses):
+        for pose, pose_on_disk in zip(poses, stored):
             jpeg, d = encode_jpeg(renderer.color(color, pose)), renderer.depth(depth, pose)
-            if export:
+            if keep:
                 images.append((jpeg, d))
-            stored = np.full((4, 4), -np.inf) if invalid_pose and i == frames // 2 else pose
             if on_frame:
                 on_frame()
-            yield stored, jpeg, d
+            yield pose_on_disk, jpeg, d
 
-    k4, d4 = np.eye(4), np.eye(4)
-    k4[:3, :3], d4[:3, :3] = color.K, depth.K
-    header = SensHeader("StructureSensor", k4, np.eye(4), d4, np.eye(4), 2, 1, *COLOR_SIZE, *DEPTH_SIZE, 1000.0, frames)
-    write_sens(folder / f"{scan_id}.sens", header, stream())
-    meta = {"axisAlignment": _mat(invert_rigid(to_scan)), "colorHeight": COLOR_SIZE[1], "colorToDepthExtrinsics":
-            _mat(np.eye(4)), "colorWidth": COLOR_SIZE[0], "depthHeight": DEPTH_SIZE[1], "depthWidth": DEPTH_SIZE[0],
-            "fx_color": f"{color.fx:.6f}", "fx_depth": f"{depth.fx:.6f}", "fy_color": f"{color.fy:.6f}",
-            "fy_depth": f"{depth.fy:.6f}", "mx_color": f"{color.cx:.6f}", "mx_depth": f"{depth.cx:.6f}",
-            "my_color": f"{color.cy:.6f}", "my_depth": f"{depth.cy:.6f}", "numColorFrames": frames,
-            "numDepthFrames": frames, "numIMUmeasurements": 0, "sceneType": room.kind.title()}
-    (folder / f"{scan_id}.txt").write_text("".join(f"{k} = {v}\n" for k, v in meta.items()))
-    if export:  # what ScanNet's SensReader writes with --export_color/depth/poses/intrinsics
-        for sub in ("color", "depth", "pose", "intrinsic"):
-            (folder / sub).mkdir(exist_ok=True)
-        for i, ((jpeg, d), pose) in enumerate(zip(images, poses)):
-            (folder / "color" / f"{i}.jpg").write_bytes(jpeg)
-            (folder / "depth" / f"{i}.png").write_bytes(encode_png(d))
-            stored = np.full((4, 4), -np.inf) if invalid_pose and i == frames // 2 else pose
-            np.savetxt(folder / "pose" / f"{i}.txt", stored, fmt="%f")
-        for name, m in (("intrinsic_color", k4), ("extrinsic_color", np.eye(4)), ("intrinsic_depth", d4),
-                        ("extrinsic_depth", np.eye(4))):
-            np.savetxt(folder / "intrinsic" / f"{name}.txt", m, fmt="%f")
+    header = SensHeader("StructureSensor", _homogeneous(color), np.eye(4), _homogeneous(depth), np.eye(4), 2, 1,
+                        *COLOR_SIZE, *DEPTH_SIZE, 1000.0, len(poses))
+    write_sens(path, header, stream())
+    return images
+
+
+def _write_export(folder: Path, images, stored, color: Camera, depth: Camera) -> None:
+    """What ScanNet's SensReader writes with --export_color/depth/poses/intrinsics."""
+    for sub in ("color", "depth", "pose", "intrinsic"):
+        (folder / sub).mkdir(exist_ok=True)
+    for i, ((jpeg, d), pose) in enumerate(zip(images, stored)):
+        (folder / "color" / f"{i}.jpg").write_bytes(jpeg)
+        (folder / "depth" / f"{i}.png").write_bytes(encode_png(d))
+        np.savetxt(folder / "pose" / f"{i}.txt", pose, fmt="%f")
+    for name, m in (("intrinsic_color", _homogeneous(color)), ("extrinsic_color", np.eye(4)),
+                    ("intrinsic_depth", _homogeneous(depth)), ("extrinsic_depth", np.eye(4))):
+        np.savetxt(folder / "intrinsic" / f"{name}.txt", m, fmt="%f")
 
 
 def write_scannet(out: str | Path, rooms: int = 2, rescans: int = 1, frames: int = 12, seed: int = 0,

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sgprep.ply import write_ply
+from sgprep.io.ply import write_ply
 
 
 def write_sgfusion(folder: Path, scan_id: str, points: np.ndarray, segment: np.ndarray, labels: dict[int, str],

@@ -16,15 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
-#: 3DSSG ``relationships.txt`` (41 predicates); a predicate id is its line index.
-PREDICATES = [
-    "none", "supported by", "left", "right", "front", "behind", "close by", "inside", "bigger than",
-    "smaller than", "higher than", "lower than", "same symmetry as", "same as", "attached to", "standing on",
-    "lying on", "hanging on", "connected to", "leaning against", "part of", "belonging to", "build in",
-    "standing in", "cover", "lying in", "hanging in", "same color", "same material", "same texture",
-    "same shape", "same state", "same object type", "messier than", "cleaner than", "fuller than",
-    "more closed", "more open", "brighter than", "darker than", "more comfortable than",
-]
+from sgprep.datasets.rscan import PREDICATES
+
 STRUCTURE = {"wall", "floor", "ceiling"}
 PREDICATE_IDS = {name: PREDICATES.index(name) for name in ("close by", "higher than", "lower than", "attached to",
                                                             "standing on")}

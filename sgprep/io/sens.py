@@ -26,7 +26,7 @@ from typing import BinaryIO, Iterable
 import numpy as np
 
 from sgprep.errors import DataError
-from sgprep.images import decode_color
+from sgprep.io.images import decode_color
 
 COLOR_COMPRESSION = {-1: "unknown", 0: "raw", 1: "png", 2: "jpeg"}
 DEPTH_COMPRESSION = {-1: "unknown", 0: "raw_ushort", 1: "zlib_ushort", 2: "occi_ushort"}

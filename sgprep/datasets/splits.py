@@ -46,9 +46,8 @@ def _cut(rooms: dict[str, list[str]], share: float, by_scans: bool) -> tuple[lis
 
 
 def rscan_splits(dataset, scheme: str = "resplit") -> dict[str, list[str]]:
-    """Splits of a :class:`~sgprep.rscan.RScan`: scheme ``official``, ``resplit`` or a split folder."""
-    groups = {scene["reference"]: [scene["reference"]] + [s["reference"] for s in scene.get("scans", [])]
-              for scene in dataset.meta}
+    """Splits of a :class:`~sgprep.datasets.rscan.RScan`: scheme ``official``, ``resplit`` or a split folder."""
+    groups = dataset.rooms()
     kind = {scene["reference"]: scene.get("type", "") for scene in dataset.meta}
     if scheme not in ("official", "resplit"):
         return _from_folder(Path(scheme), groups)
@@ -61,7 +60,7 @@ def rscan_splits(dataset, scheme: str = "resplit") -> dict[str, list[str]]:
 
 
 def scannet_splits(dataset, scheme: str = "resplit") -> dict[str, list[str]]:
-    """Splits of a :class:`~sgprep.scannet.ScanNet`; scans not in any official list go to train."""
+    """Splits of a :class:`~sgprep.datasets.scannet.ScanNet`; scans not in any official list go to train."""
     rooms = dataset.rooms()
     if scheme not in ("official", "resplit"):
         return _from_folder(Path(scheme), {s: [s] for scans in rooms.values() for s in scans})
@@ -92,3 +91,12 @@ def _from_folder(folder: Path, groups: dict[str, list[str]]) -> dict[str, list[s
             raise DataError(path, f"lists unknown scan ids {unknown[:3]}", "use ids of this dataset")
         out[name] = sorted({s for i in ids for s in groups.get(i, [i])})
     return out
+
+
+def scans_of_split(dataset, split: str, scheme: str) -> tuple[dict[str, list[str]], list[str]]:
+    """(the splits of ``dataset`` under ``scheme``, the scans of ``split`` in dataset order; ``all``
+    selects every scan)."""
+    splits = dataset.splits(scheme)
+    every = dataset.scan_ids()
+    wanted = set(every) if split == "all" else set(splits[split])
+    return splits, [s for s in every if s in wanted]

@@ -10,7 +10,6 @@ epoch whatever the worker count. torch is only needed here (``pip install sgprep
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 
@@ -18,10 +17,14 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from sgprep.errors import DataError
+from sgprep.graphs.io import read_rows
+from sgprep.train.candidates import negatives, stable_seed
 
-
-def _stable_int(*parts) -> int:
-    return int.from_bytes(hashlib.sha256("/".join(map(str, parts)).encode()).digest()[:8], "little")
+try:
+    import torch
+    from torch.utils.data import Dataset, IterableDataset, get_worker_info
+except ImportError as err:
+    raise ImportError("sgprep.train.data needs torch: pip install 'sgprep[train]'") from err
 
 
 class ShardIndex:
@@ -40,9 +43,10 @@ class ShardIndex:
         self.room_of = self._rooms()
 
     def _rooms(self) -> dict[str, str]:
-        table = pq.read_table(self.out / self.dataset / "correspondences", columns=None).to_pylist()
-        key = "reference_id" if self.dataset == "3rscan" else "room_id"
-        return {r["scan_id"]: r[key] for r in table}
+        """Scan → room, from ``correspondences``: the reference scan where there is one, else the room."""
+        table = pq.read_table(self.out / self.dataset / "correspondences")
+        key = "reference_id" if "reference_id" in table.column_names else "room_id"
+        return dict(zip(table.column("scan_id").to_pylist(), table.column(key).to_pylist()))
 
     def split_scans(self, split: str) -> list[str]:
         wanted = set(self.scans) if split == "all" else set(self.splits[split])
@@ -66,12 +70,9 @@ def load_graphs(out: Path, dataset: str, scan_ids: list[str], resolution: int = 
     """
     graphs = {}
     for scan_id in scan_ids:
-        path = Path(out) / dataset / "nodes" / f"part-{scan_id}.parquet"
-        if not path.is_file():
-            raise DataError(path, "is missing", f"run `sgprep graphs --dataset {dataset}` first")
-        nodes = pq.read_table(path).to_pylist()
-        points = {r["node_id"]: np.asarray(r[f"points_{resolution}"], np.float32).reshape(-1, 3) for r in
-                  pq.read_table(Path(out) / dataset / "node_points" / f"part-{scan_id}.parquet").to_pylist()}
+        nodes = read_rows(out, dataset, "nodes", scan_id)
+        points = {r["node_id"]: np.asarray(r[f"points_{resolution}"], np.float32).reshape(-1, 3)
+                  for r in read_rows(out, dataset, "node_points", scan_id)}
         pts = np.stack([points[n["node_id"]] for n in nodes])
         views_path = Path(out) / dataset / "object_views" / f"part-{scan_id}.parquet"
         views = {r["object_id"]: r["views"] for r in pq.read_table(views_path).to_pylist()} if views_path.is_file() \
@@ -122,18 +123,13 @@ class _Frames:
         return [self._item(scan_id, r, feats.get(r["frame_idx"])) for r in rows]
 
     def _item(self, scan_id: str, row: dict, feats) -> dict:
-        import torch
-
         room = self.index.room_of[scan_id]
         others = [s for s in self.rooms[room] if s != scan_id]
-        pick = _stable_int(self.seed, scan_id, row["frame_idx"])
-        foreign = [s for s in self.scans if self.index.room_of[s] != room]
-        rng = np.random.default_rng(pick)
-        negatives = [foreign[i] for i in rng.permutation(len(foreign))[: self.candidates - 1]]
+        pick = stable_seed(self.seed, scan_id, row["frame_idx"])
         item = {"scan_id": scan_id, "frame_idx": row["frame_idx"],
                 "patch_labels": torch.tensor(row["labels"], dtype=torch.int64),
                 "temporal_scan": others[pick % len(others)] if others else None,
-                "candidates": [scan_id] + negatives}
+                "candidates": [scan_id] + negatives(self.scans, self.index.room_of, room, self.candidates - 1, pick)}
         if "labels_reference" in row:
             item["labels_reference"] = torch.tensor(row["labels_reference"], dtype=torch.int64)
         if feats is not None:
@@ -141,59 +137,40 @@ class _Frames:
         return item
 
 
-def _torch_base(kind: str):
-    try:
-        from torch.utils import data
-    except ImportError as err:
-        raise ImportError("sgprep.data needs torch: pip install 'sgprep[train]'") from err
-    return getattr(data, kind)
+class FrameDataset(_Frames, IterableDataset):
+    """Iterable dataset of query frames (module docstring); arguments as :class:`_Frames`. Each
+    DataLoader worker reads a disjoint set of this rank's shards."""
+
+    def __iter__(self):
+        info = get_worker_info()
+        scans = self.mine if info is None else self.mine[info.id::info.num_workers]
+        for scan_id in scans:
+            yield from self._read(scan_id)
 
 
-def FrameDataset(*args, **kwargs):  # noqa: N802 - a class factory, so that importing sgprep needs no torch
-    """Iterable dataset of query frames (see module docstring); arguments as :class:`_Frames`."""
-    base = _torch_base("IterableDataset")
-
-    class _Iterable(_Frames, base):
-        def __iter__(self):
-            from torch.utils.data import get_worker_info
-
-            info = get_worker_info()
-            scans = self.mine if info is None else self.mine[info.id::info.num_workers]
-            for scan_id in scans:
-                yield from self._read(scan_id)
-
-    return _Iterable(*args, **kwargs)
-
-
-def FrameMapDataset(*args, **kwargs):  # noqa: N802
+class FrameMapDataset(_Frames, Dataset):
     """Map-style dataset of the same items (frames of this rank's shards, in scan order)."""
-    base = _torch_base("Dataset")
 
-    class _Map(_Frames, base):
-        def __init__(self, *a, **k):
-            super().__init__(*a, **k)
-            self._rows = [(s, i) for s in self.mine
-                          for i in range(pq.ParquetFile(self.index.shard("patches", s)).metadata.num_rows)]
-            self._cache: tuple[str, list] | None = None
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._rows = [(s, i) for s in self.mine
+                      for i in range(pq.ParquetFile(self.index.shard("patches", s)).metadata.num_rows)]
+        self._cache: tuple[str, list] | None = None
 
-        def __len__(self):
-            return len(self._rows)
+    def __len__(self):
+        return len(self._rows)
 
-        def __getitem__(self, k):
-            scan_id, i = self._rows[k]
-            if self._cache is None or self._cache[0] != scan_id:
-                self._cache = (scan_id, self._read(scan_id))
-            return self._cache[1][i]
-
-    return _Map(*args, **kwargs)
+    def __getitem__(self, k):
+        scan_id, i = self._rows[k]
+        if self._cache is None or self._cache[0] != scan_id:
+            self._cache = (scan_id, self._read(scan_id))
+        return self._cache[1][i]
 
 
 def collate(items: list[dict], graphs: dict[str, dict] | None = None) -> dict:
     """Stack tensors, keep strings and scan lists as lists; with ``graphs`` (from :func:`load_graphs`),
     add ``graphs``: scan id → torch tensors of every scan the batch refers to (targets, temporal
     counterparts, candidates). Use ``functools.partial(collate, graphs=...)`` as ``collate_fn``."""
-    import torch
-
     out = {}
     for key in items[0]:
         values = [it[key] for it in items]

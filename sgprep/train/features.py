@@ -13,9 +13,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pyarrow as pa
+import pyarrow.parquet as pq
 
 from sgprep.config import Config
-from sgprep.shards import write_shard
+from sgprep.datasets import open_dataset
+from sgprep.store.schemas import patch_feature_schema, view_feature_schema
+from sgprep.store.shards import write_shard
 
 CELLS = 4
 DIMS = 3 * CELLS * CELLS + 3
@@ -31,13 +34,17 @@ def patch_descriptors(rgb: np.ndarray, rows: int, cols: int) -> np.ndarray:
     return np.concatenate([cells, std], 1).astype(np.float32)
 
 
+def _projected_rgb(frame, cfg: Config) -> np.ndarray:
+    """The frame's colour image at the resolution ``project`` labelled it at (stored orientation)."""
+    rgb = frame.color()
+    if cfg.project.resolution is not None:
+        rgb = cv2.resize(rgb, tuple(cfg.project.resolution), interpolation=cv2.INTER_AREA)
+    return rgb
+
+
 def write_patch_features(cfg: Config, scan_ids: list[str]) -> Path:
     """``OUT/<dataset>/patch_features/part-<scan>.parquet`` for the frames ``project`` kept."""
-    import pyarrow.parquet as pq
-
-    from sgprep.pipeline import open_dataset
-
-    ds = open_dataset(cfg)
+    ds = open_dataset(cfg.dataset, cfg.root)
     rows, cols = cfg.project.patch_grid
     folder = Path(cfg.out) / cfg.dataset / "patch_features"
     for scan_id in scan_ids:
@@ -46,13 +53,10 @@ def write_patch_features(cfg: Config, scan_ids: list[str]) -> Path:
         frames, feats = [], []
         for frame in ds.scan(scan_id).frames():
             if frame.index in kept:
-                rgb = frame.color()
-                if cfg.project.resolution is not None:
-                    rgb = cv2.resize(rgb, tuple(cfg.project.resolution), interpolation=cv2.INTER_AREA)
                 frames.append(frame.index)
-                feats.append(patch_descriptors(rgb, rows, cols).reshape(-1))
-        table = pa.table({"scan_id": [scan_id] * len(frames), "frame_idx": pa.array(frames, pa.int32()),
-                          "features": pa.array(feats, pa.list_(pa.float32(), rows * cols * DIMS))})
+                feats.append(patch_descriptors(_projected_rgb(frame, cfg), rows, cols).reshape(-1))
+        table = pa.table({"scan_id": [scan_id] * len(frames), "frame_idx": frames, "features": feats},
+                         patch_feature_schema(rows * cols * DIMS))
         write_shard(table, folder / f"part-{scan_id}.parquet", {"descriptor": "sgprep builtin v1", "dims": DIMS})
     return folder
 
@@ -70,11 +74,7 @@ def view_descriptor(rgb: np.ndarray, crops) -> np.ndarray:
 def write_view_features(cfg: Config, scan_ids: list[str]) -> Path:
     """``OUT/<dataset>/object_view_features/part-<scan>.parquet``: per object, the mean descriptor of
     its top-K views' multi-level crops (the image modality I; objects never seen get no row)."""
-    import pyarrow.parquet as pq
-
-    from sgprep.pipeline import open_dataset
-
-    ds = open_dataset(cfg)
+    ds = open_dataset(cfg.dataset, cfg.root)
     folder = Path(cfg.out) / cfg.dataset / "object_view_features"
     for scan_id in scan_ids:
         views = pq.read_table(Path(cfg.out) / cfg.dataset / "object_views" / f"part-{scan_id}.parquet").to_pylist()
@@ -86,14 +86,11 @@ def write_view_features(cfg: Config, scan_ids: list[str]) -> Path:
         for frame in ds.scan(scan_id).frames():
             if frame.index not in wanted:
                 continue
-            rgb = frame.color()
-            if cfg.project.resolution is not None:
-                rgb = cv2.resize(rgb, tuple(cfg.project.resolution), interpolation=cv2.INTER_AREA)
+            rgb = _projected_rgb(frame, cfg)
             for oid, crops in wanted[frame.index]:
                 per_object.setdefault(oid, []).append(view_descriptor(rgb, crops))
         ids = sorted(per_object)
-        table = pa.table({"scan_id": [scan_id] * len(ids), "object_id": pa.array(ids, pa.uint16()),
-                          "features": pa.array([np.mean(per_object[i], 0) for i in ids],
-                                               pa.list_(pa.float32(), 3 * CELLS * CELLS))})
+        table = pa.table({"scan_id": [scan_id] * len(ids), "object_id": ids,
+                          "features": [np.mean(per_object[i], 0) for i in ids]}, view_feature_schema(3 * CELLS * CELLS))
         write_shard(table, folder / f"part-{scan_id}.parquet", {"descriptor": "sgprep builtin view v1"})
     return folder

@@ -1,7 +1,7 @@
 """An exact CPU z-buffer (numba): triangles rasterized at pixel centres, perspective-correct depth.
 
 It samples exactly the points a ray caster shoots its rays through (pixel (u, v) ↔ ``K⁻¹ (u, v, 1)``,
-see :mod:`sgprep.geometry`), so it returns the same first-hit triangle as Embree everywhere except
+see :mod:`sgprep.geometry.camera`), so it returns the same first-hit triangle as Embree everywhere except
 on shared triangle edges, where the two break ties differently. Triangles crossing the near plane
 are clipped, triangles outside the image culled. Rows are split into bands that run in parallel.
 """

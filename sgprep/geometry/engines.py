@@ -11,18 +11,18 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from sgprep.geometry import Camera
+from sgprep.geometry.camera import Camera
 
 ENGINES = ("zbuffer", "embree")
 
 
 class ZBufferEngine:
-    """The numba z-buffer of :mod:`sgprep.raster` (threads: numba's, set with ``numba.set_num_threads``)."""
+    """The numba z-buffer of :mod:`sgprep.geometry.raster` (threads: numba's, set with ``numba.set_num_threads``)."""
 
     name = "zbuffer"
 
     def __init__(self, points: np.ndarray, faces: np.ndarray, threads: int = 1):
-        from sgprep import raster
+        from sgprep.geometry import raster
 
         self._raster = raster
         self.points = np.ascontiguousarray(points, np.float64)

@@ -19,13 +19,16 @@ from typing import Iterator
 
 import numpy as np
 
+from sgprep.datasets.base import ObjectChanges, Relationship, RigidChange
+from sgprep.datasets.frames import Frame
+from sgprep.datasets.splits import rscan_splits
 from sgprep.errors import DataError
-from sgprep.frames import Frame
-from sgprep.geometry import Camera, invert_rigid, matrix_from_column_major
-from sgprep.images import decode_color, decode_pgm16
-from sgprep.obj import read_obj
-from sgprep.ply import read_ply
-from sgprep.text import load_json, parse_key_values, parse_matrix, parse_pose
+from sgprep.geometry.camera import Camera
+from sgprep.geometry.transforms import matrix_from_column_major
+from sgprep.io.images import decode_color, decode_pgm16
+from sgprep.io.obj import read_obj
+from sgprep.io.ply import read_ply
+from sgprep.io.text import load_json, parse_key_values, parse_matrix, parse_pose
 
 META_FILE = "3RScan.json"
 OBJECTS_FILE = "objects.json"
@@ -48,7 +51,16 @@ LABEL_PROPERTIES = [("x", "float"), ("y", "float"), ("z", "float"), ("red", "uch
 FRAME_RE = re.compile(r"^frame-(\d{6})\.(color\.jpg|depth\.pgm|pose\.txt)$")
 _REDOWNLOAD = "re-download it from the 3RScan/3DSSG release"
 
-
+#: 3DSSG ``relationships.txt`` (41 predicates); a predicate id is its line index. ScanNet's derived
+#: relations use the same ids.
+PREDICATES = [
+    "none", "supported by", "left", "right", "front", "behind", "close by", "inside", "bigger than",
+    "smaller than", "higher than", "lower than", "same symmetry as", "same as", "attached to", "standing on",
+    "lying on", "hanging on", "connected to", "leaning against", "part of", "belonging to", "build in",
+    "standing in", "cover", "lying in", "hanging in", "same color", "same material", "same texture",
+    "same shape", "same state", "same object type", "messier than", "cleaner than", "fuller than",
+    "more closed", "more open", "brighter than", "darker than", "more comfortable than",
+]
 
 
 @dataclass(frozen=True)
@@ -86,35 +98,6 @@ class ObjectRecord:
     rio27: int
     attributes: dict[str, list[str]] = field(default_factory=dict)
     affordances: list[str] = field(default_factory=list)
-
-
-@dataclass(frozen=True)
-class Relationship:
-    """One ``relationships.json`` entry: ``subject`` —predicate→ ``object`` (instance ids)."""
-
-    subject: int
-    object: int
-    predicate: int
-    name: str
-
-
-@dataclass(frozen=True)
-class RigidChange:
-    """An object that moved rigidly between the reference scan and a rescan.
-
-    ``reference_to_rescan`` is the matrix stored in ``3RScan.json`` (column-major there); it maps the
-    object's points in the reference scan onto the moved object, both in the reference scan's frame.
-    ``rescan_to_reference`` is its inverse, what aligning a rescan object back needs.
-    """
-
-    instance_reference: int
-    instance_rescan: int
-    symmetry: int
-    reference_to_rescan: np.ndarray
-
-    @property
-    def rescan_to_reference(self) -> np.ndarray:
-        return invert_rigid(self.reference_to_rescan)
 
 
 @dataclass(frozen=True)
@@ -179,6 +162,10 @@ class Sequence:
 class RScan:
     """A 3RScan (+3DSSG) dataset root. Parses the dataset-level JSON files once, on first use."""
 
+    name = "3rscan"
+    sideways = True
+    has_reference = True
+
     def __init__(self, root: str | Path):
         self.root = Path(root)
         if not self.root.is_dir():
@@ -206,6 +193,10 @@ class RScan:
     def _objects(self) -> dict[str, list[dict]]:
         path = self.root / OBJECTS_FILE
         return {s["scan"]: s["objects"] for s in load_json(path)["scans"]}
+
+    def object_entries(self, scan_id: str) -> list[dict] | None:
+        """The raw ``objects.json`` entries of a scan (string scalars unparsed); None if it has none."""
+        return self._objects.get(scan_id)
 
     @cached_property
     def _relationships(self) -> dict[str, list]:
@@ -241,6 +232,22 @@ class RScan:
 
     def references(self) -> list[str]:
         return [scene["reference"] for scene in self.meta]
+
+    def rooms(self) -> dict[str, list[str]]:
+        """Reference scan id → the reference followed by its rescans (a room is one reference)."""
+        return {scene["reference"]: [scene["reference"]] + [s["reference"] for s in scene.get("scans", [])]
+                for scene in self.meta}
+
+    def splits(self, scheme: str = "resplit") -> dict[str, list[str]]:
+        return rscan_splits(self, scheme)
+
+    def attribute_words(self, scan_ids: list[str]) -> set[str]:
+        return {w for s in scan_ids for obj in self.scan(s).objects().values()
+                for values in obj.attributes.values() for w in values}
+
+    def label_nyu40(self) -> dict[str, int]:
+        """From the optional mapping CSV; empty without it."""
+        return {label: nyu for label, nyu, _, _ in (self.class_mapping or {}).values()}
 
     def scan(self, scan_id: str) -> RScanScan:
         if scan_id not in self._scan_meta:
@@ -279,6 +286,14 @@ class RScanScan:
         return self._scene["reference"]
 
     @property
+    def room_id(self) -> str:
+        """A room is a reference scan and its rescans."""
+        return self.reference_id
+
+    def reference(self) -> RScanScan:
+        return self if self.is_reference else self.dataset.scan(self.reference_id)
+
+    @property
     def is_reference(self) -> bool:
         return self._rescan is None
 
@@ -309,6 +324,13 @@ class RScanScan:
     def removed(self) -> set[int]:
         return {int(i) for i in (self._rescan or {}).get("removed", [])}
 
+    def changes(self) -> ObjectChanges:
+        return ObjectChanges(tuple(self.rigid), frozenset(self.nonrigid), frozenset(self.removed))
+
+    def axis_alignment(self) -> np.ndarray:
+        """Identity: 3RScan meshes are gravity-aligned (+Z up) as stored."""
+        return np.eye(4)
+
     # -- geometry and annotation ---------------------------------------------------------------
     def mesh(self) -> LabeledMesh:
         path = self.path(LABELS_FILE)
@@ -332,10 +354,14 @@ class RScanScan:
         """``semseg.v2.json`` segGroups, as stored (``id``, ``objectId``, ``label``, ``segments``, ``obb``…)."""
         return load_json(self.path(SEMSEG_FILE))["segGroups"]
 
+    def object_boxes(self) -> dict[int, dict]:
+        """The annotated ``obb`` of every segGroup that has one, by instance id."""
+        return {int(group["id"]): group["obb"] for group in self.seg_groups() if "obb" in group}
+
     def objects(self) -> dict[int, ObjectRecord]:
         """``objects.json`` entries of this scan by instance id."""
         path = self.dataset.root / OBJECTS_FILE
-        records = self.dataset._objects.get(self.scan_id)
+        records = self.dataset.object_entries(self.scan_id)
         if records is None:
             raise DataError(path, f"has no entry for scan {self.scan_id}", _REDOWNLOAD)
         out = {}
@@ -377,6 +403,11 @@ class RScanScan:
             raise DataError(path, f"lacks the key {err}", "re-download sequence.zip") from None
         except ValueError as err:
             raise DataError(path, f"has a non-numeric value ({err})", "re-download sequence.zip") from None
+
+    def cameras(self) -> tuple[Camera, Camera]:
+        """(colour, depth) cameras of the raw sideways frames, from ``_info.txt``."""
+        info = self.info()
+        return info.color_camera, info.depth_camera
 
     def frame_indices(self) -> list[int]:
         """Indices of the frames that have a pose file, ascending (gaps are possible in bad data)."""

@@ -22,13 +22,16 @@ from typing import Iterator
 
 import numpy as np
 
+from sgprep.datasets.base import ObjectChanges
+from sgprep.datasets.frames import Frame
+from sgprep.datasets.rscan import PREDICATES
+from sgprep.datasets.splits import scannet_splits
 from sgprep.errors import DataError
-from sgprep.frames import Frame
-from sgprep.geometry import Camera
-from sgprep.images import decode_color, decode_png16
-from sgprep.ply import read_ply
-from sgprep.text import load_json, parse_key_values, parse_matrix, parse_pose
-from sgprep.sens import SensFile
+from sgprep.geometry.camera import Camera
+from sgprep.io.images import decode_color, decode_png16
+from sgprep.io.ply import read_ply
+from sgprep.io.sens import SensFile
+from sgprep.io.text import load_json, parse_key_values, parse_matrix, parse_pose
 
 LABEL_MAP_FILE = "scannetv2-labels.combined.tsv"
 SCAN_RE = re.compile(r"^scene(\d{4})_(\d{2})$")
@@ -68,6 +71,12 @@ class ScanNetObject:
 class ScanNet:
     """A ScanNet v2 root (``scans/`` plus the label TSV)."""
 
+    name = "scannet"
+    sideways = False
+    has_reference = False
+    #: ScanNet annotates no relations; the derived ones use 3DSSG's predicate ids
+    predicates = PREDICATES
+
     def __init__(self, root: str | Path):
         self.root = Path(root)
         if not (self.root / "scans").is_dir():
@@ -94,6 +103,17 @@ class ScanNet:
         for s in self.scan_ids():
             out.setdefault(s[:9], []).append(s)
         return out
+
+    def splits(self, scheme: str = "resplit") -> dict[str, list[str]]:
+        return scannet_splits(self, scheme)
+
+    def attribute_words(self, scan_ids: list[str]) -> set[str]:
+        """ScanNet annotates no attributes."""
+        return set()
+
+    def label_nyu40(self) -> dict[str, int]:
+        """From the label TSV (``nyu40id``; empty = 0)."""
+        return {k: int(r["nyu40id"] or 0) for k, r in self.label_map.items()}
 
     def split(self, name: str) -> list[str] | None:
         """Scan ids of ``scannetv2_<name>.txt`` (train/val/test) at the root, or None if absent."""
@@ -163,6 +183,27 @@ class ScanNetScan:
         if not path.is_file():
             raise DataError(path, "is missing", _REDOWNLOAD)
         return parse_key_values(path, path.read_text())
+
+    @property
+    def to_reference(self) -> None:
+        """None: the scans of a ScanNet room share no frame."""
+        return None
+
+    def reference(self) -> None:
+        """None: ScanNet has no reference scans."""
+        return None
+
+    def changes(self) -> ObjectChanges:
+        """None known: the scans of a room share no instance ids."""
+        return ObjectChanges()
+
+    def relationships(self) -> None:
+        """None: ScanNet annotates no relations (``sgprep graphs`` derives them geometrically)."""
+        return None
+
+    def object_boxes(self) -> dict[int, dict]:
+        """Empty: ScanNet annotates no oriented boxes."""
+        return {}
 
     def axis_alignment(self) -> np.ndarray:
         """(4, 4) row-major ``axisAlignment`` (identity when absent). Apply to mesh and poses alike, or to neither."""

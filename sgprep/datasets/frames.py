@@ -7,7 +7,8 @@ from typing import Protocol
 
 import numpy as np
 
-from sgprep.geometry import RAW_TO_UPRIGHT, Camera, rigid_problem
+from sgprep.geometry.camera import RAW_TO_UPRIGHT, Camera, rotate_image_cw
+from sgprep.geometry.transforms import rigid_problem
 
 
 class FrameSource(Protocol):
@@ -50,13 +51,13 @@ class Frame:
     def color(self) -> np.ndarray:
         """(H, W, 3) uint8 RGB."""
         img = self.source.color(self.index)
-        return np.ascontiguousarray(np.rot90(img, -1)) if self.turned else img
+        return rotate_image_cw(img) if self.turned else img
 
     def depth(self) -> np.ndarray:
         """(h, w) uint16 depth in 1/``depth_shift`` metres (millimetres in both datasets), registered
         to colour; 0 = no measurement."""
         img = self.source.depth(self.index)
-        return np.ascontiguousarray(np.rot90(img, -1)) if self.turned else img
+        return rotate_image_cw(img) if self.turned else img
 
     def depth_m(self) -> np.ndarray:
         """(h, w) float32 depth in metres; 0 = no measurement."""

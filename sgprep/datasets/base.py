@@ -1,0 +1,164 @@
+"""The one interface every dataset offers the stages: :class:`Dataset` and :class:`Scan`.
+
+A stage never asks which dataset it has. What differs between 3RScan and ScanNet is stated as a
+fact of the dataset (:attr:`Dataset.sideways`, :attr:`Dataset.has_reference`) or answered by a
+method (``scan.relationships()`` is ``None`` where relations are not annotated), and implemented
+in :mod:`sgprep.datasets.rscan` and :mod:`sgprep.datasets.scannet`. ``sgprep.datasets.open_dataset``
+is the only place that maps a dataset name to its reader.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import ClassVar, Iterator, Protocol, runtime_checkable
+
+import numpy as np
+
+from sgprep.datasets.frames import Frame
+from sgprep.geometry.camera import Camera
+from sgprep.geometry.transforms import invert_rigid
+
+
+class InstanceMesh(Protocol):
+    """An annotated scan mesh in the scan's own frame, metres.
+
+    Attributes:
+        points: (V, 3) float64.  faces: (F, 3) int32.  colors: (V, 3) uint8 RGB.
+        instance: (V,) uint16 instance id (0 = unannotated).  nyu40: (V,) NYU40 class id.
+    """
+
+    points: np.ndarray
+    faces: np.ndarray
+    colors: np.ndarray
+    instance: np.ndarray
+    nyu40: np.ndarray
+
+
+class ObjectInfo(Protocol):
+    """An annotated object: instance ``id``, raw ``label`` and its NYU40 class."""
+
+    id: int
+    label: str
+    nyu40: int
+
+
+@dataclass(frozen=True)
+class Relationship:
+    """One annotated relation: ``subject`` —predicate→ ``object`` (instance ids); the predicate id
+    is its line in ``relationships.txt``."""
+
+    subject: int
+    object: int
+    predicate: int
+    name: str
+
+
+@dataclass(frozen=True)
+class RigidChange:
+    """An object that moved rigidly between the reference scan and a rescan.
+
+    ``reference_to_rescan`` is the matrix stored in ``3RScan.json`` (column-major there); it maps the
+    object's points in the reference scan onto the moved object, both in the reference scan's frame.
+    ``rescan_to_reference`` is its inverse, what aligning a rescan object back needs.
+    """
+
+    instance_reference: int
+    instance_rescan: int
+    symmetry: int
+    reference_to_rescan: np.ndarray
+
+    @property
+    def rescan_to_reference(self) -> np.ndarray:
+        return invert_rigid(self.reference_to_rescan)
+
+
+@dataclass(frozen=True)
+class ObjectChanges:
+    """How a scan's objects differ from its reference scan's: empty for a reference scan, and for
+    datasets whose scans share no instance ids."""
+
+    rigid: tuple[RigidChange, ...] = ()
+    nonrigid: frozenset[int] = frozenset()
+    removed: frozenset[int] = frozenset()
+
+
+@runtime_checkable
+class Scan(Protocol):
+    """One scan: the only way a stage reaches its files (docs/architecture.md)."""
+
+    dataset: Dataset
+    scan_id: str
+    folder: Path
+
+    @property
+    def room_id(self) -> str:
+        """Shared by every scan of the same room (3RScan: the reference scan id; ScanNet: sceneXXXX)."""
+
+    @property
+    def to_reference(self) -> np.ndarray | None:
+        """(4, 4) this scan's frame → its reference scan's frame; None when unknown or not defined."""
+
+    def cameras(self) -> tuple[Camera, Camera]:
+        """(colour, depth) cameras of the frames as stored (3RScan: sideways)."""
+
+    def frames(self) -> Iterator[Frame]:
+        """The posed RGB-D frames, streamed in index order."""
+
+    def mesh(self) -> InstanceMesh:
+        """The annotated mesh."""
+
+    def objects(self) -> dict[int, ObjectInfo]:
+        """Annotated objects by instance id."""
+
+    def relationships(self) -> list[Relationship] | None:
+        """Annotated relations; None where the dataset annotates none (graphs derive them)."""
+
+    def object_boxes(self) -> dict[int, dict]:
+        """Annotated oriented boxes by instance id (3RScan ``semseg`` ``obb``); empty where none."""
+
+    def axis_alignment(self) -> np.ndarray:
+        """(4, 4) scan frame → gravity-aligned room axes (+Z up)."""
+
+    def reference(self) -> Scan | None:
+        """The reference scan of this scan's room (itself for a reference); None where the dataset
+        has no reference scans."""
+
+    def changes(self) -> ObjectChanges:
+        """What changed between :meth:`reference` and this scan."""
+
+
+@runtime_checkable
+class Dataset(Protocol):
+    """A dataset root and the facts about its layout that shape the products."""
+
+    #: dataset name as on the command line
+    name: ClassVar[str]
+    #: frames are stored rotated 90° from upright (3RScan's raw sensor orientation)
+    sideways: ClassVar[bool]
+    #: the scans of a room are rescans of one reference scan, registered to its frame and sharing
+    #: its instance ids (3RScan); otherwise they share neither (ScanNet)
+    has_reference: ClassVar[bool]
+    root: Path
+
+    def scan_ids(self) -> list[str]:
+        """Every scan id, in dataset order."""
+
+    def scan(self, scan_id: str) -> Scan:
+        """The accessor of one scan; DataError for an unknown id."""
+
+    def rooms(self) -> dict[str, list[str]]:
+        """Room id → its scan ids."""
+
+    def splits(self, scheme: str) -> dict[str, list[str]]:
+        """``train``/``val``/``test`` scan ids under a split scheme (:mod:`sgprep.datasets.splits`)."""
+
+    @property
+    def predicates(self) -> list[str]:
+        """Relation predicates; a predicate id is its index."""
+
+    def attribute_words(self, scan_ids: list[str]) -> set[str]:
+        """Every attribute word of the objects of these scans (empty where none are annotated)."""
+
+    def label_nyu40(self) -> dict[str, int]:
+        """Raw object label → NYU40 class id."""

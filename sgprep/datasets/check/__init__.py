@@ -1,0 +1,24 @@
+"""``sgprep check``: validate a dataset before any long job, reporting every problem with its file.
+
+One checker per dataset (:mod:`.rscan`, :mod:`.scannet`); :func:`check_dataset` picks it by name.
+The CLI exits non-zero unless the report is clean.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable
+
+from sgprep.datasets.check.report import Finding, Report
+from sgprep.datasets.check.rscan import check_rscan
+from sgprep.datasets.check.scannet import check_scannet
+
+CHECKERS = {"3rscan": check_rscan, "scannet": check_scannet}
+
+
+def check_dataset(name: str, root: str | Path, on_scan: Callable[[str], None] | None = None) -> Report:
+    """Check the ``name`` dataset under ``root``; ``on_scan(scan_id)`` after each scan."""
+    return CHECKERS[name](root, on_scan)
+
+
+__all__ = ["CHECKERS", "Finding", "Report", "check_dataset", "check_rscan", "check_scannet"]

@@ -1,0 +1,121 @@
+"""``sgprep check`` for ScanNet v2: label TSV, every scan's files, ``.sens`` integrity, annotation invariants."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable, Iterator
+
+import numpy as np
+
+from sgprep.datasets.check.report import Collector, Report, frames_text
+from sgprep.datasets.scannet import ScanNet, ScanNetScan
+from sgprep.errors import DataError
+from sgprep.geometry.transforms import rigid_problem
+from sgprep.io.text import load_json
+
+
+def check_scannet(root: str | Path, on_scan: Callable[[str], None] | None = None) -> Report:
+    """Check a ScanNet root: label TSV, every scan's files, ``.sens`` integrity and annotation invariants."""
+    report = Report("scannet", str(root))
+    c = Collector(report)
+    try:
+        ds = ScanNet(root)
+    except DataError as err:
+        c.add("missing-file", err.path, err.problem, err.fix)
+        return report
+    if c.run("labels", lambda: ds.label_map) is None:
+        return report
+    for scan_id in ds.scan_ids():
+        report.scans += 1
+        _check_scannet_scan(ds.scan(scan_id), c)
+        if on_scan:
+            on_scan(scan_id)
+    if not report.scans:
+        c.add("missing-file", ds.root / "scans", "holds no sceneXXXX_YY folders", "download the scans")
+    return report
+
+
+def _required(scan: ScanNetScan) -> Iterator[Path]:
+    for suffix in (".txt", "_vh_clean_2.ply", "_vh_clean_2.labels.ply", "_vh_clean_2.0.010000.segs.json",
+                   ".aggregation.json"):
+        yield scan.path(suffix)
+
+
+def _check_scannet_scan(scan: ScanNetScan, c: Collector) -> None:
+    for path in _required(scan):
+        if not path.is_file():
+            c.add("missing-file", path, "is missing", "re-download it with ScanNet's download script")
+    if not scan.has_sens and not scan.has_export:
+        c.add("missing-file", scan.path(".sens"), "is missing and there is no SensReader export", "download the .sens")
+    else:
+        c.run("frames", lambda: _check_scannet_frames(scan, c))
+    if all(p.is_file() for p in _required(scan)):
+        c.run("mesh", lambda: _check_scannet_annotation(scan, c))
+
+
+def _check_scannet_frames(scan: ScanNetScan, c: Collector) -> None:
+    meta = scan.meta()
+    where = scan.path(".sens") if scan.has_sens else scan.folder / "pose"
+    indices = scan.frame_indices()
+    color_cam, depth_cam = scan.cameras()
+    if scan.has_sens:
+        h = scan.sens.header
+        if (str(h.color_width), str(h.color_height)) != (meta.get("colorWidth"), meta.get("colorHeight")):
+            c.add("frames", where, f"colour size {h.color_width}×{h.color_height} differs from {scan.path('.txt').name}",
+                  "use the .sens and .txt of the same scan")
+        if meta.get("numColorFrames") not in (None, str(h.num_frames)):
+            c.add("frames", where, f"holds {h.num_frames} frames, {scan.path('.txt').name} says "
+                  f"{meta['numColorFrames']}", "re-download the .sens")
+    else:
+        gaps = sorted(set(range(indices[-1] + 1)) - set(indices)) if indices else []
+        if gaps:
+            c.add("frame-gap", where, f"missing frame(s) {frames_text(gaps)}", "re-export the frames with SensReader")
+        for sub, ext in (("color", "jpg"), ("depth", "png")):
+            absent = [i for i in indices if not (scan.folder / sub / f"{i}.{ext}").is_file()]
+            if absent:
+                c.add("frames", scan.folder / sub, f"lacks frame(s) {frames_text(absent)}", "re-export with SensReader")
+    bad = [i for i in indices if rigid_problem(scan.pose(i))]
+    if bad:
+        c.add("pose", where, f"frame(s) {frames_text(bad)} have unusable (NaN/inf or non-rigid) poses",
+              "these frames will be skipped (known in real ScanNet scans)")
+    if indices:
+        frame = next(scan.frames())
+        color = frame.color()
+        if color.shape[:2] != (color_cam.height, color_cam.width):
+            c.add("frames", where, f"colour images are {color.shape[1]}×{color.shape[0]}, expected "
+                  f"{color_cam.width}×{color_cam.height}", "re-download the .sens")
+        if frame.depth().shape != (depth_cam.height, depth_cam.width):
+            c.add("frames", where, "depth images do not match the depth size", "re-download the .sens")
+
+
+def _check_scannet_annotation(scan: ScanNetScan, c: Collector) -> None:
+    agg_path = scan.path(".aggregation.json")
+    groups = load_json(agg_path)["segGroups"]
+    owner: dict[int, int] = {}
+    for g in groups:
+        if int(g["id"]) != int(g["objectId"]):
+            c.add("aggregation", agg_path, f"segGroup id {g['id']} has objectId {g['objectId']}", "they must agree")
+        for s in g["segments"]:
+            if s in owner:
+                c.add("aggregation", agg_path, f"segment {s} belongs to objects {owner[s]} and {g['objectId']}",
+                      "segments must be disjoint (3DSSG rejects duplicate vertices)")
+            owner[s] = int(g["objectId"])
+    mesh = c.run("labels", scan.mesh)
+    if mesh is None:
+        return
+    known = set(np.unique(mesh.segments).tolist())
+    dangling = sorted(set(owner) - known)
+    if dangling:
+        c.add("aggregation", agg_path, f"references segment(s) {dangling[:8]} absent from the segs file",
+              "use the aggregation and segs files of the same scan")
+    objects = scan.objects()
+    sel = mesh.instance > 0
+    want = np.array([0] + [objects[i].nyu40 if i in objects else 0 for i in range(1, int(mesh.instance.max()) + 1)])
+    wrong = np.unique(mesh.instance[sel][want[mesh.instance[sel]] != mesh.nyu40[sel]])
+    if len(wrong):
+        c.add("labels", scan.path("_vh_clean_2.labels.ply"), f"nyu40 'label' of object(s) "
+              f"{[int(w) - 1 for w in wrong[:8]]} disagrees with the TSV mapping of their raw category",
+              "use the labels PLY and TSV of the same ScanNet release")
+    if mesh.nyu40.max() > 40:
+        c.add("labels", scan.path("_vh_clean_2.labels.ply"), f"has label {int(mesh.nyu40.max())} outside 0-40",
+              "labels must be nyu40 ids")

@@ -1,0 +1,131 @@
+"""``sgprep project``: orchestration only. For every selected scan, project its frames
+(:mod:`.frame`), gather the rows (:mod:`.tables`), add top-K views (:mod:`.views`) and temporal
+correspondences (:mod:`.temporal`), and write the scan's shards; then the manifest.
+
+:func:`project_scan` is the unit of work: one scan, paths in, shard paths out, no shared state, so
+any executor can run it.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterator
+
+from sgprep import __version__
+from sgprep.config import Config
+from sgprep.datasets import READERS, open_dataset
+from sgprep.datasets.base import Scan
+from sgprep.errors import DataError
+from sgprep.products.frame import FrameProjector
+from sgprep.products.tables import FrameRows
+from sgprep.products.temporal import correspondences
+from sgprep.products.views import object_views
+from sgprep.store.manifest import config_hash, write_manifest
+from sgprep.store.runner import ordered_map, run_scans, select_scans
+from sgprep.store.schemas import project_schemas
+from sgprep.store.shards import write_shard
+
+
+@dataclass(frozen=True)
+class ScanJob:
+    """Everything :func:`project_scan` needs; plain data, so it pickles to any worker."""
+
+    cfg: Config
+    scan_id: str
+    metadata: dict
+
+
+def project_scan(job: ScanJob, on_frame: Callable[[], None] | None = None, threads: int = 1) -> dict:
+    """Project one scan and write its shards; returns its manifest entry (shards + report).
+
+    Bad data never raises: a scan that cannot be read is reported with the reason, bad frames are
+    skipped and counted.
+    """
+    report: dict = {"frames": 0, "projected": 0, "skipped": {}, "never_visible": [], "error": None}
+    try:
+        return _project(job, report, on_frame, threads)
+    except DataError as err:
+        report["error"] = str(err)
+        return {"scan_id": job.scan_id, "shards": {}, "report": report}
+
+
+def _project(job: ScanJob, report: dict, on_frame, threads: int) -> dict:
+    cfg = job.cfg
+    scan = open_dataset(cfg.dataset, cfg.root).scan(job.scan_id)
+    projector = FrameProjector(scan, cfg.project, threads)
+    rows = FrameRows()
+    skipped: dict[str, list] = defaultdict(list)
+    todo = list(_frames(scan, cfg.project.frame_step, skipped))
+    for frame, products in zip(todo, ordered_map(projector, todo, threads)):
+        report["frames"] += 1
+        if on_frame:
+            on_frame()
+        if products is None:
+            skipped["invalid pose"].append(frame.index)
+            continue
+        if products.depth_qa is None:
+            skipped["unreadable depth (no pose QA)"].append(frame.index)
+        report["projected"] += 1
+        rows.add(frame, products)
+    report["skipped"] = dict(sorted(skipped.items()))
+    return _write(job, scan, projector, rows, report)
+
+
+def _frames(scan: Scan, step: int, skipped: dict) -> Iterator:
+    """The scan's frames at ``step``; frames whose files cannot be read are skipped and recorded."""
+    it = scan.frames()
+    while True:
+        try:
+            frame = next(it)
+        except StopIteration:
+            return
+        except DataError as err:  # a pose file that is not a matrix: skip it, keep streaming
+            skipped["unreadable"].append(str(err))
+            continue
+        if frame.index % step == 0:
+            yield frame
+
+
+def _write(job: ScanJob, scan: Scan, projector: FrameProjector, rows: FrameRows, report: dict) -> dict:
+    """Assemble the scan's tables and write them as shards."""
+    cfg, p = job.cfg, job.cfg.project
+    cells = p.patch_grid[0] * p.patch_grid[1]
+    schemas = project_schemas(scan.dataset.has_reference, cells, p.crop_levels)
+    reference = scan.reference()
+    reference_ids = None if reference is None else set(reference.objects())
+    tables = rows.tables(job.scan_id, schemas, cells, reference_ids)
+    views = object_views(job.scan_id, rows.frame_objects(), projector.color_cam, p, scan.dataset.sideways,
+                         schemas["object_views"])
+    report["never_visible"] = sorted(projector.mesh_ids - set(views.column("object_id").to_pylist()))
+    tables["object_views"] = views
+    tables["correspondences"] = correspondences(scan, projector.mesh_ids, reference_ids, schemas["correspondences"])
+    if p.save_id_maps:
+        tables["id_maps"] = rows.id_maps_table(job.scan_id, projector.color_cam, schemas["id_maps"])
+    shards = {}
+    for name, table in tables.items():
+        path = Path(cfg.out) / cfg.dataset / name / f"part-{job.scan_id}.parquet"
+        entry = write_shard(table, path, {**job.metadata, "table": name})
+        shards[name] = {"path": str(path.relative_to(Path(cfg.out))), **entry}
+    return {"scan_id": job.scan_id, "shards": shards, "report": report}
+
+
+def run_metadata(cfg: Config) -> dict:
+    """Schema metadata every shard of a run carries."""
+    p = cfg.project
+    sideways = READERS[cfg.dataset].sideways
+    return {"sgprep_version": __version__, "dataset": cfg.dataset, "engine": p.engine,
+            "patch_grid": list(p.patch_grid), "patch_rule": p.patch_rule, "patch_threshold": p.patch_threshold,
+            "resolution": list(p.resolution) if p.resolution else "native", "config_hash": config_hash(cfg),
+            "orientation": "raw sideways (upright = rotate 90° clockwise)" if sideways else "upright",
+            "id_zero": "unannotated or no surface"}
+
+
+def run(cfg: Config, on_scan: Callable[[dict], None] | None = None,
+        on_frame: Callable[[], None] | None = None) -> tuple[Path, list[dict]]:
+    """Project every selected scan (``cfg.jobs`` processes) and write the manifest."""
+    splits, scans = select_scans(cfg)
+    meta = run_metadata(cfg)
+    results = run_scans(project_scan, [ScanJob(cfg, s, meta) for s in scans], cfg.jobs, on_scan, on_frame=on_frame)
+    return write_manifest(cfg, "project", splits, results, {"config_hash": config_hash(cfg)}), results

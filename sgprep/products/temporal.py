@@ -1,0 +1,67 @@
+"""Temporal correspondences: how each scan's objects relate to the other scans of its room.
+
+Needs no projection, only annotations. Where the scans of a room are rescans of one reference
+scan with shared instance ids (3RScan), every object gets a change class against the reference:
+
+* ``removed`` — listed as removed, or absent from this scan's mesh;
+* ``new`` — in this scan but not in the reference;
+* ``rigid`` (with ``rescan_to_reference`` and ``symmetry``) or ``nonrigid`` — listed as such;
+* ``unchanged`` — otherwise, and for every object of a reference scan.
+
+Elsewhere (ScanNet) a scan's row names its room and the room's scans.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+
+import numpy as np
+import pyarrow as pa
+
+from sgprep.datasets.base import Scan
+
+
+def correspondences(scan: Scan, in_scan: set[int], reference_ids: set[int] | None, schema: pa.Schema) -> pa.Table:
+    """The ``correspondences`` table of one scan.
+
+    Args:
+        in_scan: instance ids present in the scan's mesh (0 excluded).
+        reference_ids: instance ids of the reference scan's objects; None where there is no reference.
+    """
+    if reference_ids is None:
+        room = scan.dataset.rooms()[scan.room_id]
+        return pa.table({"scan_id": [scan.scan_id], "room_id": [scan.room_id], "room_scans": [room]}, schema)
+    reference_id = scan.reference().scan_id
+    is_reference = reference_id == scan.scan_id
+    changes = scan.changes()
+    rigid = {r.instance_rescan: r for r in changes.rigid}
+    rows = defaultdict(list)
+    for oid in sorted(in_scan | reference_ids):
+        if is_reference:
+            change = "unchanged"
+        elif oid in changes.removed or oid not in in_scan:
+            change = "removed"
+        elif oid not in reference_ids:
+            change = "new"
+        elif oid in rigid:
+            change = "rigid"
+        elif oid in changes.nonrigid:
+            change = "nonrigid"
+        else:
+            change = "unchanged"
+        rows["object_id"].append(oid)
+        rows["change"].append(change)
+        rows["in_reference"].append(oid in reference_ids)
+        rows["in_scan"].append(oid in in_scan)
+        rows["rescan_to_reference"].append(rigid[oid].rescan_to_reference.reshape(-1).tolist() if oid in rigid else None)
+        rows["symmetry"].append(rigid[oid].symmetry if oid in rigid else None)
+    k = len(rows["object_id"])
+    return pa.table({"scan_id": [scan.scan_id] * k, "reference_id": [reference_id] * k, **rows}, schema)
+
+
+def labels_in_reference(labels: np.ndarray, reference_ids: set[int]) -> np.ndarray:
+    """Patch labels against the reference scan's objects: objects it lacks (new ones) become 0.
+
+    The temporal loss needs a rescan's patches in terms of the reference's nodes.
+    """
+    return np.where(np.isin(labels, sorted(reference_ids)), labels, 0).astype(labels.dtype)

@@ -1,0 +1,74 @@
+"""Running a stage over a dataset: choosing its scans, and executing the stage's pure per-scan
+function ``fn(job, threads=…) -> entry`` serially or in joblib/loky processes; frames of one scan
+run in threads through :func:`ordered_map`. Entries go to :mod:`sgprep.store.manifest`.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import deque
+from typing import Callable, Iterator
+
+from sgprep.config import Config
+from sgprep.datasets import open_dataset
+from sgprep.datasets.splits import scans_of_split
+
+
+def select_scans(cfg: Config) -> tuple[dict[str, list[str]], list[str]]:
+    """(splits of the dataset, the scans of ``cfg.split`` in dataset order)."""
+    return scans_of_split(open_dataset(cfg.dataset, cfg.root), cfg.split, cfg.split_scheme)
+
+
+def _in_worker(fn, job, threads: int):
+    """Process entry point: cap numba/BLAS threads first (oversubscription costs more than it gives)."""
+    import numba
+    from threadpoolctl import threadpool_limits
+
+    numba.set_num_threads(1)
+    with threadpool_limits(1):
+        return fn(job, threads=threads)
+
+
+def run_scans(fn: Callable, jobs: list, processes: int, on_scan: Callable[[dict], None] | None = None,
+              **serial_kwargs) -> list[dict]:
+    """Run ``fn(job, threads=…)`` for every job: in this process with all cores as threads when
+    ``processes == 1``, else in ``processes`` loky workers sharing the cores."""
+    import numba
+    from threadpoolctl import threadpool_limits
+
+    cores = os.cpu_count() or 1
+    results = []
+    if processes == 1:
+        numba.set_num_threads(1)  # parallelism comes from the stage's own threads, not from kernels
+        with threadpool_limits(1):
+            for job in jobs:
+                results.append(fn(job, threads=cores, **serial_kwargs))
+                if on_scan:
+                    on_scan(results[-1])
+        return results
+    from joblib import Parallel, delayed
+
+    threads = max(1, cores // processes)
+    parallel = Parallel(n_jobs=processes, backend="loky", return_as="generator_unordered")
+    for result in parallel(delayed(_in_worker)(fn, job, threads) for job in jobs):
+        results.append(result)
+        if on_scan:
+            on_scan(result)
+    return results
+
+
+def ordered_map(fn: Callable, items, threads: int) -> Iterator:
+    """``map(fn, items)`` over ``threads`` threads, in order, holding at most 2·threads results."""
+    if threads == 1:
+        yield from map(fn, items)
+        return
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(threads) as pool:
+        pending: deque = deque()
+        for item in items:
+            pending.append(pool.submit(fn, item))
+            if len(pending) >= 2 * threads:
+                yield pending.popleft().result()
+        while pending:
+            yield pending.popleft().result()

@@ -1,0 +1,24 @@
+"""Hyper-parameters of ``sgprep train-minimal`` and the node modalities it knows."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+#: Node modalities: Points (PointNet), Image views, Attributes, Structure, Relationships.
+MODALITIES = ("P", "I", "A", "S", "R")
+
+
+@dataclass
+class TrainSettings:
+    """Hyper-parameters of ``train-minimal`` (defaults suit the synthetic data)."""
+
+    epochs: int = 40
+    dim: int = 128
+    batch: int = 8
+    lr: float = 3e-3
+    tau: float = 0.07
+    alpha: float = 0.5  # weight of the temporal loss
+    modalities: str = "PIASR"
+    resolution: int = 64
+    candidates: int = 10
+    seed: int = 0

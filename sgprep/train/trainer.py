@@ -1,0 +1,84 @@
+"""``sgprep train-minimal``: a small SceneGraphLoc-style model trained on the shards, end to end.
+
+Patches (built-in descriptors or user features) and scene-graph nodes are embedded into one
+space; a query frame retrieves the scan whose graph its patches match best. The models follow the
+paper in small: a patch MLP; a node encoder fusing point cloud (PointNet), image views (a
+descriptor of the top-K view crops), attribute and relationship bags of words and structure
+(relative translation to the root) with learned softmax
+modality weights and a fusion MLP; cosine similarity; the bi-directional N-pair loss, static +
+temporal (α = 0.5), temperature τ, negatives from the other scans of the batch.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from sgprep.train.data import FrameMapDataset, ShardIndex, load_graphs
+from sgprep.train.evaluate import evaluate
+from sgprep.train.loss import batch_targets, npair_loss
+from sgprep.train.model import build_models
+from sgprep.train.settings import MODALITIES, TrainSettings
+
+
+def train(out: Path, dataset: str, s: TrainSettings, report_path: Path | None = None) -> dict:
+    """Train on the ``train`` split, evaluate room retrieval on the rest; returns the report (and
+    writes it, with a checkpoint beside it, to ``report_path``)."""
+    torch.manual_seed(s.seed)
+    torch.use_deterministic_algorithms(True)
+    out = Path(out)
+    index = ShardIndex(out, dataset)
+    train_set = FrameMapDataset(out, dataset, "train", out / dataset / "patch_features", s.candidates, s.seed)
+    views = out / dataset / "object_view_features" if "I" in s.modalities else None
+    graphs = load_graphs(out, dataset, index.scans, s.resolution, views)
+    mods = [m for m in MODALITIES if m in s.modalities]
+    dims = {m: graphs[index.scans[0]][m].shape[-1] for m in mods}
+    patch_enc, node_enc = build_models(train_set[0]["patch_features"].shape[1], dims, s)
+    opt = torch.optim.Adam(list(patch_enc.parameters()) + list(node_enc.parameters()), lr=s.lr)
+    tensors = {k: {m: torch.from_numpy(g[m]) for m in mods} for k, g in graphs.items()}
+    rng = np.random.default_rng(s.seed)
+    history = []
+    for _ in range(s.epochs):
+        order = rng.permutation(len(train_set))
+        total = 0.0
+        for start in range(0, len(order), s.batch):
+            items = [train_set[int(i)] for i in order[start:start + s.batch]]
+            loss = _batch_loss(items, graphs, tensors, patch_enc, node_enc, s)
+            if loss is None:
+                continue
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            total += float(loss.detach())
+        history.append(round(total, 6))
+    report = {"settings": s.__dict__, "loss": history, **evaluate(out, dataset, index, graphs, patch_enc, node_enc, s)}
+    if report_path is not None:
+        report_path.parent.mkdir(parents=True, exist_ok=True)
+        report_path.write_text(json.dumps(report, indent=1) + "\n")
+        torch.save({"patch": patch_enc.state_dict(), "node": node_enc.state_dict(), "settings": s.__dict__},
+                   report_path.with_suffix(".pt"))
+    return report
+
+
+def _batch_loss(items: list[dict], graphs: dict, tensors: dict, patch_enc, node_enc, s: TrainSettings):
+    """Static + temporal N-pair loss of one batch against the nodes of its scans; None without positives."""
+    scans = sorted({it["scan_id"] for it in items} | {it["temporal_scan"] for it in items} - {None})
+    embs, emb_index, n = [], {}, 0
+    for scan in scans:
+        e = node_enc(tensors[scan])
+        emb_index[scan] = (n, graphs[scan]["ids"])
+        embs.append(e)
+        n += len(e)
+    node_emb = torch.cat(embs)
+    patch_emb = patch_enc(torch.cat([it["patch_features"] for it in items]))
+    loss = None
+    temporal_key = "labels_reference" if "labels_reference" in items[0] else "patch_labels"
+    for weight, key, scan_key in ((1 - s.alpha, "patch_labels", "scan_id"), (s.alpha, temporal_key, "temporal_scan")):
+        rows, nodes = batch_targets(items, graphs, key, scan_key, emb_index)
+        if rows:
+            term = weight * npair_loss(patch_emb[rows], node_emb, torch.tensor(nodes), s.tau)
+            loss = term if loss is None else loss + term
+    return loss

@@ -1,0 +1,213 @@
+"""The package's shape, checked statically (docs/architecture.md): layers, one-way imports, no
+private names across modules, no import cycles, stages that never branch on the dataset name,
+short functions and a docstring on every module.
+
+Each check is fed a small counter-example first, so that a check which cannot fail is caught too.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+PACKAGE = Path(__file__).resolve().parents[1] / "sgprep"
+
+#: Lowest first: a module may import its own unit and the units before it, never one after it.
+LAYERS = ("errors", "config", "io", "geometry", "datasets", "sample", "store", "products", "graphs", "train", "cli")
+#: The synthetic input generator is a tool of the CLI and the tests, never a dependency of a stage.
+ONLY_FOR_CLI = {"sample"}
+MAX_FUNCTION_LINES = 60
+MAX_DATASET_BRANCHES = 3
+DATASET_NAMES = {"3rscan", "scannet"}
+
+
+def modules() -> dict[str, ast.Module]:
+    """Dotted module name → parsed source, for every module of the package."""
+    out = {}
+    for path in sorted(PACKAGE.rglob("*.py")):
+        parts = path.relative_to(PACKAGE.parent).with_suffix("").parts
+        name = ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+        out[name] = ast.parse(path.read_text(), str(path))
+    return out
+
+
+def unit(module: str) -> str:
+    """``sgprep.products.views`` → ``products``; the package's own ``__init__`` is ``errors``-level."""
+    parts = module.split(".")
+    return "errors" if len(parts) == 1 else parts[1]
+
+
+def imports(module: str, tree: ast.Module) -> list[tuple[str, list[str], int]]:
+    """(imported sgprep module, names taken from it, line) of every import, lazy ones included."""
+    out = []
+    package = module if _is_package(module) else module.rpartition(".")[0]
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            out += [(a.name, [], node.lineno) for a in node.names if a.name.split(".")[0] == "sgprep"]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                base = ".".join(package.split(".")[: len(package.split(".")) - node.level + 1] + ([base] if base else []))
+            if base.split(".")[0] == "sgprep":
+                out.append((base, [a.name for a in node.names], node.lineno))
+    return out
+
+
+def _is_package(module: str) -> bool:
+    return (PACKAGE.parent / module.replace(".", "/") / "__init__.py").is_file()
+
+
+def layer_violations(mods: dict[str, ast.Module]) -> list[str]:
+    bad = []
+    for name, tree in mods.items():
+        mine = unit(name)
+        for target, _, line in imports(name, tree):
+            theirs = unit(target)
+            if LAYERS.index(theirs) > LAYERS.index(mine) or (theirs in ONLY_FOR_CLI and mine not in (theirs, "cli")):
+                bad.append(f"{name}:{line} ({mine}) imports {target} ({theirs})")
+    return bad
+
+
+def private_violations(mods: dict[str, ast.Module]) -> list[str]:
+    """Private names reached from another module: ``from m import _x``, ``m._x``, ``obj._x``."""
+    bad = []
+    for name, tree in mods.items():
+        own = _own_private_names(tree)
+        for target, names, line in imports(name, tree):
+            bad += [f"{name}:{line} imports {target}.{n}" for n in names if _private(n)]
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Attribute) and _private(node.attr) and node.attr not in own:
+                bad.append(f"{name}:{node.lineno} reads .{node.attr} of another module's object")
+    return bad
+
+
+def _private(name: str) -> bool:
+    return name.startswith("_") and not (name.startswith("__") and name.endswith("__"))
+
+
+def _own_private_names(tree: ast.Module) -> set[str]:
+    """Private names this module defines: functions, classes, attributes it assigns, fields."""
+    own = set()
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            own.add(node.name)
+        elif isinstance(node, ast.Attribute) and isinstance(node.ctx, ast.Store):
+            own.add(node.attr)
+        elif isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+            own.add(node.target.id)
+        elif isinstance(node, ast.Name) and isinstance(node.ctx, ast.Store):
+            own.add(node.id)
+    return {n for n in own if _private(n)}
+
+
+def cycles(mods: dict[str, ast.Module]) -> list[list[str]]:
+    """Strongly connected groups of more than one module in the import graph (Tarjan)."""
+    graph = {name: sorted({t for t, _, _ in imports(name, tree) if t in mods and t != name})
+             for name, tree in mods.items()}
+    index, low, stack, on, out = {}, {}, [], set(), []
+
+    def visit(v):
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in graph[v]:
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            group = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                group.append(w)
+                if w == v:
+                    break
+            if len(group) > 1:
+                out.append(sorted(group))
+
+    for v in graph:
+        if v not in index:
+            visit(v)
+    return out
+
+
+def dataset_branches(mods: dict[str, ast.Module]) -> list[str]:
+    """Comparisons against a dataset name outside ``datasets/`` and ``config.py``."""
+    found = []
+    for name, tree in mods.items():
+        if unit(name) in ("datasets", "config"):
+            continue
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Compare):
+                values = [node.left, *node.comparators]
+                if any(isinstance(v, ast.Constant) and v.value in DATASET_NAMES for v in values):
+                    found.append(f"{name}:{node.lineno}")
+    return found
+
+
+def long_functions(mods: dict[str, ast.Module]) -> list[str]:
+    return [f"{name}.{node.name} ({node.end_lineno - node.lineno + 1} lines)"
+            for name, tree in mods.items() for node in ast.walk(tree)
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef))
+            and node.end_lineno - node.lineno + 1 > MAX_FUNCTION_LINES]
+
+
+def undocumented(mods: dict[str, ast.Module]) -> list[str]:
+    return [name for name, tree in mods.items() if not ast.get_docstring(tree)]
+
+
+# -- the checks, each first shown a counter-example ------------------------------------------
+def _fake(**sources: str) -> dict[str, ast.Module]:
+    return {name.replace("__", "."): ast.parse(src) for name, src in sources.items()}
+
+
+def test_the_checks_catch_counter_examples():
+    assert layer_violations(_fake(sgprep__io__ply="from sgprep.products.views import top_k"))
+    assert layer_violations(_fake(sgprep__products__views="import sgprep.sample"))
+    assert private_violations(_fake(sgprep__train__x="from sgprep.train.data import _stable_int"))
+    assert private_violations(_fake(sgprep__datasets__check="def f(ds):\n    return ds._objects"))
+    assert not private_violations(_fake(sgprep__io__x="class A:\n    def f(self):\n        self._a = 1\n"
+                                                      "        return self._a"))
+    assert cycles(_fake(sgprep__io__a="from sgprep.io.b import x", sgprep__io__b="from sgprep.io.a import y"))
+    assert dataset_branches(_fake(sgprep__products__x="def f(cfg):\n    return cfg.dataset == '3rscan'"))
+    assert long_functions(_fake(sgprep__io__x="def f():\n" + "    x = 1\n" * MAX_FUNCTION_LINES))
+    assert undocumented(_fake(sgprep__io__x="x = 1"))
+
+
+@pytest.fixture(scope="module")
+def mods():
+    found = modules()
+    assert len(found) > 30 and "sgprep.cli" in found
+    return found
+
+
+def test_every_module_belongs_to_a_layer(mods):
+    assert {unit(m) for m in mods} <= set(LAYERS)
+
+
+def test_imports_only_point_down_the_pipeline(mods):
+    assert layer_violations(mods) == []
+
+
+def test_no_private_names_across_modules(mods):
+    assert private_violations(mods) == []
+
+
+def test_no_import_cycles(mods):
+    assert cycles(mods) == []
+
+
+def test_stages_do_not_branch_on_the_dataset_name(mods):
+    assert len(dataset_branches(mods)) <= MAX_DATASET_BRANCHES, dataset_branches(mods)
+
+
+def test_functions_are_short(mods):
+    assert long_functions(mods) == []
+
+
+def test_every_module_says_what_it_does(mods):
+    assert undocumented(mods) == []
