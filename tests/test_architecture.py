@@ -211,3 +211,39 @@ def test_functions_are_short(mods):
 
 def test_every_module_says_what_it_does(mods):
     assert undocumented(mods) == []
+
+
+# -- the Scan and Dataset protocols --------------------------------------------------------
+@pytest.mark.parametrize("name", ["3rscan", "scannet"])
+def test_both_readers_implement_the_protocols(name):
+    from sgprep.datasets import open_dataset
+    from sgprep.datasets.base import Dataset, ObjectChanges, Scan
+    from sgprep.geometry.camera import Camera
+
+    ds = open_dataset(name, PACKAGE.parent / "sample_data" / name)
+    assert isinstance(ds, Dataset) and ds.name == name
+    assert set(ds.splits("resplit")) == {"train", "val", "test"} and ds.predicates[0] == "none"
+    assert {s for scans in ds.rooms().values() for s in scans} == set(ds.scan_ids())
+    for scan_id in ds.scan_ids():
+        scan = ds.scan(scan_id)
+        assert isinstance(scan, Scan) and scan_id in ds.rooms()[scan.room_id]
+        assert all(isinstance(c, Camera) for c in scan.cameras())
+        assert isinstance(scan.changes(), ObjectChanges) and scan.axis_alignment().shape == (4, 4)
+        reference = scan.reference()
+        assert (reference is not None) == ds.has_reference
+        if reference is not None:
+            assert reference.room_id == scan.room_id and scan.to_reference.shape == (4, 4)
+        assert (scan.relationships() is None) == (not ds.has_reference)  # 3RScan annotates, ScanNet derives
+        assert next(scan.frames()).sideways == ds.sideways
+
+
+def test_a_reader_missing_a_protocol_member_is_not_a_scan():
+    from sgprep.datasets.base import Scan
+
+    class Partial:
+        scan_id, folder, dataset, room_id, to_reference = "x", PACKAGE, None, "x", None
+
+        def frames(self):
+            return iter(())
+
+    assert not isinstance(Partial(), Scan)
