@@ -25,7 +25,7 @@ def main() -> None:
     from sgprep.config import load_config
     from sgprep.graphs.build import GraphJob, graph_scan
     from sgprep.graphs.vocabulary import vocabulary
-    from sgprep.store.runner import select_scans
+    from sgprep.datasets import select_scans
     from sgprep.sample import write_rscan
 
     numba.set_num_threads(1)

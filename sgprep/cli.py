@@ -207,7 +207,7 @@ def train_minimal(dataset: str = typer.Option("3rscan", "--dataset", "-d", help=
             from None
     from sgprep.graphs import build as graphs_stage
     from sgprep.products import project as project_stage
-    from sgprep.store.runner import select_scans
+    from sgprep.datasets import select_scans
     from sgprep.train.features import write_patch_features, write_view_features
     from sgprep.train.settings import MODALITIES, TrainSettings
     from sgprep.train.trainer import train

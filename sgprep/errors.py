@@ -27,3 +27,11 @@ class DataError(Exception):
     def __str__(self) -> str:
         text = f"{self.path}: {self.problem}"
         return f"{text}. {self.fix}" if self.fix else text
+
+
+class MissingFileError(DataError):
+    """A file the layout requires is absent (a kind of :class:`DataError`, so readers and checks can
+    tell "missing" from "unreadable")."""
+
+    def __init__(self, path: str | Path, fix: str = ""):
+        super().__init__(path, "is missing", fix)

@@ -12,15 +12,19 @@ from pathlib import Path
 
 import pytest
 
+from sgprep.config import DATASETS
+
 PACKAGE = Path(__file__).resolve().parents[1] / "sgprep"
 
 #: Lowest first: a module may import its own unit and the units before it, never one after it.
 LAYERS = ("errors", "config", "io", "geometry", "datasets", "sample", "store", "products", "graphs", "train", "cli")
 #: The synthetic input generator is a tool of the CLI and the tests, never a dependency of a stage.
 ONLY_FOR_CLI = {"sample"}
+#: Dataset-specific modules: only the dataset layer (and the sample writers of those layouts) import them.
+READER_MODULES = ("sgprep.datasets.rscan", "sgprep.datasets.scannet")
+MAY_KNOW_DATASETS = ("datasets", "config", "sample")
 MAX_FUNCTION_LINES = 60
-MAX_DATASET_BRANCHES = 3
-DATASET_NAMES = {"3rscan", "scannet"}
+DATASET_NAMES = set(DATASETS)
 
 
 def modules() -> dict[str, ast.Module]:
@@ -36,27 +40,43 @@ def modules() -> dict[str, ast.Module]:
 def unit(module: str) -> str:
     """``sgprep.products.views`` → ``products``; the package's own ``__init__`` is ``errors``-level."""
     parts = module.split(".")
-    return "errors" if len(parts) == 1 else parts[1]
+    if len(parts) == 1:
+        return "errors"
+    return "cli" if parts[1] == "__main__" else parts[1]
 
 
 def imports(module: str, tree: ast.Module) -> list[tuple[str, list[str], int]]:
-    """(imported sgprep module, names taken from it, line) of every import, lazy ones included."""
+    """(imported sgprep module, names taken from it, line) of every import, lazy and dynamic ones
+    included; ``from package import module`` counts as importing that module."""
     out = []
-    package = module if _is_package(module) else module.rpartition(".")[0]
+    package = module if _is_module(module, package=True) else module.rpartition(".")[0]
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             out += [(a.name, [], node.lineno) for a in node.names if a.name.split(".")[0] == "sgprep"]
         elif isinstance(node, ast.ImportFrom):
             base = node.module or ""
             if node.level:
-                base = ".".join(package.split(".")[: len(package.split(".")) - node.level + 1] + ([base] if base else []))
+                parts = package.split(".")[: len(package.split(".")) - node.level + 1]
+                base = ".".join(parts + ([base] if base else []))
             if base.split(".")[0] == "sgprep":
-                out.append((base, [a.name for a in node.names], node.lineno))
+                names = [a.name for a in node.names]
+                out.append((base, [n for n in names if not _is_module(f"{base}.{n}")], node.lineno))
+                out += [(f"{base}.{n}", [], node.lineno) for n in names if _is_module(f"{base}.{n}")]
+        elif isinstance(node, ast.Call) and _dotted(node.func) in ("importlib.import_module", "import_module"):
+            if node.args and isinstance(node.args[0], ast.Constant) and str(node.args[0].value).startswith("sgprep"):
+                out.append((node.args[0].value, [], node.lineno))
     return out
 
 
-def _is_package(module: str) -> bool:
-    return (PACKAGE.parent / module.replace(".", "/") / "__init__.py").is_file()
+def _is_module(module: str, package: bool = False) -> bool:
+    path = PACKAGE.parent / module.replace(".", "/")
+    return (path / "__init__.py").is_file() or (not package and path.with_suffix(".py").is_file())
+
+
+def _dotted(node: ast.AST) -> str:
+    if isinstance(node, ast.Attribute):
+        return f"{_dotted(node.value)}.{node.attr}"
+    return node.id if isinstance(node, ast.Name) else ""
 
 
 def layer_violations(mods: dict[str, ast.Module]) -> list[str]:
@@ -71,35 +91,24 @@ def layer_violations(mods: dict[str, ast.Module]) -> list[str]:
 
 
 def private_violations(mods: dict[str, ast.Module]) -> list[str]:
-    """Private names reached from another module: ``from m import _x``, ``m._x``, ``obj._x``."""
+    """Private names reached from outside their object: ``from m import _x``, ``import m._x``,
+    ``m._x``, ``obj._x`` or ``getattr(obj, "_x")`` on anything but ``self``/``cls``."""
     bad = []
     for name, tree in mods.items():
-        own = _own_private_names(tree)
         for target, names, line in imports(name, tree):
             bad += [f"{name}:{line} imports {target}.{n}" for n in names if _private(n)]
+            bad += [f"{name}:{line} imports {target}" for part in target.split(".") if _private(part)]
         for node in ast.walk(tree):
-            if isinstance(node, ast.Attribute) and _private(node.attr) and node.attr not in own:
-                bad.append(f"{name}:{node.lineno} reads .{node.attr} of another module's object")
+            if isinstance(node, ast.Attribute) and _private(node.attr) and _dotted(node.value) not in ("self", "cls"):
+                bad.append(f"{name}:{node.lineno} reads .{node.attr} of another object")
+            elif (isinstance(node, ast.Call) and _dotted(node.func) in ("getattr", "setattr") and len(node.args) > 1
+                  and isinstance(node.args[1], ast.Constant) and _private(str(node.args[1].value))):
+                bad.append(f"{name}:{node.lineno} reaches {node.args[1].value} by name")
     return bad
 
 
 def _private(name: str) -> bool:
     return name.startswith("_") and not (name.startswith("__") and name.endswith("__"))
-
-
-def _own_private_names(tree: ast.Module) -> set[str]:
-    """Private names this module defines: functions, classes, attributes it assigns, fields."""
-    own = set()
-    for node in ast.walk(tree):
-        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
-            own.add(node.name)
-        elif isinstance(node, ast.Attribute) and isinstance(node.ctx, ast.Store):
-            own.add(node.attr)
-        elif isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
-            own.add(node.target.id)
-        elif isinstance(node, ast.Name) and isinstance(node.ctx, ast.Store):
-            own.add(node.id)
-    return {n for n in own if _private(n)}
 
 
 def cycles(mods: dict[str, ast.Module]) -> list[list[str]]:
@@ -136,16 +145,26 @@ def cycles(mods: dict[str, ast.Module]) -> list[list[str]]:
 
 
 def dataset_branches(mods: dict[str, ast.Module]) -> list[str]:
-    """Comparisons against a dataset name outside ``datasets/`` and ``config.py``."""
+    """Decisions on a dataset name outside the modules that may know datasets: comparisons
+    (``==``, ``in`` a literal), ``match`` cases, dict keys; and imports of a dataset's own reader."""
     found = []
     for name, tree in mods.items():
-        if unit(name) in ("datasets", "config"):
+        if unit(name) in MAY_KNOW_DATASETS:
             continue
+        found += [f"{name}:{line} imports {target}" for target, _, line in imports(name, tree)
+                  if target in READER_MODULES]
         for node in ast.walk(tree):
             if isinstance(node, ast.Compare):
                 values = [node.left, *node.comparators]
-                if any(isinstance(v, ast.Constant) and v.value in DATASET_NAMES for v in values):
-                    found.append(f"{name}:{node.lineno}")
+                values += [e for v in values if isinstance(v, (ast.Tuple, ast.List, ast.Set)) for e in v.elts]
+            elif isinstance(node, ast.Match):
+                values = [v for case in node.cases for v in ast.walk(case.pattern)]
+            elif isinstance(node, ast.Dict):
+                values = [k for k in node.keys if k is not None]
+            else:
+                continue
+            if any(isinstance(v, ast.Constant) and v.value in DATASET_NAMES for v in values):
+                found.append(f"{name}:{node.lineno}")
     return found
 
 
@@ -170,10 +189,22 @@ def test_the_checks_catch_counter_examples():
     assert layer_violations(_fake(sgprep__products__views="import sgprep.sample"))
     assert private_violations(_fake(sgprep__train__x="from sgprep.train.data import _stable_int"))
     assert private_violations(_fake(sgprep__datasets__check="def f(ds):\n    return ds._objects"))
+    assert private_violations(_fake(sgprep__io__x="class A:\n    def f(self, b):\n        self._a = 1\n"
+                                                  "        return b._a"))
+    assert private_violations(_fake(sgprep__io__x="def f(ds):\n    return getattr(ds, '_objects')"))
     assert not private_violations(_fake(sgprep__io__x="class A:\n    def f(self):\n        self._a = 1\n"
                                                       "        return self._a"))
     assert cycles(_fake(sgprep__io__a="from sgprep.io.b import x", sgprep__io__b="from sgprep.io.a import y"))
+    assert cycles(_fake(sgprep__io__ply="from sgprep.io import obj", sgprep__io__obj="from sgprep.io import ply"))
+    assert layer_violations(_fake(sgprep__io__ply="from sgprep import products"))
+    assert layer_violations(_fake(sgprep__products__views="from .. import sample"))
+    assert layer_violations(_fake(sgprep__io__ply="import importlib\nimportlib.import_module('sgprep.train.data')"))
     assert dataset_branches(_fake(sgprep__products__x="def f(cfg):\n    return cfg.dataset == '3rscan'"))
+    assert dataset_branches(_fake(sgprep__products__x="def f(cfg):\n    return cfg.dataset in ('3rscan',)"))
+    assert dataset_branches(_fake(sgprep__products__x="def f(cfg):\n    match cfg.dataset:\n"
+                                                      "        case 'scannet':\n            return 1"))
+    assert dataset_branches(_fake(sgprep__products__x="F = {'3rscan': 1}"))
+    assert dataset_branches(_fake(sgprep__graphs__x="from sgprep.datasets.rscan import LABELS_FILE"))
     assert long_functions(_fake(sgprep__io__x="def f():\n" + "    x = 1\n" * MAX_FUNCTION_LINES))
     assert undocumented(_fake(sgprep__io__x="x = 1"))
 
@@ -202,7 +233,7 @@ def test_no_import_cycles(mods):
 
 
 def test_stages_do_not_branch_on_the_dataset_name(mods):
-    assert len(dataset_branches(mods)) <= MAX_DATASET_BRANCHES, dataset_branches(mods)
+    assert dataset_branches(mods) == []
 
 
 def test_functions_are_short(mods):
@@ -233,7 +264,8 @@ def test_both_readers_implement_the_protocols(name):
         assert (reference is not None) == ds.has_reference
         if reference is not None:
             assert reference.room_id == scan.room_id and scan.to_reference.shape == (4, 4)
-        assert (scan.relationships() is None) == (not ds.has_reference)  # 3RScan annotates, ScanNet derives
+        relationships = scan.relationships()
+        assert relationships is None or all(0 <= r.predicate < len(ds.predicates) for r in relationships)
         assert next(scan.frames()).sideways == ds.sideways
 
 

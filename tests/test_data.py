@@ -30,9 +30,9 @@ def test_two_workers_yield_every_frame_exactly_once(out):
 def test_batches_carry_the_candidate_graphs(out, rscan_root):
     from functools import partial
 
-    from sgprep.train.data import load_graphs
+    from sgprep.train.index import load_graphs
     from sgprep.graphs.build import run as build_graphs
-    from sgprep.store.runner import select_scans
+    from sgprep.datasets import select_scans
 
     cfg = load_config("3rscan", root=str(rscan_root), out=str(out))
     build_graphs(cfg)

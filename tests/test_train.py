@@ -43,7 +43,7 @@ def test_seeded_runs_reproduce_and_modalities_switch(trained):
 
 
 def test_view_features_feed_the_image_modality(trained):
-    from sgprep.train.data import load_graphs
+    from sgprep.train.index import load_graphs
 
     tmp, report = trained
     out = tmp / "out"

@@ -1,11 +1,13 @@
 """Dataset readers: one accessor per scan (:class:`~sgprep.datasets.base.Scan`), the only way the
-stages reach a dataset's files, and :func:`open_dataset`, the only place a dataset name picks one.
+stages reach a dataset's files; :func:`reader`, the only place a dataset name picks one; and
+:func:`select_scans`, the scans a run works on.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
+from sgprep.config import Config
 from sgprep.datasets.base import Dataset, Scan
 from sgprep.datasets.rscan import RScan
 from sgprep.datasets.scannet import ScanNet
@@ -15,11 +17,32 @@ from sgprep.errors import DataError
 READERS: dict[str, type] = {cls.name: cls for cls in (RScan, ScanNet)}
 
 
+def lookup(table: dict, name: str):
+    """``table[name]`` for a dataset name, or a DataError listing the known ones."""
+    if name not in table:
+        raise DataError("--dataset", f"unknown dataset '{name}'", f"use one of {', '.join(table)}")
+    return table[name]
+
+
+def reader(name: str) -> type:
+    """The reader class of dataset ``name`` (``3rscan`` or ``scannet``): its layout facts
+    (``sideways``, ``has_reference``) without opening a root."""
+    return lookup(READERS, name)
+
+
 def open_dataset(name: str, root: str | Path) -> Dataset:
-    """The reader of dataset ``name`` (``3rscan`` or ``scannet``) over ``root``."""
-    if name not in READERS:
-        raise DataError("--dataset", f"unknown dataset '{name}'", f"use one of {', '.join(READERS)}")
-    return READERS[name](root)
+    """The reader of dataset ``name`` over ``root``."""
+    return reader(name)(root)
 
 
-__all__ = ["READERS", "Dataset", "RScan", "Scan", "ScanNet", "open_dataset"]
+def select_scans(cfg: Config) -> tuple[dict[str, list[str]], list[str]]:
+    """(the dataset's splits under ``cfg.split_scheme``, the scans of ``cfg.split`` in dataset order;
+    ``all`` selects every scan)."""
+    dataset = open_dataset(cfg.dataset, cfg.root)
+    splits = dataset.splits(cfg.split_scheme)
+    every = dataset.scan_ids()
+    wanted = set(every) if cfg.split == "all" else set(splits[cfg.split])
+    return splits, [s for s in every if s in wanted]
+
+
+__all__ = ["READERS", "Dataset", "RScan", "Scan", "ScanNet", "lookup", "open_dataset", "reader", "select_scans"]

@@ -19,6 +19,17 @@ from sgprep.datasets.frames import Frame
 from sgprep.geometry.camera import Camera
 from sgprep.geometry.transforms import invert_rigid
 
+#: 3DSSG ``relationships.txt`` (41 predicates); a predicate id is its line index. The relations sgprep
+#: derives for datasets without annotated ones (ScanNet) use the same ids.
+PREDICATES = [
+    "none", "supported by", "left", "right", "front", "behind", "close by", "inside", "bigger than",
+    "smaller than", "higher than", "lower than", "same symmetry as", "same as", "attached to", "standing on",
+    "lying on", "hanging on", "connected to", "leaning against", "part of", "belonging to", "build in",
+    "standing in", "cover", "lying in", "hanging in", "same color", "same material", "same texture",
+    "same shape", "same state", "same object type", "messier than", "cleaner than", "fuller than",
+    "more closed", "more open", "brighter than", "darker than", "more comfortable than",
+]
+
 
 class InstanceMesh(Protocol):
     """An annotated scan mesh in the scan's own frame, metres.
@@ -36,11 +47,26 @@ class InstanceMesh(Protocol):
 
 
 class ObjectInfo(Protocol):
-    """An annotated object: instance ``id``, raw ``label`` and its NYU40 class."""
+    """An annotated object: instance ``id``, raw ``label``, its class ids in each class system
+    (0 where the dataset has none) and its ``attributes`` (category → words; empty where none)."""
 
     id: int
     label: str
     nyu40: int
+    global_id: int
+    eigen13: int
+    rio27: int
+    attributes: dict[str, list[str]]
+
+
+@dataclass(frozen=True)
+class OrientedBox:
+    """An annotated oriented box, scan frame, metres: ``centroid`` (3,), ``axes`` (3, 3) unit rows,
+    ``lengths`` (3,) along them."""
+
+    centroid: np.ndarray
+    axes: np.ndarray
+    lengths: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -114,7 +140,7 @@ class Scan(Protocol):
     def relationships(self) -> list[Relationship] | None:
         """Annotated relations; None where the dataset annotates none (graphs derive them)."""
 
-    def object_boxes(self) -> dict[int, dict]:
+    def object_boxes(self) -> dict[int, OrientedBox]:
         """Annotated oriented boxes by instance id (3RScan ``semseg`` ``obb``); empty where none."""
 
     def axis_alignment(self) -> np.ndarray:

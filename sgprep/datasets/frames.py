@@ -1,4 +1,5 @@
-"""Posed RGB-D frames, read lazily from whatever container a dataset stores them in."""
+"""Posed RGB-D frames, read lazily from whatever container a dataset stores them in, and the
+reasons a frame is skipped (the keys of a scan report's ``skipped``)."""
 
 from __future__ import annotations
 
@@ -7,8 +8,19 @@ from typing import Protocol
 
 import numpy as np
 
+from sgprep.errors import DataError, MissingFileError
 from sgprep.geometry.camera import RAW_TO_UPRIGHT, Camera, rotate_image_cw
 from sgprep.geometry.transforms import rigid_problem
+
+
+#: Frame-level faults: the frame is skipped under this reason, the rest of the scan goes on.
+MISSING_POSE = "missing pose"
+UNREADABLE_POSE = "unreadable pose"
+INVALID_POSE = "invalid pose"  # parsed, but NaN/inf or not rigid (real ScanNet has such frames)
+MISSING_COLOUR = "missing colour"
+UNREADABLE_COLOUR = "unreadable colour"  # undecodable, truncated or of the wrong size
+#: A depth fault only drops the frame's pose QA; its labels do not need depth.
+NO_DEPTH_QA = "unreadable depth (no pose QA)"
 
 
 class FrameSource(Protocol):
@@ -28,7 +40,8 @@ class Frame:
     Attributes:
         index: frame number in the sequence (0-based, as in the file names).
         pose: (4, 4) camera-to-world in metres, OpenCV axes, the scan's own frame. May be invalid
-            (NaN/inf/non-rigid) in real data: check :attr:`pose_problem` before use.
+            (NaN/inf/non-rigid) in real data, or NaN where the reader could not read it
+            (:attr:`pose_fault`): check :attr:`pose_problem` before use.
         color_camera: intrinsics and size of :meth:`color`.
         depth_camera: intrinsics and size of :meth:`depth`.
         sideways: the images are stored rotated (3RScan's raw orientation); :meth:`upright` fixes it.
@@ -42,11 +55,13 @@ class Frame:
     depth_shift: float = 1000.0  # depth units per metre (``m_depthShift`` / the .sens header)
     sideways: bool = False
     turned: bool = False  # images rotated 90° clockwise on decode (set by upright())
+    pose_fault: str | None = None  # MISSING_POSE or UNREADABLE_POSE: the reader found no usable pose file
 
     @property
     def pose_problem(self) -> str | None:
-        """Why the pose is unusable (NaN/inf, not rigid), or ``None``."""
-        return rigid_problem(self.pose)
+        """Why the pose is unusable: :data:`MISSING_POSE`, :data:`UNREADABLE_POSE`, or
+        :data:`INVALID_POSE` (NaN/inf, not rigid); ``None`` when it is usable."""
+        return self.pose_fault or (INVALID_POSE if rigid_problem(self.pose) else None)
 
     def color(self) -> np.ndarray:
         """(H, W, 3) uint8 RGB."""
@@ -70,3 +85,15 @@ class Frame:
             return self
         return replace(self, pose=self.pose @ RAW_TO_UPRIGHT, color_camera=self.color_camera.rotated_cw(),
                        depth_camera=self.depth_camera.rotated_cw(), sideways=False, turned=True)
+
+
+def read_pose(index: int, read) -> tuple[np.ndarray, str | None]:
+    """(pose, fault) of frame ``index`` from ``read()``: a NaN pose and :data:`MISSING_POSE` or
+    :data:`UNREADABLE_POSE` when the file is absent or not a 4×4 matrix. One bad pose never ends
+    the frame stream."""
+    try:
+        return read(index), None
+    except MissingFileError:
+        return np.full((4, 4), np.nan), MISSING_POSE
+    except DataError:
+        return np.full((4, 4), np.nan), UNREADABLE_POSE

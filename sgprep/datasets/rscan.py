@@ -19,10 +19,10 @@ from typing import Iterator
 
 import numpy as np
 
-from sgprep.datasets.base import ObjectChanges, Relationship, RigidChange
-from sgprep.datasets.frames import Frame
+from sgprep.datasets.base import ObjectChanges, OrientedBox, Relationship, RigidChange
+from sgprep.datasets.frames import Frame, read_pose
 from sgprep.datasets.splits import rscan_splits
-from sgprep.errors import DataError
+from sgprep.errors import DataError, MissingFileError
 from sgprep.geometry.camera import Camera
 from sgprep.geometry.transforms import matrix_from_column_major
 from sgprep.io.images import decode_color, decode_pgm16
@@ -51,16 +51,6 @@ LABEL_PROPERTIES = [("x", "float"), ("y", "float"), ("z", "float"), ("red", "uch
 FRAME_RE = re.compile(r"^frame-(\d{6})\.(color\.jpg|depth\.pgm|pose\.txt)$")
 _REDOWNLOAD = "re-download it from the 3RScan/3DSSG release"
 
-#: 3DSSG ``relationships.txt`` (41 predicates); a predicate id is its line index. ScanNet's derived
-#: relations use the same ids.
-PREDICATES = [
-    "none", "supported by", "left", "right", "front", "behind", "close by", "inside", "bigger than",
-    "smaller than", "higher than", "lower than", "same symmetry as", "same as", "attached to", "standing on",
-    "lying on", "hanging on", "connected to", "leaning against", "part of", "belonging to", "build in",
-    "standing in", "cover", "lying in", "hanging in", "same color", "same material", "same texture",
-    "same shape", "same state", "same object type", "messier than", "cleaner than", "fuller than",
-    "more closed", "more open", "brighter than", "darker than", "more comfortable than",
-]
 
 
 @dataclass(frozen=True)
@@ -135,8 +125,8 @@ class Sequence:
             if self._zip is not None:
                 return self._zip.read(name)
             return (self.path / name).read_bytes()
-        except KeyError:
-            raise DataError(self.path, f"has no member '{name}'", "re-download sequence.zip") from None
+        except (KeyError, FileNotFoundError):
+            raise MissingFileError(f"{self.path}/{name}", "re-download sequence.zip") from None
         except (zipfile.BadZipFile, OSError, EOFError) as err:
             raise DataError(self.path, f"member '{name}' is unreadable ({err})", "re-download sequence.zip") from None
 
@@ -193,6 +183,14 @@ class RScan:
     def _objects(self) -> dict[str, list[dict]]:
         path = self.root / OBJECTS_FILE
         return {s["scan"]: s["objects"] for s in load_json(path)["scans"]}
+
+    def scan_entry(self, scan_id: str) -> tuple[dict, dict | None]:
+        """The ``3RScan.json`` entries of a scan: (its scene, its rescan entry or None for a reference)."""
+        return self._scan_meta[scan_id]
+
+    def relationship_entries(self, scan_id: str) -> list:
+        """The raw ``relationships.json`` entries of a scan (empty if it has none)."""
+        return self._relationships.get(scan_id, [])
 
     def object_entries(self, scan_id: str) -> list[dict] | None:
         """The raw ``objects.json`` entries of a scan (string scalars unparsed); None if it has none."""
@@ -265,7 +263,7 @@ class RScanScan:
         self.dataset = dataset
         self.scan_id = scan_id
         self.folder = dataset.root / scan_id
-        self._scene, self._rescan = dataset._scan_meta[scan_id]
+        self._scene, self._rescan = dataset.scan_entry(scan_id)
 
     def __repr__(self) -> str:
         return f"RScanScan({self.scan_id!r})"
@@ -354,9 +352,22 @@ class RScanScan:
         """``semseg.v2.json`` segGroups, as stored (``id``, ``objectId``, ``label``, ``segments``, ``obb``…)."""
         return load_json(self.path(SEMSEG_FILE))["segGroups"]
 
-    def object_boxes(self) -> dict[int, dict]:
+    def object_boxes(self) -> dict[int, OrientedBox]:
         """The annotated ``obb`` of every segGroup that has one, by instance id."""
-        return {int(group["id"]): group["obb"] for group in self.seg_groups() if "obb" in group}
+        path = self.path(SEMSEG_FILE)
+        boxes = {}
+        for group in self.seg_groups():
+            if "obb" not in group:
+                continue
+            try:
+                obb = group["obb"]
+                boxes[int(group["id"])] = OrientedBox(np.asarray(obb["centroid"], float),
+                                                      np.asarray(obb["normalizedAxes"], float).reshape(3, 3),
+                                                      np.asarray(obb["axesLengths"], float).reshape(3))
+            except (KeyError, TypeError, ValueError) as err:
+                raise DataError(path, f"segGroup {group.get('id')!r} has a malformed obb ({err!r})", _REDOWNLOAD) \
+                    from None
+        return boxes
 
     def objects(self) -> dict[int, ObjectRecord]:
         """``objects.json`` entries of this scan by instance id."""
@@ -379,7 +390,7 @@ class RScanScan:
     def relationships(self) -> list[Relationship]:
         """``relationships.json`` entries of this scan (empty if the scan has none)."""
         return [Relationship(int(s), int(o), int(p), str(n))
-                for s, o, p, n in self.dataset._relationships.get(self.scan_id, [])]
+                for s, o, p, n in self.dataset.relationship_entries(self.scan_id)]
 
     # -- frames --------------------------------------------------------------------------------
     @cached_property
@@ -409,10 +420,19 @@ class RScanScan:
         info = self.info()
         return info.color_camera, info.depth_camera
 
+    def frame_files(self) -> dict[int, set[str]]:
+        """Frame index → the kinds of file it has (``color.jpg``, ``depth.pgm``, ``pose.txt``)."""
+        files: dict[int, set[str]] = {}
+        for name in self.sequence.names:
+            if m := FRAME_RE.match(name):
+                files.setdefault(int(m.group(1)), set()).add(m.group(2))
+        return dict(sorted(files.items()))
+
     def frame_indices(self) -> list[int]:
-        """Indices of the frames that have a pose file, ascending (gaps are possible in bad data)."""
-        return sorted(int(m.group(1)) for n in self.sequence.names
-                      if (m := FRAME_RE.match(n)) and m.group(2) == "pose.txt")
+        """0 … the highest index with any frame file: frames with missing files are listed too (and
+        skipped by the stages with the reason), never silently dropped."""
+        files = self.frame_files()
+        return list(range(max(files) + 1)) if files else []
 
     def pose(self, index: int) -> np.ndarray:
         """(4, 4) camera-to-world of frame ``index`` (raw camera, scan's own frame)."""
@@ -423,5 +443,6 @@ class RScanScan:
         """Stream the frames in raw (sideways) orientation; ``frame.upright()`` rotates them."""
         info = self.info()
         for i in self.frame_indices():
-            yield Frame(i, self.pose(i), info.color_camera, info.depth_camera, self.sequence, info.depth_shift,
-                        sideways=True)
+            pose, fault = read_pose(i, self.pose)
+            yield Frame(i, pose, info.color_camera, info.depth_camera, self.sequence, info.depth_shift,
+                        sideways=True, pose_fault=fault)

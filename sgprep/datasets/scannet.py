@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import csv
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
 from typing import Iterator
@@ -23,10 +23,10 @@ from typing import Iterator
 import numpy as np
 
 from sgprep.datasets.base import ObjectChanges
-from sgprep.datasets.frames import Frame
-from sgprep.datasets.rscan import PREDICATES
+from sgprep.datasets.frames import Frame, read_pose
+from sgprep.datasets.base import PREDICATES
 from sgprep.datasets.splits import scannet_splits
-from sgprep.errors import DataError
+from sgprep.errors import DataError, MissingFileError
 from sgprep.geometry.camera import Camera
 from sgprep.io.images import decode_color, decode_png16
 from sgprep.io.ply import read_ply
@@ -60,12 +60,17 @@ class ScanNetMesh:
 
 @dataclass(frozen=True)
 class ScanNetObject:
-    """One aggregation segGroup: ``id`` (1-based sgprep instance id), raw label and its TSV classes."""
+    """One aggregation segGroup: ``id`` (1-based sgprep instance id), raw label and its TSV classes.
+    ScanNet has no global, Eigen13 or RIO27 ids and no attributes: they are 0 and empty."""
 
     id: int
     label: str
     nyu40: int
     segments: tuple[int, ...]
+    global_id: int = 0
+    eigen13: int = 0
+    rio27: int = 0
+    attributes: dict[str, list[str]] = field(default_factory=dict)
 
 
 class ScanNet:
@@ -144,7 +149,7 @@ class ExportFolder:
     @staticmethod
     def _decode(path: Path, decode):
         if not path.is_file():
-            raise DataError(path, "is missing", "re-export the frames with SensReader")
+            raise MissingFileError(path, "re-export the frames with SensReader")
         try:
             return decode(path.read_bytes())
         except ValueError as err:
@@ -201,7 +206,7 @@ class ScanNetScan:
         """None: ScanNet annotates no relations (``sgprep graphs`` derives them geometrically)."""
         return None
 
-    def object_boxes(self) -> dict[int, dict]:
+    def object_boxes(self) -> dict:
         """Empty: ScanNet annotates no oriented boxes."""
         return {}
 
@@ -280,12 +285,16 @@ class ScanNetScan:
         if not self.has_export:
             raise DataError(self.path(".sens"), "is missing and there is no SensReader export "
                             "(color/ depth/ pose/ intrinsic/)", "download the .sens file")
-        return sorted(int(p.stem) for p in (self.folder / "pose").glob("*.txt") if p.stem.isdigit())
+        found = {int(p.stem) for sub in ("color", "depth", "pose") for p in (self.folder / sub).iterdir()
+                 if p.stem.isdigit()}
+        return list(range(max(found) + 1)) if found else []
 
     def pose(self, index: int) -> np.ndarray:
         if self.has_sens:
             return self.sens.poses[index].copy()
         path = self.folder / "pose" / f"{index}.txt"
+        if not path.is_file():
+            raise MissingFileError(path, "re-export the frames with SensReader")
         return parse_pose(path, path.read_text())
 
     def frames(self) -> Iterator[Frame]:
@@ -294,4 +303,5 @@ class ScanNetScan:
         source = self.sens if self.has_sens else ExportFolder(self.folder)
         shift = self.sens.header.depth_shift if self.has_sens else 1000.0  # SensReader exports millimetres
         for i in self.frame_indices():
-            yield Frame(i, self.pose(i), color_cam, depth_cam, source, shift)
+            pose, fault = read_pose(i, self.pose)
+            yield Frame(i, pose, color_cam, depth_cam, source, shift, pose_fault=fault)

@@ -91,12 +91,3 @@ def _from_folder(folder: Path, groups: dict[str, list[str]]) -> dict[str, list[s
             raise DataError(path, f"lists unknown scan ids {unknown[:3]}", "use ids of this dataset")
         out[name] = sorted({s for i in ids for s in groups.get(i, [i])})
     return out
-
-
-def scans_of_split(dataset, split: str, scheme: str) -> tuple[dict[str, list[str]], list[str]]:
-    """(the splits of ``dataset`` under ``scheme``, the scans of ``split`` in dataset order; ``all``
-    selects every scan)."""
-    splits = dataset.splits(scheme)
-    every = dataset.scan_ids()
-    wanted = set(every) if split == "all" else set(splits[split])
-    return splits, [s for s in every if s in wanted]

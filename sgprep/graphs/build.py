@@ -20,8 +20,9 @@ import pyarrow as pa
 
 from sgprep import __version__
 from sgprep.config import Config, GraphsConfig
-from sgprep.datasets import open_dataset
+from sgprep.datasets import open_dataset, select_scans
 from sgprep.errors import DataError
+from sgprep.geometry.boxes import yaw_box
 from sgprep.geometry.transforms import transform_points
 from sgprep.graphs.io import export, load_graph
 from sgprep.graphs.relations import extract
@@ -30,7 +31,7 @@ from sgprep.graphs.scene import Scene, annotated_scene
 from sgprep.graphs.sgfusion import sgfusion_scene
 from sgprep.graphs.vocabulary import VOCAB_FILE, vocabulary
 from sgprep.store.manifest import write_manifest
-from sgprep.store.runner import run_scans, select_scans
+from sgprep.store.runner import run_scans
 from sgprep.store.schemas import graph_schemas, graph_table_name
 from sgprep.store.shards import write_shard
 
@@ -153,41 +154,25 @@ def _root(node_ids: list[int], edges: list[tuple], num_points: dict[int, int]) -
     return min(node_ids, key=lambda n: (-num_points[n], n))
 
 
-def _yaw_obb(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Gravity-aligned box: yaw from the PCA of x, y; returns centre (3,), axes (3, 3) rows, lengths (3,)."""
-    xy = points[:, :2] - points[:, :2].mean(0)
-    if len(points) >= 3 and np.linalg.matrix_rank(xy) == 2:
-        _, vecs = np.linalg.eigh(xy.T @ xy)
-        major = vecs[:, 1]
-    else:
-        major = np.array([1.0, 0.0])
-    axes = np.array([[major[0], major[1], 0.0], [-major[1], major[0], 0.0], [0.0, 0.0, 1.0]])
-    proj = points @ axes.T
-    lo, hi = proj.min(0), proj.max(0)
-    return ((lo + hi) / 2) @ axes, axes, hi - lo
-
-
 def _obb(scene: Scene, oid: int, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The annotated box, else a gravity-aligned one found in the room-aligned frame, in the scan frame."""
     if oid in scene.obbs:
         box = scene.obbs[oid]
-        return (np.asarray(box["centroid"], float), np.asarray(box["normalizedAxes"], float).reshape(3, 3),
-                np.asarray(box["axesLengths"], float))
-    c, axes, lengths = _yaw_obb(transform_points(scene.align, pts))
+        return box.centroid, box.axes, box.lengths
+    c, axes, lengths = yaw_box(transform_points(scene.align, pts))
     inv = np.linalg.inv(scene.align)
     return transform_points(inv, c[None])[0], axes @ inv[:3, :3].T, lengths
 
 
 def _node_row(oid: int, pts: np.ndarray, scene: Scene, root: int, root_centroid: np.ndarray,
               rel_bow: np.ndarray, samples: dict) -> dict:
-    """A ``nodes`` row without its attribute columns. Class ids a dataset lacks are 0."""
+    """A ``nodes`` row without its attribute columns."""
     obj = scene.records[oid]
     nyu = int(obj.nyu40)
     centroid = pts.mean(0)
     obb = _obb(scene, oid, pts)
     return {"node_id": oid, "label": obj.label, "nyu40": nyu,
-            "global_id": int(getattr(obj, "global_id", 0)), "eigen13": int(getattr(obj, "eigen13", 0)),
-            "rio27": int(getattr(obj, "rio27", 0)),
+            "global_id": int(obj.global_id), "eigen13": int(obj.eigen13), "rio27": int(obj.rio27),
             "scannet20": SCANNET20.index(nyu) + 1 if nyu in SCANNET20 else 0,
             "num_points": len(pts), "centroid": centroid.tolist(), "obb_centroid": obb[0].tolist(),
             "obb_axes": obb[1].reshape(-1).tolist(), "obb_lengths": obb[2].tolist(), "is_root": oid == root,
@@ -197,7 +182,7 @@ def _node_row(oid: int, pts: np.ndarray, scene: Scene, root: int, root_centroid:
 
 def _attribute_columns(obj, word_index: dict[str, int], oov: set[str]) -> dict:
     """``attributes`` (and ``attr_bow`` over the vocabulary, where it has words); unknown words go to ``oov``."""
-    attrs = dict(sorted(getattr(obj, "attributes", {}).items()))
+    attrs = dict(sorted(obj.attributes.items()))
     bow = np.zeros(len(word_index), np.float32)
     for values in attrs.values():
         for w in values:

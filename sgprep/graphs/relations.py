@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sgprep.datasets.rscan import PREDICATES
+from sgprep.datasets.base import PREDICATES
 
 STRUCTURE = {"wall", "floor", "ceiling"}
 PREDICATE_IDS = {name: PREDICATES.index(name) for name in ("close by", "higher than", "lower than", "attached to",

@@ -9,7 +9,7 @@ convention.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -26,10 +26,15 @@ EDGE_PROBABILITY = 0.5  # full_prop: a predicate is kept from this probability
 
 @dataclass(frozen=True)
 class PredictedObject:
-    """A predicted node: its most likely label and that label's NYU40 class."""
+    """A predicted node: its most likely label and that label's NYU40 class (no other class ids, no
+    attributes)."""
 
     label: str
     nyu40: int
+    global_id: int = 0
+    eigen13: int = 0
+    rio27: int = 0
+    attributes: dict[str, list[str]] = field(default_factory=dict)
 
 
 def sgfusion_scene(scan: Scan, vocab: dict) -> Scene:

@@ -22,6 +22,7 @@ def build_vocabulary(cfg: Config, splits: dict[str, list[str]]) -> dict:
     ds = open_dataset(cfg.dataset, cfg.root)
     train = sorted(splits["train"])
     predicates = list(ds.predicates)
+    attributes = sorted(ds.attribute_words(train))
     coarse = None
     if cfg.graphs.predicate_map is not None:
         path = Path(cfg.graphs.predicate_map)
@@ -32,7 +33,7 @@ def build_vocabulary(cfg: Config, splits: dict[str, list[str]]) -> dict:
         if unknown:
             raise DataError(path, f"maps unknown predicates {unknown[:3]}", "use names of relationships.txt")
         coarse = {"map": mapping, "names": sorted(set(mapping.values()))}
-    return {"attributes": sorted(ds.attribute_words(train)), "predicates": predicates, "coarse": coarse,
+    return {"attributes": attributes, "predicates": predicates, "coarse": coarse,
             "built_from": {"split": "train", "scans_sha256": hashlib.sha256("\n".join(train).encode()).hexdigest()}}
 
 

@@ -14,8 +14,22 @@ import numpy as np
 _PGM = re.compile(rb"^P5\s+(?:#[^\n]*\n\s*)*(\d+)\s+(?:#[^\n]*\n\s*)*(\d+)\s+(?:#[^\n]*\n\s*)*(\d+)\s")
 
 
+def _truncated(data: bytes) -> bool:
+    """A JPEG must end with its EOI marker (``FF D9`` never occurs inside entropy-coded data) and a
+    PNG with its IEND chunk; OpenCV decodes a truncated file without an error, padding it grey."""
+    if data[:2] == b"\xff\xd8":
+        return b"\xff\xd9" not in data[-64:]
+    if data[:8] == b"\x89PNG\r\n\x1a\n":
+        return b"IEND" not in data[-16:]
+    return False
+
+
 def decode_color(data: bytes) -> np.ndarray:
-    """JPEG/PNG bytes → (H, W, 3) uint8 RGB. Raises ``ValueError`` when undecodable."""
+    """JPEG/PNG bytes → (H, W, 3) uint8 RGB. Raises ``ValueError`` when empty, truncated or undecodable."""
+    if not data:
+        raise ValueError("is empty")
+    if _truncated(data):
+        raise ValueError("is truncated")
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if img is None:
         raise ValueError("not a decodable colour image")
@@ -31,6 +45,8 @@ def encode_jpeg(rgb: np.ndarray, quality: int = 90) -> bytes:
 
 def decode_png16(data: bytes) -> np.ndarray:
     """16-bit single-channel PNG bytes → (H, W) uint16."""
+    if not data or _truncated(data):
+        raise ValueError("is empty or truncated")
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None or img.dtype != np.uint16 or img.ndim != 2:
         raise ValueError("not a 16-bit single-channel PNG")

@@ -12,7 +12,7 @@ from sgprep.geometry.camera import Camera
 def depth_qa(frame: Frame, rendered: np.ndarray, color_cam: Camera, depth_cam: Camera,
              tolerance: float) -> tuple | None:
     """(valid fraction, agreement within ``tolerance`` metres, median |error| in metres) of rendered
-    vs sensor depth; None when the depth image cannot be read.
+    vs sensor depth; None when the depth image cannot be read or is not ``depth_cam``'s size.
 
     Args:
         rendered: (H, W) float32 camera-z depth in metres on ``color_cam`` (0 = no surface).
@@ -23,6 +23,8 @@ def depth_qa(frame: Frame, rendered: np.ndarray, color_cam: Camera, depth_cam: C
     try:
         sensor = frame.depth_m()
     except DataError:
+        return None
+    if sensor.shape != (depth_cam.height, depth_cam.width):
         return None
     v, u = np.mgrid[0:depth_cam.height, 0:depth_cam.width]
     uc = np.rint(color_cam.fx * (u - depth_cam.cx) / depth_cam.fx + color_cam.cx).astype(np.int64)

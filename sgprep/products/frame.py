@@ -10,8 +10,9 @@ import numpy as np
 
 from sgprep.config import ProjectConfig
 from sgprep.datasets.base import Scan
-from sgprep.datasets.frames import Frame
-from sgprep.errors import DataError
+from sgprep.datasets.frames import MISSING_COLOUR, UNREADABLE_COLOUR, Frame
+from sgprep.errors import DataError, MissingFileError
+from sgprep.geometry.camera import Camera
 from sgprep.geometry import raster
 from sgprep.geometry.engines import make_engine
 from sgprep.io.images import encode_png
@@ -28,6 +29,17 @@ def face_labels(instance: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """
     a, b, c = instance[faces[:, 0]], instance[faces[:, 1]], instance[faces[:, 2]]
     return np.where(b == c, b, a)
+
+
+def colour_fault(frame: Frame, camera: Camera) -> str | None:
+    """Why the frame's colour image is unusable (absent, undecodable, not ``camera``'s size), or None."""
+    try:
+        shape = frame.color().shape[:2]
+    except MissingFileError:
+        return MISSING_COLOUR
+    except DataError:
+        return UNREADABLE_COLOUR
+    return None if shape == (camera.height, camera.width) else UNREADABLE_COLOUR
 
 
 @dataclass(frozen=True)
@@ -69,8 +81,8 @@ class FrameProjector:
         self.lut = np.append(self.tri_label, 0).astype(np.uint16)  # face −1 (a miss) reads 0
         self.n_ids = int(instance.max(initial=0)) + 1
         self.mesh_ids = set(np.unique(mesh.instance).tolist()) - {0}
-        color, self.depth_cam = scan.cameras()
-        self.color_cam = color if p.resolution is None else color.scaled(*p.resolution)
+        self.stored_cam, self.depth_cam = scan.cameras()
+        self.color_cam = self.stored_cam if p.resolution is None else self.stored_cam.scaled(*p.resolution)
         self.vis_cam = self.color_cam.scaled(max(1, round(self.color_cam.width * p.visibility_scale)),
                                              max(1, round(self.color_cam.height * p.visibility_scale)))
         self.embree = make_engine("embree", self.points, self.faces) if p.engine == "embree" else None
@@ -79,11 +91,13 @@ class FrameProjector:
         self.area = np.bincount(self.patch.ravel(), minlength=rows * cols)
         self.parallel_kernels = threads == 1  # frames in threads: each frame single-threaded
 
-    def __call__(self, frame: Frame) -> FrameProducts | None:
-        """The frame's products; None when its pose is unusable."""
+    def __call__(self, frame: Frame) -> FrameProducts | str:
+        """The frame's products, or the reason it is skipped (:mod:`sgprep.datasets.frames`): a frame
+        without a usable pose or colour image can neither be labelled nor trained on."""
         p, cam = self.p, self.color_cam
-        if frame.pose_problem:
-            return None
+        fault = frame.pose_problem or colour_fault(frame, self.stored_cam)
+        if fault:
+            return fault
         tris = raster.screen_triangles(self.points, self.faces, cam.K, frame.pose, cam.width, cam.height)
         face, depth = self.embree.render(cam, frame.pose) if self.embree else \
             raster.zbuffer(tris, cam.width, cam.height, parallel=self.parallel_kernels)

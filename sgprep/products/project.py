@@ -11,19 +11,20 @@ from __future__ import annotations
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Callable
 
 from sgprep import __version__
 from sgprep.config import Config
-from sgprep.datasets import READERS, open_dataset
+from sgprep.datasets import open_dataset, reader, select_scans
 from sgprep.datasets.base import Scan
+from sgprep.datasets.frames import NO_DEPTH_QA
 from sgprep.errors import DataError
 from sgprep.products.frame import FrameProjector
 from sgprep.products.tables import FrameRows
 from sgprep.products.temporal import correspondences
 from sgprep.products.views import object_views
 from sgprep.store.manifest import config_hash, write_manifest
-from sgprep.store.runner import ordered_map, run_scans, select_scans
+from sgprep.store.runner import ordered_map, run_scans
 from sgprep.store.schemas import project_schemas
 from sgprep.store.shards import write_shard
 
@@ -57,50 +58,36 @@ def _project(job: ScanJob, report: dict, on_frame, threads: int) -> dict:
     projector = FrameProjector(scan, cfg.project, threads)
     rows = FrameRows()
     skipped: dict[str, list] = defaultdict(list)
-    todo = list(_frames(scan, cfg.project.frame_step, skipped))
+    todo = [frame for frame in scan.frames() if frame.index % cfg.project.frame_step == 0]
     for frame, products in zip(todo, ordered_map(projector, todo, threads)):
         report["frames"] += 1
         if on_frame:
             on_frame()
-        if products is None:
-            skipped["invalid pose"].append(frame.index)
+        if isinstance(products, str):
+            skipped[products].append(frame.index)
             continue
         if products.depth_qa is None:
-            skipped["unreadable depth (no pose QA)"].append(frame.index)
+            skipped[NO_DEPTH_QA].append(frame.index)
         report["projected"] += 1
         rows.add(frame, products)
     report["skipped"] = dict(sorted(skipped.items()))
     return _write(job, scan, projector, rows, report)
 
 
-def _frames(scan: Scan, step: int, skipped: dict) -> Iterator:
-    """The scan's frames at ``step``; frames whose files cannot be read are skipped and recorded."""
-    it = scan.frames()
-    while True:
-        try:
-            frame = next(it)
-        except StopIteration:
-            return
-        except DataError as err:  # a pose file that is not a matrix: skip it, keep streaming
-            skipped["unreadable"].append(str(err))
-            continue
-        if frame.index % step == 0:
-            yield frame
-
-
 def _write(job: ScanJob, scan: Scan, projector: FrameProjector, rows: FrameRows, report: dict) -> dict:
     """Assemble the scan's tables and write them as shards."""
     cfg, p = job.cfg, job.cfg.project
     cells = p.patch_grid[0] * p.patch_grid[1]
-    schemas = project_schemas(scan.dataset.has_reference, cells, p.crop_levels)
     reference = scan.reference()
+    schemas = project_schemas(reference is not None, cells, p.crop_levels)
     reference_ids = None if reference is None else set(reference.objects())
     tables = rows.tables(job.scan_id, schemas, cells, reference_ids)
     views = object_views(job.scan_id, rows.frame_objects(), projector.color_cam, p, scan.dataset.sideways,
                          schemas["object_views"])
     report["never_visible"] = sorted(projector.mesh_ids - set(views.column("object_id").to_pylist()))
     tables["object_views"] = views
-    tables["correspondences"] = correspondences(scan, projector.mesh_ids, reference_ids, schemas["correspondences"])
+    tables["correspondences"] = correspondences(scan, reference, projector.mesh_ids, reference_ids,
+                                                schemas["correspondences"])
     if p.save_id_maps:
         tables["id_maps"] = rows.id_maps_table(job.scan_id, projector.color_cam, schemas["id_maps"])
     shards = {}
@@ -114,7 +101,7 @@ def _write(job: ScanJob, scan: Scan, projector: FrameProjector, rows: FrameRows,
 def run_metadata(cfg: Config) -> dict:
     """Schema metadata every shard of a run carries."""
     p = cfg.project
-    sideways = READERS[cfg.dataset].sideways
+    sideways = reader(cfg.dataset).sideways
     return {"sgprep_version": __version__, "dataset": cfg.dataset, "engine": p.engine,
             "patch_grid": list(p.patch_grid), "patch_rule": p.patch_rule, "patch_threshold": p.patch_threshold,
             "resolution": list(p.resolution) if p.resolution else "native", "config_hash": config_hash(cfg),

@@ -21,17 +21,19 @@ import pyarrow as pa
 from sgprep.datasets.base import Scan
 
 
-def correspondences(scan: Scan, in_scan: set[int], reference_ids: set[int] | None, schema: pa.Schema) -> pa.Table:
+def correspondences(scan: Scan, reference: Scan | None, in_scan: set[int], reference_ids: set[int] | None,
+                    schema: pa.Schema) -> pa.Table:
     """The ``correspondences`` table of one scan.
 
     Args:
+        reference: ``scan.reference()``; None where the dataset has no reference scans.
         in_scan: instance ids present in the scan's mesh (0 excluded).
-        reference_ids: instance ids of the reference scan's objects; None where there is no reference.
+        reference_ids: instance ids of the reference scan's objects (with ``reference``).
     """
-    if reference_ids is None:
+    if reference is None:
         room = scan.dataset.rooms()[scan.room_id]
         return pa.table({"scan_id": [scan.scan_id], "room_id": [scan.room_id], "room_scans": [room]}, schema)
-    reference_id = scan.reference().scan_id
+    reference_id = reference.scan_id
     is_reference = reference_id == scan.scan_id
     changes = scan.changes()
     rigid = {r.instance_rescan: r for r in changes.rigid}

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Callable
 
 from sgprep.config import SampleConfig
+from sgprep.datasets import lookup
 from sgprep.sample.rscan import write_rscan
 from sgprep.sample.scannet import write_scannet
 
@@ -25,7 +26,7 @@ WRITERS: dict[str, Callable] = {
 
 def write_sample(dataset: str, out: str | Path, cfg: SampleConfig, on_frame: Callable[[], None] | None = None) -> list:
     """Write a synthetic ``dataset`` into ``out`` as ``cfg`` describes; returns the scan ids."""
-    return WRITERS[dataset](out, cfg, on_frame)
+    return lookup(WRITERS, dataset)(out, cfg, on_frame)
 
 
 __all__ = ["WRITERS", "write_rscan", "write_sample", "write_scannet"]

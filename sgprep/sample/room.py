@@ -12,7 +12,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from sgprep.datasets.rscan import PREDICATES
+from sgprep.datasets.base import PREDICATES
 from sgprep.sample.catalog import CLASSES, COLOR_RGB, ROOM_TYPES
 
 WALL_THICKNESS = 0.1

@@ -11,7 +11,7 @@ from typing import Callable
 import numpy as np
 
 import sgprep.datasets.rscan as layout
-from sgprep.datasets.rscan import PREDICATES
+from sgprep.datasets.base import PREDICATES
 from sgprep.geometry.camera import RAW_TO_UPRIGHT, Camera
 from sgprep.geometry.transforms import invert_rigid, to_column_major
 from sgprep.io.images import encode_jpeg, encode_pgm16, encode_png

@@ -1,6 +1,6 @@
-"""Running a stage over a dataset: choosing its scans, and executing the stage's pure per-scan
-function ``fn(job, threads=…) -> entry`` serially or in joblib/loky processes; frames of one scan
-run in threads through :func:`ordered_map`. Entries go to :mod:`sgprep.store.manifest`.
+"""Running a stage over a dataset: executing the stage's pure per-scan function
+``fn(job, threads=…) -> entry`` serially or in joblib/loky processes; frames of one scan run in
+threads through :func:`ordered_map`. Entries go to :mod:`sgprep.store.manifest`.
 """
 
 from __future__ import annotations
@@ -9,14 +9,6 @@ import os
 from collections import deque
 from typing import Callable, Iterator
 
-from sgprep.config import Config
-from sgprep.datasets import open_dataset
-from sgprep.datasets.splits import scans_of_split
-
-
-def select_scans(cfg: Config) -> tuple[dict[str, list[str]], list[str]]:
-    """(splits of the dataset, the scans of ``cfg.split`` in dataset order)."""
-    return scans_of_split(open_dataset(cfg.dataset, cfg.root), cfg.split, cfg.split_scheme)
 
 
 def _in_worker(fn, job, threads: int):

@@ -1,5 +1,6 @@
-"""Training-side readers of the shards: a torch ``IterableDataset`` (and a map-style twin) of query
-frames, and the per-scan scene-graph tensors they are matched against.
+"""Training-side torch readers of the shards: an ``IterableDataset`` (and a map-style twin) of query
+frames, and ``collate``, which attaches the per-scan scene-graph tensors of
+:func:`sgprep.train.index.load_graphs`.
 
 Each item is one projected frame: its patch labels (and, for 3RScan, the labels against the
 reference scan), optional patch features, the scan it shows, a temporal counterpart (another scan
@@ -10,87 +11,20 @@ epoch whatever the worker count. torch is only needed here (``pip install sgprep
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
 
 from sgprep.errors import DataError
-from sgprep.graphs.io import read_rows
 from sgprep.train.candidates import negatives, stable_seed
+from sgprep.train.index import ShardIndex
 
 try:
     import torch
     from torch.utils.data import Dataset, IterableDataset, get_worker_info
 except ImportError as err:
     raise ImportError("sgprep.train.data needs torch: pip install 'sgprep[train]'") from err
-
-
-class ShardIndex:
-    """The shards of one dataset under ``OUT``: splits, rooms and per-scan files."""
-
-    def __init__(self, out: str | Path, dataset: str):
-        self.out, self.dataset = Path(out), dataset
-        manifest = self.out / "manifest.json"
-        if not manifest.is_file():
-            raise DataError(manifest, "is missing", f"run `sgprep project --dataset {dataset}` first")
-        section = json.loads(manifest.read_text())["datasets"].get(dataset)
-        if not section or "project" not in section:
-            raise DataError(manifest, f"has no '{dataset}' projection", f"run `sgprep project --dataset {dataset}`")
-        self.splits: dict[str, list[str]] = section["splits"]
-        self.scans = sorted(s for s, e in section["project"]["scans"].items() if e["shards"])
-        self.room_of = self._rooms()
-
-    def _rooms(self) -> dict[str, str]:
-        """Scan → room, from ``correspondences``: the reference scan where there is one, else the room."""
-        table = pq.read_table(self.out / self.dataset / "correspondences")
-        key = "reference_id" if "reference_id" in table.column_names else "room_id"
-        return dict(zip(table.column("scan_id").to_pylist(), table.column(key).to_pylist()))
-
-    def split_scans(self, split: str) -> list[str]:
-        wanted = set(self.scans) if split == "all" else set(self.splits[split])
-        return [s for s in self.scans if s in wanted]
-
-    def shard(self, table: str, scan_id: str) -> Path:
-        return self.out / self.dataset / table / f"part-{scan_id}.parquet"
-
-
-def load_graphs(out: Path, dataset: str, scan_ids: list[str], resolution: int = 64,
-                view_features: str | Path | None = None) -> dict[str, dict]:
-    """Per scan the node encoder's inputs, as float32 arrays over its nodes (in ``nodes`` order).
-
-    ``ids`` (N,) instance ids; ``P`` (N, resolution, 3) points centred on each node (the shape;
-    where the object is lives in ``S``); ``A`` (N, |attributes|) and ``R`` (N, |predicates|) bags
-    of words; ``S`` (N, 3) translation to the root; ``views`` object id → its top-K view records
-    (frame, pixels, visibility, crop boxes); with ``view_features`` (a folder of
-    ``part-<scan>.parquet`` with ``scan_id``, ``object_id``, ``features``, e.g. DINOv2 CLS tokens of
-    the crops, or sgprep's built-in ``object_view_features``) also ``I`` (N, dims), zeros for
-    objects never seen, as SceneGraphLoc does.
-    """
-    graphs = {}
-    for scan_id in scan_ids:
-        nodes = read_rows(out, dataset, "nodes", scan_id)
-        points = {r["node_id"]: np.asarray(r[f"points_{resolution}"], np.float32).reshape(-1, 3)
-                  for r in read_rows(out, dataset, "node_points", scan_id)}
-        pts = np.stack([points[n["node_id"]] for n in nodes])
-        views_path = Path(out) / dataset / "object_views" / f"part-{scan_id}.parquet"
-        views = {r["object_id"]: r["views"] for r in pq.read_table(views_path).to_pylist()} if views_path.is_file() \
-            else {}
-        graphs[scan_id] = {
-            "ids": np.array([n["node_id"] for n in nodes]), "P": pts - pts.mean(1, keepdims=True),
-            "S": np.array([n["rel_translation"] for n in nodes], np.float32),
-            "A": np.array([n.get("attr_bow", [0.0]) for n in nodes], np.float32),
-            "R": np.array([n["rel_bow"] for n in nodes], np.float32),
-            "views": {int(n["node_id"]): views.get(n["node_id"], []) for n in nodes}}
-        if view_features is not None:
-            path = Path(view_features) / f"part-{scan_id}.parquet"
-            if not path.is_file():
-                raise DataError(path, "is missing", "supply view features for every scan (scan_id, object_id, features)")
-            rows = {r["object_id"]: r["features"] for r in pq.read_table(path).to_pylist()}
-            dims = len(next(iter(rows.values()))) if rows else 1
-            graphs[scan_id]["I"] = np.array([rows.get(n["node_id"], [0.0] * dims) for n in nodes], np.float32)
-    return graphs
 
 
 class _Frames:

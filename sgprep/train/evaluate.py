@@ -8,7 +8,8 @@ import torch
 
 from sgprep.errors import DataError
 from sgprep.train.candidates import negatives, stable_seed
-from sgprep.train.data import FrameMapDataset, ShardIndex
+from sgprep.train.data import FrameMapDataset
+from sgprep.train.index import ShardIndex
 from sgprep.train.settings import TrainSettings
 
 

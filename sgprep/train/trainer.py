@@ -17,7 +17,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from sgprep.train.data import FrameMapDataset, ShardIndex, load_graphs
+from sgprep.train.data import FrameMapDataset
+from sgprep.train.index import ShardIndex, load_graphs
 from sgprep.train.evaluate import evaluate
 from sgprep.train.loss import batch_targets, npair_loss
 from sgprep.train.model import build_models

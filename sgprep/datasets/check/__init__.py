@@ -9,6 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Callable
 
+from sgprep.datasets import lookup
 from sgprep.datasets.check.report import Finding, Report
 from sgprep.datasets.check.rscan import check_rscan
 from sgprep.datasets.check.scannet import check_scannet
@@ -18,7 +19,7 @@ CHECKERS = {"3rscan": check_rscan, "scannet": check_scannet}
 
 def check_dataset(name: str, root: str | Path, on_scan: Callable[[str], None] | None = None) -> Report:
     """Check the ``name`` dataset under ``root``; ``on_scan(scan_id)`` after each scan."""
-    return CHECKERS[name](root, on_scan)
+    return lookup(CHECKERS, name)(root, on_scan)
 
 
 __all__ = ["CHECKERS", "Finding", "Report", "check_dataset", "check_rscan", "check_scannet"]

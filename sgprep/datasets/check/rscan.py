@@ -89,7 +89,7 @@ def _check_rscan_scan(scan: RScanScan, predicates: list[str], c: Collector) -> N
 def _check_sequence(scan: RScanScan, c: Collector) -> None:
     seq = scan.sequence
     info = scan.info()
-    indices = scan.frame_indices()
+    indices = [i for i, kinds in scan.frame_files().items() if "pose.txt" in kinds]
     where = seq.path
     if not indices:
         c.add("frames", where, "has no frames", "re-download sequence.zip")
