@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 from functools import wraps
 from pathlib import Path
@@ -30,7 +31,8 @@ JobsOpt = typer.Option(None, "--jobs", "-j", help="scans in parallel")
 
 
 def _data_errors(fn):
-    """Bad data ends the command with one line naming the file and the fix, never a traceback."""
+    """A run-level fault ends the command with one line naming the file or flag and the fix (exit 2),
+    never a traceback; an unexpected exception is a bug of sgprep's and says so (exit 3)."""
 
     @wraps(fn)
     def wrapper(*args, **kwargs):
@@ -39,6 +41,14 @@ def _data_errors(fn):
         except DataError as err:
             console.print(f"[bold red]error:[/] {err}", highlight=False, soft_wrap=True)
             raise typer.Exit(2) from None
+        except (typer.Exit, KeyboardInterrupt):
+            raise
+        except Exception as err:  # noqa: BLE001 - the last line of defence against a traceback
+            if os.environ.get("SGPREP_DEBUG"):
+                raise
+            console.print(f"[bold red]internal error:[/] {type(err).__name__}: {err}. This is a bug in sgprep: "
+                          "please report it (SGPREP_DEBUG=1 shows the traceback)", highlight=False, soft_wrap=True)
+            raise typer.Exit(3) from None
 
     return wrapper
 
@@ -64,7 +74,7 @@ def _run_stage(label: str, run, frames: bool = False, **kwargs) -> tuple:
             kwargs["on_frame"] = lambda: bar.advance(frame_task)
         manifest, results = run(on_scan=scan_done, **kwargs)
     for r in failed:
-        console.print(f"[yellow]skipped scan[/] {r['scan_id']}: {r['report']['error']}", highlight=False)
+        console.print(f"[yellow]failed scan[/] {r['scan_id']}: {r['report']['error']}", highlight=False, soft_wrap=True)
     return manifest, results, failed
 
 
@@ -106,29 +116,38 @@ def sample(dataset: str = DatasetOpt,
 @_data_errors
 def check(dataset: str = DatasetOpt, root: Optional[Path] = RootOpt,
           as_json: bool = typer.Option(False, "--json", help="print the report as JSON on stdout"),
+          quick: bool = typer.Option(False, "--quick", help="decode only the first and last frame of each scan"),
+          strict: bool = typer.Option(False, "--strict", help="count warnings as errors"),
           config: Optional[Path] = ConfigOpt) -> None:
-    """Validate a dataset before any long job; exit code 0 only when nothing is wrong."""
+    """Validate a dataset before any long job, decoding every frame. Exit code 0: clean or warnings only
+    (quirks the stages handle); 1: errors (or warnings, with --strict); 2: usage."""
     from sgprep.datasets.check import check_dataset
 
     cfg = load_config(dataset, config, root=str(root) if root else None)
     with _progress() as bar:
-        task = bar.add_task(f"checking {cfg.root}", total=None)
-        report = check_dataset(dataset, cfg.root, on_scan=lambda _: bar.advance(task))
+        scans, frames = bar.add_task(f"checking {cfg.root}", total=None), bar.add_task("frames", total=None)
+        report = check_dataset(dataset, cfg.root, on_scan=lambda _: bar.advance(scans), quick=quick,
+                               on_frame=lambda: bar.advance(frames))
     if as_json:
         print(report.to_json())
     else:
         for f in report.findings:
-            console.print(f"[yellow]{f.check}[/] {f.path}: {f.problem}" + (f". {f.fix}" if f.fix else ""),
+            colour = "red" if f.severity == "error" else "yellow"
+            console.print(f"[{colour}]{f.severity}[/] [{f.check}] {f.path}: {f.problem}" + (f". {f.fix}" if f.fix else ""),
                           highlight=False, soft_wrap=True)
         table = Table(title=f"check {dataset}", show_header=False)
         table.add_row("root", str(cfg.root))
         table.add_row("scans checked", str(report.scans))
-        table.add_row("problems", str(len(report.findings)))
+        table.add_row("frames decoded", str(report.frames))
+        table.add_row("errors", str(len(report.errors)))
+        table.add_row("warnings", str(len(report.warnings)))
         for name, n in report.counts().items():
             table.add_row(f"  {name}", str(n))
         console.print(table)
-        console.print("[bold green]clean[/]" if report.ok else "[bold red]problems found[/]")
-    raise typer.Exit(0 if report.ok else 1)
+        code = report.exit_code(strict)
+        console.print("[bold green]clean[/]" if not report.findings else "[bold red]problems found[/]" if code
+                      else "[bold yellow]usable, with warnings[/]")
+    raise typer.Exit(report.exit_code(strict))
 
 
 @app.command()
@@ -161,6 +180,7 @@ def project(dataset: str = DatasetOpt,
     skipped = sum(len(v) for r in results for v in r["report"]["skipped"].values())
     console.print(f"{dataset}: {len(results) - len(failed)} scans, {projected} frames projected, {skipped} frames "
                   f"skipped, {len(failed)} scans failed → {cfg.out / cfg.dataset}; manifest {manifest}")
+    raise typer.Exit(1 if failed else 0)
 
 
 @app.command()
@@ -185,6 +205,7 @@ def graphs(dataset: str = DatasetOpt,
     edges = sum(r["report"]["edges"] for r in results)
     console.print(f"{dataset}: {len(results) - len(failed)} graphs, {nodes} nodes, {edges} edges, {len(failed)} scans "
                   f"failed → {cfg.out / cfg.dataset}; manifest {manifest}")
+    raise typer.Exit(1 if failed else 0)
 
 
 @app.command("train-minimal")

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Literal, Optional
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, PositiveInt, ValidationError
 
 from sgprep.errors import DataError
 
@@ -39,10 +39,10 @@ class ProjectConfig(_Strict):
     """``sgprep project``: projecting instance meshes into frames, and the products made from it."""
 
     engine: Literal["zbuffer", "embree"] = Field(description="projection engine (zbuffer is the faster one here)")
-    resolution: Optional[tuple[int, int]] = Field(
+    resolution: Optional[tuple[PositiveInt, PositiveInt]] = Field(
         description="(width, height) to project at, intrinsics scaled about pixel centres; null = native")
     frame_step: int = Field(ge=1, description="project every n-th frame")
-    patch_grid: tuple[int, int] = Field(description="(rows, cols) of the patch grid, in the stored orientation")
+    patch_grid: tuple[PositiveInt, PositiveInt] = Field(description="(rows, cols) of the patch grid, in the stored orientation")
     patch_rule: Literal["sgprep", "vlsg"] = Field(description="patch label rule (docs/products.md)")
     patch_threshold: float = Field(ge=0, lt=1, description="winning share of the patch area needed (strict >)")
     top_k: int = Field(ge=1, description="frames kept per object, most visible pixels first")
@@ -61,7 +61,7 @@ class GraphsConfig(_Strict):
     source: Literal["annotations", "sgfusion"] = Field(
         description="annotations (3RScan/3DSSG, ScanNet GT) or SceneGraphFusion predictions in <scan>/scene_graph_fusion/")
     min_points: int = Field(ge=1, description="objects with fewer mesh vertices get no node")
-    resolutions: tuple[int, ...] = Field(description="points per node, sampled by FPS cascaded from the largest")
+    resolutions: tuple[PositiveInt, ...] = Field(description="points per node, sampled by FPS cascaded from the largest")
     seed: int = Field(description="seed of the FPS starts and of padding; same seed → identical shards")
     predicate_map: Optional[Path] = Field(description="JSON {predicate: coarse predicate} adding coarse ids; null = none")
     close_by_m: float = Field(gt=0, description="ScanNet relation extractor: 'close by' below this gap (metres)")
@@ -80,6 +80,11 @@ class Config(_Strict):
     sample: SampleConfig
     project: ProjectConfig
     graphs: GraphsConfig
+
+
+def flag_name(key: str) -> str:
+    """The command-line flag of a dotted config key: ``project.save_id_maps`` → ``--save-id-maps``."""
+    return "--" + key.rpartition(".")[2].replace("_", "-")
 
 
 def load_config(dataset: str, path: str | Path | None = None, **overrides) -> Config:
@@ -113,6 +118,9 @@ def load_config(dataset: str, path: str | Path | None = None, **overrides) -> Co
     except ValidationError as err:
         first = err.errors()[0]
         field = ".".join(str(x) for x in first["loc"])
+        given = next((k for k, v in overrides.items() if v is not None and (field + ".").startswith(k + ".")), None)
+        if given is not None:  # the value came from the command line: name the flag, not the YAML
+            raise DataError(flag_name(given), f"{first['msg']} (config field '{given}')", "see --help") from None
         raise DataError(where, f"field '{field}': {first['msg']}", "see sgprep/config.py for every field") from None
     if cfg.dataset != dataset:
         raise DataError(where, f"is a '{cfg.dataset}' config, not '{dataset}'", "pass the matching --config")

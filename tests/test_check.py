@@ -93,7 +93,7 @@ EXPECTED = {
     "predicate": ("predicate", "relationships.json", "predicate id 16"),
     "truncated-zip": ("truncated", "sequence.zip", "zip"),
     "truncated-ply": ("truncated", "labels.instances.annotated.v2.ply", "truncated"),
-    "transform": ("transform", "3RScan.json", "column-major"),
+    "transform": ("scan-entry", "3RScan.json", "column-major"),
     "info": ("info", "_info.txt", "m_frames.size = 7"),
     "info-blank-line": ("sequence", "_info.txt", "is not 'key = value'"),
     "segments": ("segments", "mesh.refined.0.010000.segs.v2.json", "segIndices"),
@@ -113,7 +113,7 @@ def test_each_rscan_corruption_is_reported_with_its_file(rscan_copy, name):
     check, filename, words = EXPECTED[name]
     hits = [f for f in _findings(report, check) if filename in f.path and words in f.problem]
     assert hits, [str(f) for f in report.findings]
-    assert not report.ok
+    assert not report.ok or check == "pose"  # unusable poses: a warning, the stages skip those frames
 
 
 def test_mismatched_vertex_colour_is_reported(rscan_copy):

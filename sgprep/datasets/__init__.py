@@ -37,8 +37,10 @@ def open_dataset(name: str, root: str | Path) -> Dataset:
 
 def select_scans(cfg: Config) -> tuple[dict[str, list[str]], list[str]]:
     """(the dataset's splits under ``cfg.split_scheme``, the scans of ``cfg.split`` in dataset order;
-    ``all`` selects every scan)."""
+    ``all`` selects every scan). The dataset-level files are validated first: a broken root is a
+    run-level DataError."""
     dataset = open_dataset(cfg.dataset, cfg.root)
+    dataset.validate()
     splits = dataset.splits(cfg.split_scheme)
     every = dataset.scan_ids()
     wanted = set(every) if cfg.split == "all" else set(splits[cfg.split])

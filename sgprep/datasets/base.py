@@ -9,6 +9,7 @@ is the only place that maps a dataset name to its reader.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar, Iterator, Protocol, runtime_checkable
@@ -29,6 +30,15 @@ PREDICATES = [
     "same shape", "same state", "same object type", "messier than", "cleaner than", "fuller than",
     "more closed", "more open", "brighter than", "darker than", "more comfortable than",
 ]
+
+
+_SAFE_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+
+
+def safe_id(scan_id: str) -> bool:
+    """A scan id is used as a folder and a file name: it must be one plain path component
+    (letters, digits, ``_ . -``, no ``..``), so it can reach outside neither ``--root`` nor ``--out``."""
+    return bool(_SAFE_ID.match(scan_id)) and ".." not in scan_id
 
 
 class InstanceMesh(Protocol):
@@ -188,3 +198,9 @@ class Dataset(Protocol):
 
     def label_nyu40(self) -> dict[str, int]:
         """Raw object label → NYU40 class id."""
+
+    def validate(self) -> None:
+        """Parse every dataset-level file; DataError for the first broken one."""
+
+    def ignored(self) -> list[Path]:
+        """Entries of the root that look like scans but are not read (misnamed or unlisted folders)."""

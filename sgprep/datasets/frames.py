@@ -32,6 +32,9 @@ class FrameSource(Protocol):
     def depth(self, index: int) -> np.ndarray:
         """(h, w) uint16 depth of frame ``index`` in millimetres (0 = invalid)."""
 
+    def where(self, index: int, kind: str) -> str:
+        """The file (or place in a file) of frame ``index``'s ``colour``, ``depth`` or ``pose``, for messages."""
+
 
 @dataclass(frozen=True)
 class Frame:

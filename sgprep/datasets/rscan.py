@@ -19,12 +19,12 @@ from typing import Iterator
 
 import numpy as np
 
-from sgprep.datasets.base import ObjectChanges, OrientedBox, Relationship, RigidChange
+from sgprep.datasets.base import ObjectChanges, OrientedBox, Relationship, RigidChange, safe_id
 from sgprep.datasets.frames import Frame, read_pose
 from sgprep.datasets.splits import rscan_splits
 from sgprep.errors import DataError, MissingFileError
-from sgprep.geometry.camera import Camera
-from sgprep.geometry.transforms import matrix_from_column_major
+from sgprep.geometry.camera import Camera, camera_problem
+from sgprep.geometry.transforms import matrix_from_column_major, rigid_problem
 from sgprep.io.images import decode_color, decode_pgm16
 from sgprep.io.obj import read_obj
 from sgprep.io.ply import read_ply
@@ -130,6 +130,9 @@ class Sequence:
         except (zipfile.BadZipFile, OSError, EOFError) as err:
             raise DataError(self.path, f"member '{name}' is unreadable ({err})", "re-download sequence.zip") from None
 
+    def where(self, index: int, kind: str) -> str:
+        return f"{self.path}/frame-{index:06d}.{ {'colour': 'color.jpg', 'depth': 'depth.pgm'}.get(kind, 'pose.txt')}"
+
     def color(self, index: int) -> np.ndarray:
         name = f"frame-{index:06d}.color.jpg"
         try:
@@ -173,16 +176,34 @@ class RScan:
     def _scan_meta(self) -> dict[str, tuple[dict, dict | None]]:
         """scan id → (its scene entry, its rescan entry or None for a reference)."""
         out = {}
-        for scene in self.meta:
-            out[scene["reference"]] = (scene, None)
-            for rescan in scene.get("scans", []):
-                out[rescan["reference"]] = (scene, rescan)
+        try:
+            for scene in self.meta:
+                out[str(scene["reference"])] = (scene, None)
+                for rescan in scene.get("scans", []):
+                    out[str(rescan["reference"])] = (scene, rescan)
+        except (KeyError, TypeError, AttributeError) as err:
+            raise DataError(self.root / META_FILE, f"has a scene or rescan without its 'reference' id ({err!r})",
+                            _REDOWNLOAD) from None
         return out
 
     @cached_property
     def _objects(self) -> dict[str, list[dict]]:
-        path = self.root / OBJECTS_FILE
-        return {s["scan"]: s["objects"] for s in load_json(path)["scans"]}
+        return _per_scan(self.root / OBJECTS_FILE, "objects")
+
+    def validate(self) -> None:
+        """Parse every dataset-level file now (``3RScan.json``, ``objects.json``, ``relationships.json``,
+        ``relationships.txt``, the mapping CSV when present) and check that every annotated
+        relationship's predicate is its line of ``relationships.txt``: a broken root is one error,
+        before any scan starts."""
+        _ = self._scan_meta, self._objects, self.class_mapping
+        predicates = self.predicates
+        for scan_id, entries in self._relationships.items():
+            for entry in entries:
+                ok = isinstance(entry, list) and len(entry) == 4 and all(isinstance(v, int) for v in entry[:3])
+                if not ok or not 0 <= entry[2] < len(predicates) or predicates[entry[2]] != entry[3]:
+                    raise DataError(self.root / RELATIONSHIPS_FILE, f"scan {scan_id}: relationship {entry!r} is not "
+                                    f"[subject, object, predicate id, its line of {PREDICATES_FILE}]",
+                                    "use relationships.json and relationships.txt of the same 3DSSG release")
 
     def scan_entry(self, scan_id: str) -> tuple[dict, dict | None]:
         """The ``3RScan.json`` entries of a scan: (its scene, its rescan entry or None for a reference)."""
@@ -198,16 +219,18 @@ class RScan:
 
     @cached_property
     def _relationships(self) -> dict[str, list]:
-        path = self.root / RELATIONSHIPS_FILE
-        return {s["scan"]: s["relationships"] for s in load_json(path)["scans"]}
+        return _per_scan(self.root / RELATIONSHIPS_FILE, "relationships")
 
     @cached_property
     def predicates(self) -> list[str]:
-        """``relationships.txt``: predicate names; a predicate id is its 0-based line index."""
+        """``relationships.txt``: predicate names; a predicate id is its 0-based line index (0 = ``none``)."""
         path = self.root / PREDICATES_FILE
         if not path.is_file():
-            raise DataError(path, "is missing", "copy relationships.txt from the 3DSSG release")
-        return [line.strip() for line in path.read_text().splitlines() if line.strip()]
+            raise MissingFileError(path, "copy relationships.txt from the 3DSSG release")
+        names = [line.strip() for line in path.read_text(errors="replace").splitlines() if line.strip()]
+        if not names or names[0] != "none":
+            raise DataError(path, "must list the predicates one per line, 'none' first", "copy it from the 3DSSG release")
+        return names
 
     @cached_property
     def class_mapping(self) -> dict[int, tuple[str, int, int, int]] | None:
@@ -250,10 +273,40 @@ class RScan:
     def scan(self, scan_id: str) -> RScanScan:
         if scan_id not in self._scan_meta:
             raise DataError(self.root / META_FILE, f"does not list scan '{scan_id}'", "check the scan id")
+        if not safe_id(scan_id):
+            raise DataError(self.root / META_FILE, f"lists the scan id {scan_id!r}, which is not a plain folder name "
+                            "(it could reach outside the dataset root)", "fix the id in 3RScan.json")
         return RScanScan(self, scan_id)
+
+    def ignored(self) -> list[Path]:
+        """Folders of the root that 3RScan.json does not list: no stage reads them."""
+        listed = set(self._scan_meta)
+        return sorted(p for p in self.root.iterdir() if p.is_dir() and p.name not in listed)
 
     def __iter__(self) -> Iterator[RScanScan]:
         return (self.scan(s) for s in self.scan_ids())
+
+
+def _sequence_difference(zipped: Path, folder: Path) -> str:
+    """How a sequence.zip and an unzipped sequence/ differ (member names and sizes), or ''."""
+    try:
+        with zipfile.ZipFile(zipped) as zf:
+            in_zip = {i.filename: i.file_size for i in zf.infolist() if not i.is_dir()}
+    except (zipfile.BadZipFile, OSError) as err:
+        return f"the zip is unreadable: {err}"
+    on_disk = {p.name: p.stat().st_size for p in folder.iterdir() if p.is_file()}
+    if in_zip == on_disk:
+        return ""
+    names = sorted(set(in_zip) ^ set(on_disk)) or sorted(n for n in in_zip if in_zip[n] != on_disk[n])
+    return f"e.g. {names[0]}; {len(names)} file(s) in all"
+
+
+def _per_scan(path: Path, key: str) -> dict[str, list]:
+    """``{"scans": [{"scan": id, key: [...]}, …]}`` (objects.json, relationships.json) → id → list."""
+    try:
+        return {str(s["scan"]): list(s[key]) for s in load_json(path, "scans")}
+    except (KeyError, TypeError) as err:
+        raise DataError(path, f"is not {{'scans': [{{'scan': id, '{key}': [...]}}]}} ({err!r})", _REDOWNLOAD) from None
 
 
 class RScanScan:
@@ -264,6 +317,26 @@ class RScanScan:
         self.scan_id = scan_id
         self.folder = dataset.root / scan_id
         self._scene, self._rescan = dataset.scan_entry(scan_id)
+        if self._rescan is not None:
+            self._validate_rescan()
+
+    def _validate_rescan(self) -> None:
+        """The rescan's 3RScan.json entry: rigid transforms, integer instance ids (a rescan whose
+        alignment does not parse is unusable, so no stage reads it)."""
+        where, sid = self.dataset.root / META_FILE, self.scan_id
+        matrices = [("transform", self._rescan["transform"])] if "transform" in self._rescan else []
+        try:
+            for r in self._rescan.get("rigid", []):
+                int(r["instance_reference"]), int(r["instance_rescan"]), int(r.get("symmetry", 0))
+                matrices.append((f"rigid transform of instance {r['instance_reference']}", r["transform"]))
+            [int(i) for i in self._rescan.get("nonrigid", []) + self._rescan.get("removed", [])]
+            problems = [(what, rigid_problem(matrix_from_column_major(m))) for what, m in matrices]
+        except (KeyError, TypeError, ValueError) as err:
+            raise DataError(where, f"rescan {sid}: malformed entry ({err!r})", _REDOWNLOAD) from None
+        for what, problem in problems:
+            if problem:
+                raise DataError(where, f"rescan {sid}: {what} (read column-major) {problem}",
+                                "store the 16 numbers column-major, translation at indices 12-14, in metres")
 
     def __repr__(self) -> str:
         return f"RScanScan({self.scan_id!r})"
@@ -274,9 +347,15 @@ class RScanScan:
 
     @property
     def sequence_path(self) -> Path:
-        """``sequence.zip`` if present, else the unzipped ``sequence/`` folder."""
-        zipped = self.path(SEQUENCE_ZIP)
-        return zipped if zipped.is_file() or not self.path(SEQUENCE_DIR).is_dir() else self.path(SEQUENCE_DIR)
+        """``sequence.zip`` if present, else the unzipped ``sequence/`` folder. When both exist they must
+        hold the same files (names and sizes): which one is meant is otherwise unknowable."""
+        zipped, folder = self.path(SEQUENCE_ZIP), self.path(SEQUENCE_DIR)
+        if zipped.is_file() and folder.is_dir():
+            differ = _sequence_difference(zipped, folder)
+            if differ:
+                raise DataError(folder, f"and {SEQUENCE_ZIP} both exist and differ ({differ})",
+                                "remove the one that is not the release's")
+        return zipped if zipped.is_file() or not folder.is_dir() else folder
 
     # -- identity and alignment ----------------------------------------------------------------
     @property
@@ -346,11 +425,11 @@ class RScanScan:
 
     def segments(self) -> np.ndarray:
         """(V,) int64 over-segment id of every mesh vertex (``segIndices``)."""
-        return np.asarray(load_json(self.path(SEGS_FILE))["segIndices"], dtype=np.int64)
+        return np.asarray(load_json(self.path(SEGS_FILE), "segIndices"), dtype=np.int64)
 
     def seg_groups(self) -> list[dict]:
         """``semseg.v2.json`` segGroups, as stored (``id``, ``objectId``, ``label``, ``segments``, ``obb``…)."""
-        return load_json(self.path(SEMSEG_FILE))["segGroups"]
+        return load_json(self.path(SEMSEG_FILE), "segGroups")
 
     def object_boxes(self) -> dict[int, OrientedBox]:
         """The annotated ``obb`` of every segGroup that has one, by instance id."""
@@ -406,7 +485,7 @@ class RScanScan:
         f = parse_key_values(path, self.sequence.read(INFO_FILE).decode("ascii", "replace"))
         try:
             cw, ch, dw, dh = (int(f[k]) for k in ("m_colorWidth", "m_colorHeight", "m_depthWidth", "m_depthHeight"))
-            return SequenceInfo(
+            info = SequenceInfo(
                 Camera(parse_matrix(path, "m_calibrationColorIntrinsic", f["m_calibrationColorIntrinsic"]), cw, ch),
                 Camera(parse_matrix(path, "m_calibrationDepthIntrinsic", f["m_calibrationDepthIntrinsic"]), dw, dh),
                 float(f["m_depthShift"]), int(f["m_frames.size"]), f)
@@ -414,6 +493,11 @@ class RScanScan:
             raise DataError(path, f"lacks the key {err}", "re-download sequence.zip") from None
         except ValueError as err:
             raise DataError(path, f"has a non-numeric value ({err})", "re-download sequence.zip") from None
+        problem = camera_problem(info.color_camera) or camera_problem(info.depth_camera)
+        if problem or not (np.isfinite(info.depth_shift) and info.depth_shift > 0):
+            raise DataError(path, problem or f"has m_depthShift = {info.depth_shift}, expected > 0",
+                            "re-download sequence.zip")
+        return info
 
     def cameras(self) -> tuple[Camera, Camera]:
         """(colour, depth) cameras of the raw sideways frames, from ``_info.txt``."""

@@ -27,7 +27,7 @@ from sgprep.datasets.frames import Frame, read_pose
 from sgprep.datasets.base import PREDICATES
 from sgprep.datasets.splits import scannet_splits
 from sgprep.errors import DataError, MissingFileError
-from sgprep.geometry.camera import Camera
+from sgprep.geometry.camera import Camera, camera_problem
 from sgprep.io.images import decode_color, decode_png16
 from sgprep.io.ply import read_ply
 from sgprep.io.sens import SensFile
@@ -36,6 +36,7 @@ from sgprep.io.text import load_json, parse_key_values, parse_matrix, parse_pose
 LABEL_MAP_FILE = "scannetv2-labels.combined.tsv"
 SCAN_RE = re.compile(r"^scene(\d{4})_(\d{2})$")
 EXPORT_DIRS = ("color", "depth", "pose", "intrinsic")
+META_KEYS = ("colorWidth", "colorHeight", "depthWidth", "depthHeight")
 _REDOWNLOAD = "re-download it with ScanNet's download script"
 
 
@@ -92,12 +93,23 @@ class ScanNet:
         """``scannetv2-labels.combined.tsv`` rows keyed by ``raw_category``."""
         path = self.root / LABEL_MAP_FILE
         if not path.is_file():
-            raise DataError(path, "is missing", "copy scannetv2-labels.combined.tsv from the ScanNet task data")
-        with open(path, newline="") as fh:
+            raise MissingFileError(path, "copy scannetv2-labels.combined.tsv from the ScanNet task data")
+        with open(path, newline="", errors="replace") as fh:
             rows = list(csv.DictReader(fh, delimiter="\t"))
         if not rows or "raw_category" not in rows[0] or "nyu40id" not in rows[0]:
             raise DataError(path, "lacks the raw_category/nyu40id columns", "use the official TSV")
+        short = next((n for n, r in enumerate(rows, 2) if None in r.values() or None in r), None)
+        if short is not None:  # a row with fewer (or more) columns than the header: cut or garbled
+            raise DataError(path, f"row {short} does not have the header's columns (truncated?)", "use the official TSV")
         return {r["raw_category"]: r for r in rows}
+
+    def validate(self) -> None:
+        """Parse the dataset-level label TSV now: a broken root is one error, before any scan starts."""
+        _ = self.label_map
+
+    def ignored(self) -> list[Path]:
+        """Entries of ``scans/`` that are not ``sceneXXXX_YY`` folders: no stage reads them."""
+        return sorted(p for p in (self.root / "scans").iterdir() if not (SCAN_RE.match(p.name) and p.is_dir()))
 
     def scan_ids(self) -> list[str]:
         return sorted(p.name for p in (self.root / "scans").iterdir() if SCAN_RE.match(p.name) and p.is_dir())
@@ -139,6 +151,10 @@ class ExportFolder:
 
     def __init__(self, folder: Path):
         self.folder = folder
+
+    def where(self, index: int, kind: str) -> str:
+        sub, ext = {"colour": ("color", "jpg"), "depth": ("depth", "png")}.get(kind, ("pose", "txt"))
+        return str(self.folder / sub / f"{index}.{ext}")
 
     def color(self, index: int) -> np.ndarray:
         return self._decode(self.folder / "color" / f"{index}.jpg", decode_color)
@@ -183,11 +199,15 @@ class ScanNetScan:
 
     # -- geometry and annotation ---------------------------------------------------------------
     def meta(self) -> dict[str, str]:
-        """``sceneXXXX_YY.txt`` fields (``axisAlignment``, sizes, intrinsics…)."""
+        """``sceneXXXX_YY.txt`` fields (``axisAlignment``, sizes, intrinsics…); the image sizes must be there."""
         path = self.path(".txt")
         if not path.is_file():
-            raise DataError(path, "is missing", _REDOWNLOAD)
-        return parse_key_values(path, path.read_text())
+            raise MissingFileError(path, _REDOWNLOAD)
+        fields = parse_key_values(path, path.read_text(errors="replace"))
+        lacking = [k for k in META_KEYS if k not in fields]
+        if lacking:
+            raise DataError(path, f"lacks {', '.join(lacking)} (truncated?)", _REDOWNLOAD)
+        return fields
 
     @property
     def to_reference(self) -> None:
@@ -220,7 +240,7 @@ class ScanNetScan:
         path = self.path(".aggregation.json")
         label_map = self.dataset.label_map
         out = {}
-        for g in load_json(path)["segGroups"]:
+        for g in load_json(path, "segGroups"):
             label = g["label"]
             row = label_map.get(label)
             if row is None:
@@ -239,7 +259,7 @@ class ScanNetScan:
             raise DataError(labels_path, f"has {labels.num_vertices} vertices (mesh: {ply.num_vertices}) or no "
                             "'label' property", _REDOWNLOAD)
         segs_path = self.path("_vh_clean_2.0.010000.segs.json")
-        segments = np.asarray(load_json(segs_path)["segIndices"], dtype=np.int64)
+        segments = np.asarray(load_json(segs_path, "segIndices"), dtype=np.int64)
         if len(segments) != ply.num_vertices:
             raise DataError(segs_path, f"has {len(segments)} segIndices for {ply.num_vertices} vertices", _REDOWNLOAD)
         objects = self.objects()
@@ -265,26 +285,37 @@ class ScanNetScan:
 
     def cameras(self) -> tuple[Camera, Camera]:
         """(colour camera, depth camera) from the ``.sens`` header, else from ``intrinsic/``."""
-        if self.has_sens:
-            h = self.sens.header
-            return (Camera(h.intrinsic_color, h.color_width, h.color_height),
+        if self._frames_from_sens():
+            h, where = self.sens.header, self.path(".sens")
+            cams = (Camera(h.intrinsic_color, h.color_width, h.color_height),
                     Camera(h.intrinsic_depth, h.depth_width, h.depth_height))
-        meta = self.meta()
-        cams = []
-        for kind in ("color", "depth"):
-            path = self.folder / "intrinsic" / f"intrinsic_{kind}.txt"
-            if not path.is_file():
-                raise DataError(path, "is missing", "re-export the frames with SensReader")
-            k = parse_matrix(path, "intrinsic", path.read_text())
-            cams.append(Camera(k, int(meta[f"{kind}Width"]), int(meta[f"{kind}Height"])))
+        else:
+            meta, where, cams = self.meta(), self.path(".txt"), []
+            for kind in ("color", "depth"):
+                path = self.folder / "intrinsic" / f"intrinsic_{kind}.txt"
+                if not path.is_file():
+                    raise MissingFileError(path, "re-export the frames with SensReader")
+                k = parse_matrix(path, "intrinsic", path.read_text(errors="replace"))
+                try:
+                    cams.append(Camera(k, int(meta[f"{kind}Width"]), int(meta[f"{kind}Height"])))
+                except ValueError as err:
+                    raise DataError(where, f"has a non-numeric image size ({err})", _REDOWNLOAD) from None
+        problem = camera_problem(cams[0]) or camera_problem(cams[1])
+        if problem:
+            raise DataError(where, problem, _REDOWNLOAD)
         return cams[0], cams[1]
 
-    def frame_indices(self) -> list[int]:
+    def _frames_from_sens(self) -> bool:
+        """Frames come from the ``.sens`` file when there is one, else from a SensReader export."""
         if self.has_sens:
-            return list(range(self.sens.header.num_frames))
+            return True
         if not self.has_export:
-            raise DataError(self.path(".sens"), "is missing and there is no SensReader export "
-                            "(color/ depth/ pose/ intrinsic/)", "download the .sens file")
+            raise MissingFileError(self.path(".sens"), "download the .sens file (there is no SensReader export either)")
+        return False
+
+    def frame_indices(self) -> list[int]:
+        if self._frames_from_sens():
+            return list(range(self.sens.header.num_frames))
         found = {int(p.stem) for sub in ("color", "depth", "pose") for p in (self.folder / sub).iterdir()
                  if p.stem.isdigit()}
         return list(range(max(found) + 1)) if found else []

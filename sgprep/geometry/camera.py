@@ -73,6 +73,15 @@ class Camera:
         return Camera(k, self.height, self.width)
 
 
+def camera_problem(camera: Camera) -> str | None:
+    """Why a camera cannot project (an empty image, non-finite or non-positive focal lengths), or None."""
+    if camera.width < 1 or camera.height < 1:
+        return f"has an image size of {camera.width}×{camera.height}"
+    if not np.isfinite(camera.K).all() or camera.fx <= 0 or camera.fy <= 0:
+        return f"has unusable intrinsics (fx = {camera.fx}, fy = {camera.fy})"
+    return None
+
+
 def rotate_image_cw(image: np.ndarray) -> np.ndarray:
     """(H, W, …) image → (W, H, …) rotated 90° clockwise, contiguous: raw (u, v) lands on (H−1−v, u)."""
     return np.ascontiguousarray(np.rot90(image, -1))

@@ -31,7 +31,8 @@ from sgprep.graphs.scene import Scene, annotated_scene
 from sgprep.graphs.sgfusion import sgfusion_scene
 from sgprep.graphs.vocabulary import VOCAB_FILE, vocabulary
 from sgprep.store.manifest import write_manifest
-from sgprep.store.runner import run_scans
+from sgprep.store.output import locked
+from sgprep.store.runner import run_scans, scan_errors
 from sgprep.store.schemas import graph_schemas, graph_table_name
 from sgprep.store.shards import write_shard
 
@@ -52,11 +53,10 @@ def graph_scan(job: GraphJob, threads: int = 1) -> dict:
     """Build and write one scan's graph; returns its manifest entry. Bad data is reported, not raised."""
     report = {"nodes": 0, "edges": 0, "too_few_points": [], "missing_from_objects_json": [], "dropped_edges": {},
               "padded_nodes": 0, "oov_attributes": [], "no_relationships": False, "error": None}
-    try:
+    with scan_errors(job.scan_id, report) as failed:
         tables = scan_tables(job, report)
-    except DataError as err:
-        report["error"] = str(err)
-        return {"scan_id": job.scan_id, "shards": {}, "report": report}
+    if report["error"]:
+        return failed
     cfg = job.cfg
     meta = {"sgprep_version": __version__, "dataset": cfg.dataset, "resolutions": list(cfg.graphs.resolutions),
             "min_points": cfg.graphs.min_points, "seed": cfg.graphs.seed,
@@ -219,6 +219,11 @@ def _edge_row(edge: tuple, vocab: dict) -> dict:
 def run(cfg: Config, rebuild_vocabulary: bool = False, export_format: str | None = None,
         on_scan: Callable[[dict], None] | None = None) -> tuple[Path, list[dict]]:
     """Build the graphs of every selected scan and write the manifest (and optional exports)."""
+    with locked(cfg.out):
+        return _run(cfg, rebuild_vocabulary, export_format, on_scan)
+
+
+def _run(cfg: Config, rebuild_vocabulary: bool, export_format: str | None, on_scan) -> tuple[Path, list[dict]]:
     splits, scans = select_scans(cfg)
     vocab = vocabulary(cfg, splits, rebuild_vocabulary)
     results = run_scans(graph_scan, [GraphJob(cfg, s, vocab) for s in scans], cfg.jobs, on_scan)

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sgprep.errors import DataError
+from sgprep.errors import DataError, MissingFileError
 
 _TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
@@ -77,11 +77,24 @@ def read_header(path: Path) -> tuple[str, int, list[tuple[str, str]], int, int]:
     return fmt, n_vert, props, n_face, nl + 1
 
 
+def _check_ranges(path: Path, table: np.ndarray, props: list[tuple[str, str]]) -> None:
+    """ASCII values must fit their declared type: a 70000 in a ``ushort`` would otherwise wrap to 4464."""
+    for i, (name, t) in enumerate(props):
+        dtype = np.dtype(_TYPES[t])
+        if dtype.kind not in "iu":
+            continue
+        col, info = table[:, i], np.iinfo(dtype)
+        bad = (col < info.min) | (col > info.max) | (col != np.round(col))
+        if bad.any():
+            raise DataError(path, f"vertex property '{name}' holds {col[bad][0]:g}, not a {t} "
+                            f"({info.min}…{info.max})", "re-download the scan; sgprep's ids are 16-bit")
+
+
 def read_ply(path: str | Path) -> PlyMesh:
     """Read a triangle PLY. Raises :class:`DataError` when it is truncated or malformed."""
     path = Path(path)
     if not path.is_file():
-        raise DataError(path, "is missing", "re-download the scan")
+        raise MissingFileError(path, "re-download the scan")
     fmt, n_vert, props, n_face, offset = read_header(path)
     data = path.read_bytes()[offset:]
     truncated = "is truncated or malformed ({})", "re-download the scan"
@@ -93,6 +106,7 @@ def read_ply(path: str | Path) -> PlyMesh:
             raise DataError(path, truncated[0].format(
                 f"{tokens.size} numbers after the header, expected {n_vtok + 4 * n_face}"), truncated[1])
         table = tokens[:n_vtok].reshape(n_vert, len(props))
+        _check_ranges(path, table, props)
         vertex = {name: table[:, i].astype(_TYPES[t]) for i, (name, t) in enumerate(props)}
         face_rows = tokens[n_vtok:].reshape(n_face, 4)
         counts, faces = face_rows[:, 0], face_rows[:, 1:].astype(np.int64)
@@ -106,6 +120,8 @@ def read_ply(path: str | Path) -> PlyMesh:
         vertex = {name: table[name].copy() for name, _ in props}
         face_rows = np.frombuffer(data, fdtype, count=n_face, offset=n_vert * vdtype.itemsize)
         counts, faces = face_rows["n"], face_rows["i"].astype(np.int64)
+    if not all(np.isfinite(vertex[c]).all() for c in "xyz" if c in vertex):
+        raise DataError(path, "has vertex coordinates that are NaN or inf", "re-download the scan")
     if n_face and not (counts == 3).all():
         raise DataError(path, "has non-triangle faces", "triangulate the mesh")
     if n_face and (faces.min() < 0 or faces.max() >= n_vert):

@@ -125,6 +125,9 @@ class SensFile:
             self._file().seek(offset)
             return self._read(n, what)
 
+    def where(self, index: int, kind: str) -> str:
+        return f"{self.path} (frame {index}, {kind})"
+
     def color_bytes(self, index: int) -> bytes:
         off, n, _, _ = self._offsets[index]
         return self._payload(int(off), int(n), f"frame {index}'s colour")

@@ -7,16 +7,25 @@ from pathlib import Path
 
 import numpy as np
 
-from sgprep.errors import DataError
+from sgprep.errors import DataError, MissingFileError
 
 
-def load_json(path: Path):
+def load_json(path: Path, key: str | None = None, kind: type = list):
+    """A JSON file, or its top-level ``key`` (which must hold a ``kind``); DataError when the file
+    is missing, not JSON, or not of that shape."""
     if not path.is_file():
-        raise DataError(path, "is missing", "re-download it")
+        raise MissingFileError(path, "re-download it")
     try:
-        return json.loads(path.read_bytes())
+        data = json.loads(path.read_bytes())
     except json.JSONDecodeError as err:
         raise DataError(path, f"is not valid JSON ({err.msg} at line {err.lineno})", "re-download it") from None
+    except ValueError as err:  # not UTF-8
+        raise DataError(path, f"is not valid JSON ({err})", "re-download it") from None
+    if key is None:
+        return data
+    if not isinstance(data, dict) or not isinstance(data.get(key), kind):
+        raise DataError(path, f"has no '{key}' {kind.__name__}", "re-download it")
+    return data[key]
 
 
 def parse_key_values(path: Path, text: str) -> dict[str, str]:

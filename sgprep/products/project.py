@@ -18,13 +18,13 @@ from sgprep.config import Config
 from sgprep.datasets import open_dataset, reader, select_scans
 from sgprep.datasets.base import Scan
 from sgprep.datasets.frames import NO_DEPTH_QA
-from sgprep.errors import DataError
 from sgprep.products.frame import FrameProjector
 from sgprep.products.tables import FrameRows
 from sgprep.products.temporal import correspondences
 from sgprep.products.views import object_views
 from sgprep.store.manifest import config_hash, write_manifest
-from sgprep.store.runner import ordered_map, run_scans
+from sgprep.store.output import locked
+from sgprep.store.runner import ordered_map, run_scans, scan_errors
 from sgprep.store.schemas import project_schemas
 from sgprep.store.shards import write_shard
 
@@ -45,11 +45,9 @@ def project_scan(job: ScanJob, on_frame: Callable[[], None] | None = None, threa
     skipped and counted.
     """
     report: dict = {"frames": 0, "projected": 0, "skipped": {}, "never_visible": [], "error": None}
-    try:
+    with scan_errors(job.scan_id, report) as failed:
         return _project(job, report, on_frame, threads)
-    except DataError as err:
-        report["error"] = str(err)
-        return {"scan_id": job.scan_id, "shards": {}, "report": report}
+    return failed
 
 
 def _project(job: ScanJob, report: dict, on_frame, threads: int) -> dict:
@@ -112,7 +110,9 @@ def run_metadata(cfg: Config) -> dict:
 def run(cfg: Config, on_scan: Callable[[dict], None] | None = None,
         on_frame: Callable[[], None] | None = None) -> tuple[Path, list[dict]]:
     """Project every selected scan (``cfg.jobs`` processes) and write the manifest."""
-    splits, scans = select_scans(cfg)
-    meta = run_metadata(cfg)
-    results = run_scans(project_scan, [ScanJob(cfg, s, meta) for s in scans], cfg.jobs, on_scan, on_frame=on_frame)
-    return write_manifest(cfg, "project", splits, results, {"config_hash": config_hash(cfg)}), results
+    with locked(cfg.out):
+        splits, scans = select_scans(cfg)
+        meta = run_metadata(cfg)
+        results = run_scans(project_scan, [ScanJob(cfg, s, meta) for s in scans], cfg.jobs, on_scan,
+                            on_frame=on_frame)
+        return write_manifest(cfg, "project", splits, results, {"config_hash": config_hash(cfg)}), results

@@ -6,7 +6,9 @@ scan with shared instance ids (3RScan), every object gets a change class against
 * ``removed`` — listed as removed, or absent from this scan's mesh;
 * ``new`` — in this scan but not in the reference;
 * ``rigid`` (with ``rescan_to_reference`` and ``symmetry``) or ``nonrigid`` — listed as such;
-* ``unchanged`` — otherwise, and for every object of a reference scan.
+* ``unchanged`` — otherwise, and for every object of a reference scan;
+* ``absent`` — an object of a reference scan's ``objects.json`` with no vertex in its mesh (an
+  annotation without geometry: never ``unchanged``).
 
 Elsewhere (ScanNet) a scan's row names its room and the room's scans.
 """
@@ -40,7 +42,7 @@ def correspondences(scan: Scan, reference: Scan | None, in_scan: set[int], refer
     rows = defaultdict(list)
     for oid in sorted(in_scan | reference_ids):
         if is_reference:
-            change = "unchanged"
+            change = "unchanged" if oid in in_scan else "absent"
         elif oid in changes.removed or oid not in in_scan:
             change = "removed"
         elif oid not in reference_ids:

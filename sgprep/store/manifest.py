@@ -25,6 +25,7 @@ def config_hash(cfg: Config) -> str:
 def write_manifest(cfg: Config, stage: str, splits: dict, results: list[dict], extra: dict | None = None) -> Path:
     """Merge one stage's run into OUT/manifest.json (``datasets.<dataset>.<stage>``)."""
     path = Path(cfg.out) / "manifest.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
     manifest = json.loads(path.read_text()) if path.is_file() else {"datasets": {}}
     results = sorted(results, key=lambda r: r["scan_id"])
     totals: dict[str, int] = defaultdict(int)

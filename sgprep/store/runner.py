@@ -7,8 +7,32 @@ from __future__ import annotations
 
 import os
 from collections import deque
+from contextlib import contextmanager
 from typing import Callable, Iterator
 
+from sgprep.errors import DataError
+
+
+
+class ScanFailure(dict):
+    """The manifest entry of a scan that failed: no shards, the reason in ``report["error"]``."""
+
+
+@contextmanager
+def scan_errors(scan_id: str, report: dict) -> Iterator[ScanFailure]:
+    """Turn a scan's failure into its manifest entry, so one bad scan never stops the others.
+
+    A DataError (bad data) becomes ``report["error"]``; any other exception is reported as a bug
+    with its type, still without a traceback. Use as ``with scan_errors(...) as failed: …`` and
+    return ``failed`` once ``report["error"]`` is set.
+    """
+    failed = ScanFailure(scan_id=scan_id, shards={}, report=report)
+    try:
+        yield failed
+    except DataError as err:
+        report["error"] = str(err)
+    except Exception as err:  # noqa: BLE001 - a bug must cost one scan, not the run
+        report["error"] = f"scan {scan_id}: internal error {type(err).__name__}: {err} (a bug in sgprep: please report it)"
 
 
 def _in_worker(fn, job, threads: int):

@@ -17,9 +17,11 @@ from sgprep.datasets.check.scannet import check_scannet
 CHECKERS = {"3rscan": check_rscan, "scannet": check_scannet}
 
 
-def check_dataset(name: str, root: str | Path, on_scan: Callable[[str], None] | None = None) -> Report:
-    """Check the ``name`` dataset under ``root``; ``on_scan(scan_id)`` after each scan."""
-    return lookup(CHECKERS, name)(root, on_scan)
+def check_dataset(name: str, root: str | Path, on_scan: Callable[[str], None] | None = None, quick: bool = False,
+                  on_frame: Callable[[], None] | None = None) -> Report:
+    """Check the ``name`` dataset under ``root`` (every frame decoded, or with ``quick`` the first and
+    last of each scan); ``on_scan(scan_id)`` after each scan, ``on_frame()`` after each frame."""
+    return lookup(CHECKERS, name)(root, on_scan, quick, on_frame)
 
 
 __all__ = ["CHECKERS", "Finding", "Report", "check_dataset", "check_rscan", "check_scannet"]

@@ -10,20 +10,27 @@ from dataclasses import asdict, dataclass, field
 from typing import Callable
 
 
-from sgprep.errors import DataError
+from sgprep.errors import DataError, MissingFileError
+from sgprep.geometry.transforms import rigid_problem
+
+
+#: error: the data is unusable as is. warning: a known quirk that the stages handle (e.g. ScanNet's
+#: invalid-pose frames, which every real ScanNet scan has).
+SEVERITIES = ("error", "warning")
 
 
 @dataclass(frozen=True)
 class Finding:
-    """One problem: which ``check`` found it, the file, what is wrong and how to fix it."""
+    """One problem: which ``check`` found it, the file, what is wrong, how to fix it, and how bad it is."""
 
     check: str
     path: str
     problem: str
     fix: str = ""
+    severity: str = "error"
 
     def __str__(self) -> str:
-        return f"[{self.check}] {self.path}: {self.problem}" + (f". {self.fix}" if self.fix else "")
+        return f"{self.severity} [{self.check}] {self.path}: {self.problem}" + (f". {self.fix}" if self.fix else "")
 
 
 @dataclass
@@ -33,15 +40,31 @@ class Report:
     scans: int = 0
     findings: list[Finding] = field(default_factory=list)
 
+    frames: int = 0
+
+    @property
+    def errors(self) -> list[Finding]:
+        return [f for f in self.findings if f.severity == "error"]
+
+    @property
+    def warnings(self) -> list[Finding]:
+        return [f for f in self.findings if f.severity == "warning"]
+
     @property
     def ok(self) -> bool:
-        return not self.findings
+        """No errors (warnings are quirks the stages handle)."""
+        return not self.errors
+
+    def exit_code(self, strict: bool = False) -> int:
+        """0 clean or warnings only, 1 errors (or, ``strict``, warnings)."""
+        return 1 if self.errors or (strict and self.warnings) else 0
 
     def counts(self) -> dict[str, int]:
         return dict(sorted(Counter(f.check for f in self.findings).items()))
 
     def to_json(self) -> str:
-        return json.dumps({"dataset": self.dataset, "root": self.root, "scans": self.scans, "ok": self.ok,
+        return json.dumps({"dataset": self.dataset, "root": self.root, "scans": self.scans, "frames": self.frames,
+                           "ok": self.ok, "errors": len(self.errors), "warnings": len(self.warnings),
                            "counts": self.counts(), "findings": [asdict(f) for f in self.findings]}, indent=1)
 
 
@@ -56,16 +79,51 @@ class Collector:
     def __init__(self, report: Report):
         self.report = report
 
-    def add(self, check: str, path, problem: str, fix: str = "") -> None:
+    def add(self, check: str, path, problem: str, fix: str = "", severity: str = "error") -> None:
         # a missing file is met by several checks: say it once
         if all((f.path, f.problem) != (str(path), problem) for f in self.report.findings):
-            self.report.findings.append(Finding(check, str(path), problem, fix))
+            self.report.findings.append(Finding(check, str(path), problem, fix, severity))
+
+    def warn(self, check: str, path, problem: str, fix: str = "") -> None:
+        self.add(check, path, problem, fix, "warning")
 
     def run(self, check: str, step: Callable[[], object]):
+        """``step()``, or None after recording its DataError (and any other exception, as a bug)."""
         try:
             return step()
         except DataError as err:
             kind = "truncated" if "truncated" in err.problem or "not a readable zip" in err.problem else (
-                "missing-file" if err.problem.startswith("is missing") else check)
+                "missing-file" if isinstance(err, MissingFileError) or err.problem.startswith("is missing") else check)
             self.add(kind, err.path, err.problem, err.fix)
-            return None
+        except Exception as err:  # noqa: BLE001 - malformed data must be a finding, never a traceback
+            self.add(check, self.report.root, f"internal error {type(err).__name__}: {err}",
+                     "a bug in sgprep: please report it")
+        return None
+
+
+def check_frames(scan, c: Collector, quick: bool = False, on_frame: Callable[[], None] | None = None) -> int:
+    """Read and decode every frame of ``scan`` (``quick``: the first and the last): each unreadable
+    pose, colour or depth file is an error naming it; unusable poses are one warning (the stages
+    skip those frames). Returns the frames decoded."""
+    color_cam, depth_cam = scan.cameras()
+    frames = list(scan.frames())
+    if quick and frames:
+        frames = list({f.index: f for f in (frames[0], frames[-1])}.values())
+    invalid = []
+    for frame in frames:
+        if frame.pose_fault:
+            c.run("pose", lambda: scan.pose(frame.index))
+        elif frame.pose_problem:
+            invalid.append((frame, rigid_problem(frame.pose)))
+        for kind, read, camera in (("colour", frame.color, color_cam), ("depth", frame.depth, depth_cam)):
+            image = c.run("frames", read)
+            if image is not None and image.shape[:2] != (camera.height, camera.width):
+                c.add("frames", frame.source.where(frame.index, kind), f"{kind} image is {image.shape[1]}×"
+                      f"{image.shape[0]}, the camera is {camera.width}×{camera.height}", "re-download the scan")
+        if on_frame:
+            on_frame()
+    if invalid:
+        kinds = "; ".join(sorted({problem for _, problem in invalid}))
+        c.warn("pose", invalid[0][0].source.where(invalid[0][0].index, "pose"), f"frame(s) "
+               f"{frames_text([f.index for f, _ in invalid])} have unusable poses ({kinds})", "the stages skip these frames")
+    return len(frames)

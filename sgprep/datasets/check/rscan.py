@@ -8,15 +8,18 @@ from typing import Callable
 import numpy as np
 
 import sgprep.datasets.rscan as layout
-from sgprep.datasets.check.report import Collector, Report, frames_text
+from sgprep.datasets.base import PREDICATES
+from sgprep.datasets.check.report import Collector, Report, check_frames, frames_text
 from sgprep.datasets.rscan import RScan, RScanScan
 from sgprep.errors import DataError
-from sgprep.geometry.transforms import matrix_from_column_major, rigid_problem
+from sgprep.io.images import decode_color
 from sgprep.io.text import load_json
 
 
-def check_rscan(root: str | Path, on_scan: Callable[[str], None] | None = None) -> Report:
-    """Check a 3RScan(+3DSSG) root: dataset files, every scan's files, and all cross-file invariants."""
+def check_rscan(root: str | Path, on_scan: Callable[[str], None] | None = None, quick: bool = False,
+                on_frame: Callable[[], None] | None = None) -> Report:
+    """Check a 3RScan(+3DSSG) root: dataset files, every scan's files and frames (``quick``: the first
+    and last frame of each scan), and all cross-file invariants."""
     report = Report("3rscan", str(root))
     c = Collector(report)
     try:
@@ -26,14 +29,21 @@ def check_rscan(root: str | Path, on_scan: Callable[[str], None] | None = None) 
         return report
     for name in (layout.META_FILE, layout.OBJECTS_FILE, layout.RELATIONSHIPS_FILE):
         c.run("json", lambda name=name: load_json(ds.root / name))
+    c.run("json", lambda: (ds.scan_ids(), ds.object_entries(""), ds.relationship_entries("")))
     if report.findings:
         return report
     predicates = c.run("predicates", lambda: ds.predicates) or []
+    if predicates and predicates != PREDICATES:
+        c.warn("predicates", ds.root / layout.PREDICATES_FILE, f"lists {len(predicates)} predicates that are not "
+               f"the 3DSSG release's {len(PREDICATES)}", "sgprep graphs uses this file's list as the vocabulary")
+    for folder in ds.ignored():
+        c.add("unlisted", folder, "is not a scan of 3RScan.json: no stage reads it", "list it or move it out of the root")
     _check_alignment(ds, c)
     for scan_id in ds.scan_ids():
-        scan = ds.scan(scan_id)
+        scan = c.run("scan-entry", lambda: ds.scan(scan_id))
         report.scans += 1
-        _check_rscan_scan(scan, predicates, c)
+        if scan is not None:
+            _check_rscan_scan(scan, predicates, c, quick, on_frame)
         if on_scan:
             on_scan(scan_id)
     return report
@@ -50,15 +60,6 @@ def _check_alignment(ds: RScan, c: Collector) -> None:
                     c.add("transform", meta, f"rescan {sid} has no 'transform'",
                           "only hidden-test rescans may lack it; re-download 3RScan.json")
                 continue
-            problem = rigid_problem(matrix_from_column_major(rescan["transform"]))
-            if problem:
-                c.add("transform", meta, f"rescan {sid}: transform (read column-major) {problem}",
-                      "store the 16 numbers column-major, translation at indices 12-14, in metres")
-            for r in rescan.get("rigid", []):
-                problem = rigid_problem(matrix_from_column_major(r["transform"]))
-                if problem:
-                    c.add("transform", meta, f"rescan {sid}: rigid transform of instance "
-                          f"{r.get('instance_reference')} {problem}", "store it column-major")
             listed = {int(r["instance_reference"]) for r in rescan.get("rigid", [])}
             listed |= {int(i) for i in rescan.get("removed", []) + rescan.get("nonrigid", [])}
             unknown = sorted(listed - ref_objects)
@@ -67,7 +68,7 @@ def _check_alignment(ds: RScan, c: Collector) -> None:
                       f"reference {scene['reference']} does not have", "fix the rigid/removed/nonrigid lists")
 
 
-def _check_rscan_scan(scan: RScanScan, predicates: list[str], c: Collector) -> None:
+def _check_rscan_scan(scan: RScanScan, predicates: list[str], c: Collector, quick: bool, on_frame) -> None:
     if not scan.folder.is_dir():
         c.add("missing-file", scan.folder, "is missing (listed in 3RScan.json)", "download this scan")
         return
@@ -81,12 +82,31 @@ def _check_rscan_scan(scan: RScanScan, predicates: list[str], c: Collector) -> N
         c.add("missing-file", scan.path(layout.SEQUENCE_ZIP), "is missing (and there is no sequence/ folder)",
               "download sequence.zip for this scan")
     else:
-        c.run("sequence", lambda: _check_sequence(scan, c))
+        c.run("sequence", lambda: _check_sequence(scan, c, quick, on_frame))
     if scan.path(layout.LABELS_FILE).is_file():
         c.run("mesh", lambda: _check_rscan_annotation(scan, predicates, c))
+    if scan.path(layout.MTL_FILE).is_file() and scan.path(layout.TEXTURE_FILE).is_file():
+        c.run("texture", lambda: _check_texture(scan, c))
 
 
-def _check_sequence(scan: RScanScan, c: Collector) -> None:
+def _check_texture(scan: RScanScan, c: Collector) -> None:
+    """The OBJ's material names its texture, and the texture decodes."""
+    mtl = scan.path(layout.MTL_FILE).read_text(errors="replace")
+    if f"map_Kd {layout.TEXTURE_FILE}" not in mtl:
+        c.add("texture", scan.path(layout.MTL_FILE), f"does not name its texture (map_Kd {layout.TEXTURE_FILE})",
+              "re-download this scan's files")
+    try:
+        decode_color(scan.path(layout.TEXTURE_FILE).read_bytes())
+    except ValueError as err:
+        c.add("texture", scan.path(layout.TEXTURE_FILE), f"is not a readable image ({err})",
+              "re-download this scan's files")
+
+
+def _check_sequence(scan: RScanScan, c: Collector, quick: bool, on_frame) -> None:
+    if scan.path(layout.SEQUENCE_ZIP).is_file() and scan.path(layout.SEQUENCE_DIR).is_dir():
+        scan.sequence_path  # raises when the two differ  # noqa: B018
+        c.warn("sequence", scan.path(layout.SEQUENCE_DIR), f"and {layout.SEQUENCE_ZIP} both exist (same files); "
+               "the zip is read", "remove one")
     seq = scan.sequence
     info = scan.info()
     indices = [i for i, kinds in scan.frame_files().items() if "pose.txt" in kinds]
@@ -109,25 +129,7 @@ def _check_sequence(scan: RScanScan, c: Collector) -> None:
     if np.abs(expected.K - info.depth_camera.K).max() > 1.0:
         c.add("info", where / layout.INFO_FILE, "depth intrinsics are not the colour intrinsics scaled to the depth size",
               "check m_calibrationDepthIntrinsic")
-    bad = []
-    for i in indices:
-        pose = c.run("pose", lambda i=i: scan.pose(i))
-        if pose is not None and rigid_problem(pose):
-            bad.append((i, rigid_problem(pose)))
-    if bad:
-        kinds = sorted({p for _, p in bad})
-        c.add("pose", where, f"frame(s) {frames_text([i for i, _ in bad])} have unusable poses ({'; '.join(kinds)})",
-              "these frames will be skipped; re-export poses if this is unexpected")
-    first = [i for i in (indices[0], indices[-1]) if i not in incomplete]
-    for i in dict.fromkeys(first):
-        color = c.run("frames", lambda i=i: seq.color(i))
-        if color is not None and color.shape[:2] != (info.color_camera.height, info.color_camera.width):
-            c.add("frames", where, f"frame {i} colour is {color.shape[1]}×{color.shape[0]}, _info.txt says "
-                  f"{info.color_camera.width}×{info.color_camera.height}", "re-download sequence.zip")
-        depth = c.run("frames", lambda i=i: seq.depth(i))
-        if depth is not None and depth.shape != (info.depth_camera.height, info.depth_camera.width):
-            c.add("frames", where, f"frame {i} depth is {depth.shape[1]}×{depth.shape[0]}, _info.txt says "
-                  f"{info.depth_camera.width}×{info.depth_camera.height}", "re-download sequence.zip")
+    c.report.frames += check_frames(scan, c, quick, on_frame)
 
 
 def _check_rscan_annotation(scan: RScanScan, predicates: list[str], c: Collector) -> None:
@@ -153,6 +155,10 @@ def _check_rscan_annotation(scan: RScanScan, predicates: list[str], c: Collector
         return
     ids = np.unique(mesh.instance)
     ids = ids[ids > 0]
+    absent = sorted(set(objects) - set(ids.tolist()))
+    if absent:
+        c.warn("objects", scan.dataset.root / layout.OBJECTS_FILE, f"scan {scan.scan_id}: object(s) {absent} have no "
+               "vertex in the labels PLY", "their correspondences say 'absent'; re-download if unexpected")
     unknown = sorted(set(ids.tolist()) - set(objects))
     if unknown:
         c.add("unknown-instance", ply_path, f"instance id(s) {unknown} have no objects.json entry for scan "

@@ -7,15 +7,16 @@ from typing import Callable, Iterator
 
 import numpy as np
 
-from sgprep.datasets.check.report import Collector, Report, frames_text
+from sgprep.datasets.check.report import Collector, Report, check_frames
 from sgprep.datasets.scannet import ScanNet, ScanNetScan
 from sgprep.errors import DataError
-from sgprep.geometry.transforms import rigid_problem
 from sgprep.io.text import load_json
 
 
-def check_scannet(root: str | Path, on_scan: Callable[[str], None] | None = None) -> Report:
-    """Check a ScanNet root: label TSV, every scan's files, ``.sens`` integrity and annotation invariants."""
+def check_scannet(root: str | Path, on_scan: Callable[[str], None] | None = None, quick: bool = False,
+                  on_frame: Callable[[], None] | None = None) -> Report:
+    """Check a ScanNet root: label TSV, every scan's files and frames (``quick``: the first and last of
+    each scan), ``.sens`` integrity and annotation invariants."""
     report = Report("scannet", str(root))
     c = Collector(report)
     try:
@@ -25,9 +26,11 @@ def check_scannet(root: str | Path, on_scan: Callable[[str], None] | None = None
         return report
     if c.run("labels", lambda: ds.label_map) is None:
         return report
+    for entry in ds.ignored():
+        c.add("misnamed", entry, "is not a sceneXXXX_YY folder: no stage reads it", "rename it sceneXXXX_YY")
     for scan_id in ds.scan_ids():
         report.scans += 1
-        _check_scannet_scan(ds.scan(scan_id), c)
+        _check_scannet_scan(ds.scan(scan_id), c, quick, on_frame)
         if on_scan:
             on_scan(scan_id)
     if not report.scans:
@@ -41,56 +44,33 @@ def _required(scan: ScanNetScan) -> Iterator[Path]:
         yield scan.path(suffix)
 
 
-def _check_scannet_scan(scan: ScanNetScan, c: Collector) -> None:
+def _check_scannet_scan(scan: ScanNetScan, c: Collector, quick: bool, on_frame) -> None:
     for path in _required(scan):
         if not path.is_file():
             c.add("missing-file", path, "is missing", "re-download it with ScanNet's download script")
     if not scan.has_sens and not scan.has_export:
         c.add("missing-file", scan.path(".sens"), "is missing and there is no SensReader export", "download the .sens")
     else:
-        c.run("frames", lambda: _check_scannet_frames(scan, c))
+        c.run("frames", lambda: _check_scannet_frames(scan, c, quick, on_frame))
     if all(p.is_file() for p in _required(scan)):
         c.run("mesh", lambda: _check_scannet_annotation(scan, c))
 
 
-def _check_scannet_frames(scan: ScanNetScan, c: Collector) -> None:
-    meta = scan.meta()
-    where = scan.path(".sens") if scan.has_sens else scan.folder / "pose"
-    indices = scan.frame_indices()
-    color_cam, depth_cam = scan.cameras()
+def _check_scannet_frames(scan: ScanNetScan, c: Collector, quick: bool, on_frame) -> None:
     if scan.has_sens:
-        h = scan.sens.header
+        meta, h, where = scan.meta(), scan.sens.header, scan.path(".sens")
         if (str(h.color_width), str(h.color_height)) != (meta.get("colorWidth"), meta.get("colorHeight")):
             c.add("frames", where, f"colour size {h.color_width}×{h.color_height} differs from {scan.path('.txt').name}",
                   "use the .sens and .txt of the same scan")
         if meta.get("numColorFrames") not in (None, str(h.num_frames)):
             c.add("frames", where, f"holds {h.num_frames} frames, {scan.path('.txt').name} says "
                   f"{meta['numColorFrames']}", "re-download the .sens")
-    else:
-        gaps = sorted(set(range(indices[-1] + 1)) - set(indices)) if indices else []
-        if gaps:
-            c.add("frame-gap", where, f"missing frame(s) {frames_text(gaps)}", "re-export the frames with SensReader")
-        for sub, ext in (("color", "jpg"), ("depth", "png")):
-            absent = [i for i in indices if not (scan.folder / sub / f"{i}.{ext}").is_file()]
-            if absent:
-                c.add("frames", scan.folder / sub, f"lacks frame(s) {frames_text(absent)}", "re-export with SensReader")
-    bad = [i for i in indices if rigid_problem(scan.pose(i))]
-    if bad:
-        c.add("pose", where, f"frame(s) {frames_text(bad)} have unusable (NaN/inf or non-rigid) poses",
-              "these frames will be skipped (known in real ScanNet scans)")
-    if indices:
-        frame = next(scan.frames())
-        color = frame.color()
-        if color.shape[:2] != (color_cam.height, color_cam.width):
-            c.add("frames", where, f"colour images are {color.shape[1]}×{color.shape[0]}, expected "
-                  f"{color_cam.width}×{color_cam.height}", "re-download the .sens")
-        if frame.depth().shape != (depth_cam.height, depth_cam.width):
-            c.add("frames", where, "depth images do not match the depth size", "re-download the .sens")
+    c.report.frames += check_frames(scan, c, quick, on_frame)
 
 
 def _check_scannet_annotation(scan: ScanNetScan, c: Collector) -> None:
     agg_path = scan.path(".aggregation.json")
-    groups = load_json(agg_path)["segGroups"]
+    groups = load_json(agg_path, "segGroups")
     owner: dict[int, int] = {}
     for g in groups:
         if int(g["id"]) != int(g["objectId"]):

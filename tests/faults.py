@@ -1,0 +1,132 @@
+"""Ways to break a dataset copy, one function per kind of fault, for the regression corpus.
+
+Every function edits a dataset root in place. Files are addressed by their role in the layout
+(docs/conventions.md), so a case reads as "frame 2's pose of the first scan is not a matrix".
+"""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+
+# -- kinds of fault on one file ---------------------------------------------------------------
+def missing(path: Path) -> None:
+    path.unlink()
+
+
+def empty(path: Path) -> None:
+    path.write_bytes(b"")
+
+
+def truncated(path: Path) -> None:
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+
+
+FILE_FAULTS = {"missing": missing, "empty": empty, "truncated": truncated}
+
+
+def edit_json(path: Path, edit) -> None:
+    data = json.loads(path.read_text())
+    edit(data)
+    path.write_text(json.dumps(data, indent=1))
+
+
+def edit_text(path: Path, edit) -> None:
+    path.write_text(edit(path.read_text()))
+
+
+# -- 3RScan ------------------------------------------------------------------------------------
+def rscan_ids(root: Path) -> list[str]:
+    """Scan ids in 3RScan.json order: each reference, then its rescans."""
+    return [s for scene in json.loads((root / "3RScan.json").read_text())
+            for s in [scene["reference"]] + [r["reference"] for r in scene.get("scans", [])]]
+
+
+def rscan_file(root: Path, name: str, scan: int = 0) -> Path:
+    return root / rscan_ids(root)[scan] / name
+
+
+def edit_zip(path: Path, name: str, edit) -> None:
+    """Rebuild a zip with member ``name`` replaced by ``edit(bytes) -> bytes``, or dropped for None."""
+    with zipfile.ZipFile(path) as zf:
+        members = [(n, zf.read(n)) for n in zf.namelist()]
+    with zipfile.ZipFile(path, "w") as zf:
+        for member, data in members:
+            new = edit(data) if member == name else data
+            if new is not None:
+                zf.writestr(member, new)
+
+
+def edit_frame(root: Path, frame: int, kind: str, edit, scan: int = 0) -> None:
+    """Edit frame ``frame``'s ``color.jpg`` / ``depth.pgm`` / ``pose.txt`` inside a scan's sequence.zip."""
+    edit_zip(rscan_file(root, "sequence.zip", scan), f"frame-{frame:06d}.{kind}", edit)
+
+
+def rename_rscan_scan(root: Path, scan: int, new_id: str, move_folder: bool = True) -> None:
+    """Give a scan another id in 3RScan.json, objects.json and relationships.json (and its folder)."""
+    old = rscan_ids(root)[scan]
+    for name in ("3RScan.json", "objects.json", "relationships.json"):
+        edit_text(root / name, lambda text: text.replace(old, new_id))
+    if move_folder:
+        target = root / new_id
+        target.parent.mkdir(parents=True, exist_ok=True)
+        (root / old).rename(target)
+
+
+def set_object_id(root: Path, scan: int, old: int, new: int) -> None:
+    """Rewrite one instance id in the labels PLY (ASCII v2: objectId is the 7th vertex column)."""
+    path = rscan_file(root, "labels.instances.annotated.v2.ply", scan)
+    lines = path.read_text().splitlines()
+    start = lines.index("end_header") + 1
+    count = next(int(line.split()[2]) for line in lines if line.startswith("element vertex"))
+    for i in range(start, start + count):
+        cols = lines[i].split()
+        if int(cols[6]) == old:
+            cols[6] = str(new)
+            lines[i] = " ".join(cols)
+    path.write_text("\n".join(lines) + "\n")
+
+
+def first_object_id(root: Path, scan: int = 0) -> int:
+    entry = next(s for s in json.loads((root / "objects.json").read_text())["scans"]
+                 if s["scan"] == rscan_ids(root)[scan])
+    return int(entry["objects"][0]["id"])
+
+
+def set_rescan_field(root: Path, key: str, value) -> None:
+    """Set ``key`` of the first rescan entry in 3RScan.json."""
+    edit_json(root / "3RScan.json", lambda data: data[0]["scans"][0].__setitem__(key, value))
+
+
+def nan_matrix() -> list:
+    m = np.eye(4).T.reshape(-1).tolist()
+    m[12] = float("nan")
+    return m
+
+
+# -- ScanNet -----------------------------------------------------------------------------------
+def scannet_ids(root: Path) -> list[str]:
+    return sorted(p.name for p in (root / "scans").iterdir())
+
+
+def scannet_file(root: Path, suffix: str, scan: int = 0) -> Path:
+    scan_id = scannet_ids(root)[scan]
+    return root / "scans" / scan_id / f"{scan_id}{suffix}"
+
+
+def edit_sens_frame(root: Path, frame: int, what: str, edit, scan: int = 0) -> None:
+    """Replace frame ``frame``'s colour or depth payload in a .sens file (same length, so the index holds)."""
+    from sgprep.io.sens import SensFile
+
+    path = scannet_file(root, ".sens", scan)
+    with SensFile(path) as sens:
+        c_off, c_len, d_off, d_len = (int(v) for v in sens._offsets[frame])  # noqa: SLF001 - test surgery
+    offset, length = (c_off, c_len) if what == "color" else (d_off, d_len)
+    data = bytearray(path.read_bytes())
+    data[offset:offset + length] = edit(bytes(data[offset:offset + length]))[:length].ljust(length, b"\0")
+    path.write_bytes(bytes(data))
