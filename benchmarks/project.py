@@ -108,9 +108,12 @@ def main() -> None:
         cfg = load_config("3rscan", root=str(tmp / "data"), out=str(tmp / "out"))
         run(cfg)  # warm-up: numba loads its cache once per process
         t0 = time.perf_counter()
-        run(cfg)
+        run(cfg, force=True)  # recompute: a plain rerun keeps the complete scans
         e2e = time.perf_counter() - t0
         rows.append(("sgprep project end to end (zbuffer, all products, Parquet)", e2e))
+        t0 = time.perf_counter()
+        run(cfg)
+        rows.append(("sgprep project rerun, nothing changed (resume check only)", time.perf_counter() - t0))
         try:
             work = tmp / "orig"
             work.mkdir()

@@ -28,6 +28,7 @@ OutOpt = typer.Option(None, "--out", "-o", help="output root")
 SplitOpt = typer.Option(None, help="train, val, test or all")
 SchemeOpt = typer.Option(None, help="resplit, official, or a folder of split files")
 JobsOpt = typer.Option(None, "--jobs", "-j", help="scans in parallel")
+ForceOpt = typer.Option(False, "--force", help="recompute every scan, and replace outputs of other settings")
 
 
 def _data_errors(fn):
@@ -59,8 +60,9 @@ def _progress() -> Progress:
 
 
 def _run_stage(label: str, run, frames: bool = False, **kwargs) -> tuple:
-    """Run a stage with a progress bar over scans; print the scans it had to skip."""
-    failed = []
+    """Run a stage with a progress bar over scans; print its notes and the scans that failed."""
+    failed, notes = [], []
+    kwargs["on_note"] = notes.append
     with _progress() as bar:
         scans = bar.add_task(label, total=None)
 
@@ -73,8 +75,14 @@ def _run_stage(label: str, run, frames: bool = False, **kwargs) -> tuple:
             frame_task = bar.add_task("frames", total=None)
             kwargs["on_frame"] = lambda: bar.advance(frame_task)
         manifest, results = run(on_scan=scan_done, **kwargs)
+    for note in notes:
+        console.print(f"[yellow]note:[/] {note}", highlight=False, soft_wrap=True)
     for r in failed:
         console.print(f"[yellow]failed scan[/] {r['scan_id']}: {r['report']['error']}", highlight=False, soft_wrap=True)
+    reused = sum(bool(r.get("reused")) for r in results)
+    if reused:
+        console.print(f"{reused} of {len(results)} scans were complete already and kept (--force recomputes them)",
+                      highlight=False)
     return manifest, results, failed
 
 
@@ -160,9 +168,10 @@ def project(dataset: str = DatasetOpt,
             resolution: Optional[str] = typer.Option(None, help="WIDTHxHEIGHT to project at (default: config)"),
             save_id_maps: Optional[bool] = typer.Option(None, "--save-id-maps/--no-id-maps",
                                                         help="also store lossless per-pixel id maps"),
-            jobs: Optional[int] = JobsOpt, config: Optional[Path] = ConfigOpt) -> None:
+            jobs: Optional[int] = JobsOpt, force: bool = ForceOpt, config: Optional[Path] = ConfigOpt) -> None:
     """Project instance meshes into every frame: patch labels, visibility, top-K views, temporal
-    correspondences and pose QA, as Parquet shards with a manifest."""
+    correspondences and pose QA, as Parquet shards with a manifest. A rerun keeps the scans that are
+    complete. Exit code 0: every scan done; 1: some scans failed (see the manifest); 2: run-level fault."""
     from sgprep.products.project import run
 
     size = None
@@ -175,7 +184,7 @@ def project(dataset: str = DatasetOpt,
         "out": str(out) if out else None, "split": split, "split_scheme": split_scheme, "jobs": jobs,
         "project.engine": engine, "project.patch_rule": patch_rule, "project.resolution": size,
         "project.save_id_maps": save_id_maps})
-    manifest, results, failed = _run_stage("scans", run, frames=True, cfg=cfg)
+    manifest, results, failed = _run_stage("scans", run, frames=True, cfg=cfg, force=force)
     projected = sum(r["report"]["projected"] for r in results)
     skipped = sum(len(v) for r in results for v in r["report"]["skipped"].values())
     console.print(f"{dataset}: {len(results) - len(failed)} scans, {projected} frames projected, {skipped} frames "
@@ -191,8 +200,9 @@ def graphs(dataset: str = DatasetOpt,
            export: Optional[str] = typer.Option(None, help="also write per-scan graphs as 'graphml' or 'json'"),
            rebuild_vocabulary: bool = typer.Option(False, "--rebuild-vocabulary",
                                                    help="rebuild OUT/<dataset>/vocabulary.json from the training split"),
-           jobs: Optional[int] = JobsOpt, config: Optional[Path] = ConfigOpt) -> None:
-    """Build one 3D scene graph per scan (nodes, edges, multi-resolution node point clouds) as Parquet."""
+           jobs: Optional[int] = JobsOpt, force: bool = ForceOpt, config: Optional[Path] = ConfigOpt) -> None:
+    """Build one 3D scene graph per scan (nodes, edges, multi-resolution node point clouds) as Parquet.
+    Resumes and exits like ``project``."""
     from sgprep.graphs.build import run
 
     if export not in (None, "graphml", "json"):
@@ -200,7 +210,7 @@ def graphs(dataset: str = DatasetOpt,
     cfg = load_config(dataset, config, root=str(root) if root else None, out=str(out) if out else None,
                       split=split, split_scheme=split_scheme, jobs=jobs)
     manifest, results, failed = _run_stage("scene graphs", run, cfg=cfg, rebuild_vocabulary=rebuild_vocabulary,
-                                           export_format=export)
+                                           export_format=export, force=force)
     nodes = sum(r["report"]["nodes"] for r in results)
     edges = sum(r["report"]["edges"] for r in results)
     console.print(f"{dataset}: {len(results) - len(failed)} graphs, {nodes} nodes, {edges} edges, {len(failed)} scans "
@@ -216,11 +226,10 @@ def train_minimal(dataset: str = typer.Option("3rscan", "--dataset", "-d", help=
                   modalities: str = typer.Option("PIASR", help="node modalities: any of P, I, A, S, R"),
                   seed: int = typer.Option(0, help="random seed (same seed → same metrics)"),
                   report: Optional[Path] = typer.Option(None, help="JSON report path (default OUT/<dataset>/train/report.json)"),
-                  config: Optional[Path] = ConfigOpt) -> None:
-    """Train a small SceneGraphLoc-style model on the shards and report room retrieval (runs the
-    project, graphs and patch-feature stages first when their outputs are missing)."""
-    import json
-
+                  force: bool = ForceOpt, config: Optional[Path] = ConfigOpt) -> None:
+    """Train a small SceneGraphLoc-style model on the shards and report room retrieval. Runs the
+    project, graphs and feature stages first; they keep what is complete and made from the same
+    inputs under the same settings, and refuse outputs of other settings unless --force."""
     try:
         import torch  # noqa: F401
     except ImportError:
@@ -228,25 +237,16 @@ def train_minimal(dataset: str = typer.Option("3rscan", "--dataset", "-d", help=
             from None
     from sgprep.graphs import build as graphs_stage
     from sgprep.products import project as project_stage
-    from sgprep.datasets import select_scans
-    from sgprep.train.features import write_patch_features, write_view_features
+    from sgprep.train import features as features_stage
     from sgprep.train.settings import MODALITIES, TrainSettings
     from sgprep.train.trainer import train
 
     if not modalities or set(modalities) - set(MODALITIES):
         raise DataError("--modalities", f"'{modalities}' is not a combination of {''.join(MODALITIES)}", "e.g. PASR")
     cfg = load_config(dataset, config, root=str(root) if root else None, out=str(out) if out else None)
-    manifest = cfg.out / "manifest.json"
-    section = json.loads(manifest.read_text())["datasets"].get(dataset, {}) if manifest.is_file() else {}
-    if "project" not in section:
-        _run_stage("projecting", project_stage.run, frames=True, cfg=cfg)
-    if "graphs" not in section:
-        _run_stage("scene graphs", graphs_stage.run, cfg=cfg)
-    _, scans = select_scans(cfg)
-    for table, write in (("patch_features", write_patch_features), ("object_view_features", write_view_features)):
-        missing = [s for s in scans if not (cfg.out / dataset / table / f"part-{s}.parquet").is_file()]
-        if missing:
-            write(cfg, missing)
+    _run_stage("projecting", project_stage.run, frames=True, cfg=cfg, force=force)
+    _run_stage("scene graphs", graphs_stage.run, cfg=cfg, force=force)
+    _run_stage("features", features_stage.run, cfg=cfg, force=force)
     report_path = report or cfg.out / dataset / "train" / "report.json"
     result = train(cfg.out, dataset, TrainSettings(epochs=epochs, modalities=modalities, seed=seed), report_path)
     table = Table(title=f"room retrieval ({dataset}, modalities {modalities})")

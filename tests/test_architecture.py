@@ -98,8 +98,11 @@ def private_violations(mods: dict[str, ast.Module]) -> list[str]:
         for target, names, line in imports(name, tree):
             bad += [f"{name}:{line} imports {target}.{n}" for n in names if _private(n)]
             bad += [f"{name}:{line} imports {target}" for part in target.split(".") if _private(part)]
+        # another library's documented underscore names (os._exit) are that library's business
+        owners = {"self", "cls"} | {(a.asname or a.name) for node in ast.walk(tree) if isinstance(node, ast.Import)
+                                    for a in node.names if not a.name.startswith("sgprep")}
         for node in ast.walk(tree):
-            if isinstance(node, ast.Attribute) and _private(node.attr) and _dotted(node.value) not in ("self", "cls"):
+            if isinstance(node, ast.Attribute) and _private(node.attr) and _dotted(node.value) not in owners:
                 bad.append(f"{name}:{node.lineno} reads .{node.attr} of another object")
             elif (isinstance(node, ast.Call) and _dotted(node.func) in ("getattr", "setattr") and len(node.args) > 1
                   and isinstance(node.args[1], ast.Constant) and _private(str(node.args[1].value))):

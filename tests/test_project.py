@@ -189,3 +189,42 @@ def test_cli_project_on_the_bundled_sample(tmp_path):
     assert result.exit_code == 0, result.output
     frames = _table(tmp_path, "3rscan", "frames")
     assert frames.num_rows == 3 * 12
+
+
+def test_a_rigid_move_may_give_the_object_another_id(rscan_copy, tmp_path):
+    """3RScan.json's instance_rescan may differ from instance_reference: the rescan's object then
+    corresponds to the reference's id, in correspondences and in labels_reference."""
+    import faults as F
+
+    meta = json.loads((rscan_copy / "3RScan.json").read_text())
+    rescan_id = meta[0]["scans"][0]["reference"]
+    _run("3rscan", rscan_copy, tmp_path / "before")
+    labelled = [x for r in _table(tmp_path / "before", "3rscan", "patches").to_pylist() if r["scan_id"] == rescan_id
+                for x in r["labels"]]
+    moved = [r["instance_rescan"] for r in meta[0]["scans"][0]["rigid"]]
+    old = max(moved, key=labelled.count)  # the moved object that labels the most patches
+    assert labelled.count(old)
+    new = 900
+    rigid_index = moved.index(old)
+    scan_index = F.rscan_ids(rscan_copy).index(rescan_id)
+    F.set_object_id(rscan_copy, scan_index, old, new)
+    F.edit_json(rscan_copy / "3RScan.json", lambda d: d[0]["scans"][0]["rigid"][rigid_index].__setitem__(
+        "instance_rescan", new))
+
+    def rename(data):
+        entry = next(s for s in data["scans"] if s["scan"] == rescan_id)
+        for o in entry["objects"]:
+            o["id"] = str(new) if o["id"] == str(old) else o["id"]
+
+    F.edit_json(rscan_copy / "objects.json", rename)
+    F.edit_json(rscan_copy / "relationships.json", lambda d: [
+        r.__setitem__(i, new) for s in d["scans"] if s["scan"] == rescan_id for r in s["relationships"]
+        for i in (0, 1) if r[i] == old])
+    _run("3rscan", rscan_copy, tmp_path / "o")
+    rows = {r["object_id"]: r for r in _table(tmp_path / "o", "3rscan", "correspondences").to_pylist()
+            if r["scan_id"] == rescan_id}
+    assert rows[new]["change"] == "rigid" and rows[new]["reference_object_id"] == old and rows[new]["in_reference"]
+    assert old not in rows  # the reference's object is this rescan's `new`, not a removed one
+    patches = [r for r in _table(tmp_path / "o", "3rscan", "patches").to_pylist() if r["scan_id"] == rescan_id]
+    seen = [(a, b) for r in patches for a, b in zip(r["labels"], r["labels_reference"]) if a == new]
+    assert seen and all(b == old for _, b in seen)

@@ -177,12 +177,16 @@ def test_rescan_changes_are_what_3rscan_json_says(ds):
             for change in scan.rigid:
                 kinds["rigid"] += 1
                 ref_pts = ref_mesh.points[ref_mesh.instance == change.instance_reference]
-                moved = transform_points(T, mesh.points[mesh.instance == change.instance_rescan])
-                # reference → rescan maps the reference object onto the moved one (reference frame) …
-                np.testing.assert_allclose(transform_points(change.reference_to_rescan, ref_pts), moved, atol=2e-4)
-                # … and the inverse brings the moved object back
-                np.testing.assert_allclose(transform_points(change.rescan_to_reference, moved), ref_pts, atol=2e-4)
+                own = mesh.points[mesh.instance == change.instance_rescan]  # the rescan's own, unaligned frame
+                # rio_lib's reading: the JSON matrix takes the reference object onto the moved one in the
+                # rescan's own frame (it contains the scan alignment) …
+                np.testing.assert_allclose(transform_points(change.reference_to_rescan, ref_pts), own, atol=2e-4)
+                # … its inverse (what RIO::TransformInstance applies) brings the rescan's object back
+                np.testing.assert_allclose(transform_points(change.rescan_to_reference, own), ref_pts, atol=2e-4)
                 np.testing.assert_allclose(change.rescan_to_reference, invert_rigid(change.reference_to_rescan))
+                # and the motion within the reference frame composes with the scan alignment
+                moved = transform_points(T, own)
+                np.testing.assert_allclose(transform_points(T @ change.reference_to_rescan, ref_pts), moved, atol=2e-4)
                 assert not np.allclose(moved, ref_pts, atol=0.05)
             for oid in scan.removed:
                 kinds["removed"] += 1

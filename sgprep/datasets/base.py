@@ -94,9 +94,14 @@ class Relationship:
 class RigidChange:
     """An object that moved rigidly between the reference scan and a rescan.
 
-    ``reference_to_rescan`` is the matrix stored in ``3RScan.json`` (column-major there); it maps the
-    object's points in the reference scan onto the moved object, both in the reference scan's frame.
-    ``rescan_to_reference`` is its inverse, what aligning a rescan object back needs.
+    ``reference_to_rescan`` is the matrix stored in ``3RScan.json`` (column-major there). It maps the
+    object's points **in the reference scan's frame** onto the moved object **in the rescan's own
+    frame**, so it already contains the scan alignment. This is how 3RScan's own ``rio_lib`` reads
+    it: ``Data::ReadRescanJson`` stores its inverse ("the transformation in the json is actually
+    from reference to rescan"), and ``RIO::TransformInstance`` applies that inverse to the rescan's
+    own, unaligned mesh. ``rescan_to_reference`` is that inverse: it takes the moved object's points
+    in the rescan's frame back onto the object in the reference scan. The object's motion within the
+    reference frame is ``to_reference @ reference_to_rescan``.
     """
 
     instance_reference: int
@@ -162,6 +167,10 @@ class Scan(Protocol):
 
     def changes(self) -> ObjectChanges:
         """What changed between :meth:`reference` and this scan."""
+
+    def input_files(self) -> list[Path]:
+        """Every file this scan's products may be made from (its folder and the dataset-level files):
+        a rerun recomputes the scan when any of them changed."""
 
 
 @runtime_checkable

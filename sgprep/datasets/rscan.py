@@ -401,6 +401,11 @@ class RScanScan:
     def removed(self) -> set[int]:
         return {int(i) for i in (self._rescan or {}).get("removed", [])}
 
+    def input_files(self) -> list[Path]:
+        root = self.dataset.root
+        shared = [root / n for n in (META_FILE, OBJECTS_FILE, RELATIONSHIPS_FILE, PREDICATES_FILE, MAPPING_FILE)]
+        return [p for p in shared if p.is_file()] + sorted(p for p in self.folder.rglob("*") if p.is_file())
+
     def changes(self) -> ObjectChanges:
         return ObjectChanges(tuple(self.rigid), frozenset(self.nonrigid), frozenset(self.removed))
 

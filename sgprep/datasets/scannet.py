@@ -218,6 +218,10 @@ class ScanNetScan:
         """None: ScanNet has no reference scans."""
         return None
 
+    def input_files(self) -> list[Path]:
+        shared = self.dataset.root / LABEL_MAP_FILE
+        return ([shared] if shared.is_file() else []) + sorted(p for p in self.folder.rglob("*") if p.is_file())
+
     def changes(self) -> ObjectChanges:
         """None known: the scans of a room share no instance ids."""
         return ObjectChanges()

@@ -30,11 +30,12 @@ from sgprep.graphs.sampling import cascade
 from sgprep.graphs.scene import Scene, annotated_scene
 from sgprep.graphs.sgfusion import sgfusion_scene
 from sgprep.graphs.vocabulary import VOCAB_FILE, vocabulary
-from sgprep.store.manifest import write_manifest
+from sgprep.store.manifest import settings_hash
 from sgprep.store.output import locked
-from sgprep.store.runner import run_scans, scan_errors
+from sgprep.store.runner import scan_errors
 from sgprep.store.schemas import graph_schemas, graph_table_name
 from sgprep.store.shards import write_shard
+from sgprep.store.stage import Stage, run_stage
 
 #: nyu40 ids of the ScanNet benchmark's 20 classes; ``scannet20`` = 1-based index here, 0 = other.
 SCANNET20 = (1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 14, 16, 24, 28, 33, 34, 36, 39)
@@ -216,22 +217,30 @@ def _edge_row(edge: tuple, vocab: dict) -> dict:
     return row
 
 
+GRAPH_TABLES = ("nodes", "edges", "node_points")
+
+
 def run(cfg: Config, rebuild_vocabulary: bool = False, export_format: str | None = None,
-        on_scan: Callable[[dict], None] | None = None) -> tuple[Path, list[dict]]:
-    """Build the graphs of every selected scan and write the manifest (and optional exports)."""
+        on_scan: Callable[[dict], None] | None = None, force: bool = False,
+        on_note: Callable[[str], None] | None = None) -> tuple[Path, list[dict]]:
+    """Build the graphs of every selected scan, resuming like ``project`` (the vocabulary and the
+    ``graphs`` settings are part of the settings hash), and write the optional exports."""
     with locked(cfg.out):
-        return _run(cfg, rebuild_vocabulary, export_format, on_scan)
+        return _run(cfg, rebuild_vocabulary, export_format, on_scan, force, on_note)
 
 
-def _run(cfg: Config, rebuild_vocabulary: bool, export_format: str | None, on_scan) -> tuple[Path, list[dict]]:
+def _run(cfg: Config, rebuild_vocabulary: bool, export_format: str | None, on_scan, force, on_note):
     splits, scans = select_scans(cfg)
     vocab = vocabulary(cfg, splits, rebuild_vocabulary)
-    results = run_scans(graph_scan, [GraphJob(cfg, s, vocab) for s in scans], cfg.jobs, on_scan)
+    source = cfg.graphs.source
+    settings = settings_hash({"dataset": cfg.dataset, "vocabulary": vocab, **cfg.graphs.model_dump(mode="json")})
+    stage = Stage(graph_table_name("graphs", source), tuple(graph_table_name(t, source) for t in GRAPH_TABLES),
+                  settings, graph_scan, lambda s: GraphJob(cfg, s, vocab), extra={"vocabulary": f"{cfg.dataset}/{VOCAB_FILE}"})
+    manifest, results = run_stage(cfg, stage, splits, scans, on_scan, force, on_note)
     if export_format:
         for r in results:
             if not r["report"]["error"]:
                 graph = load_graph(cfg.out, cfg.dataset, r["scan_id"], cfg.graphs.source)
                 folder = graph_table_name("graphs", cfg.graphs.source)
                 export(graph, Path(cfg.out) / cfg.dataset / folder / f"{r['scan_id']}.{export_format}", export_format)
-    extra = {"vocabulary": f"{cfg.dataset}/{VOCAB_FILE}"}
-    return write_manifest(cfg, graph_table_name("graphs", cfg.graphs.source), splits, results, extra), results
+    return manifest, results

@@ -20,12 +20,13 @@ from sgprep.datasets.base import Scan
 from sgprep.datasets.frames import NO_DEPTH_QA
 from sgprep.products.frame import FrameProjector
 from sgprep.products.tables import FrameRows
-from sgprep.products.temporal import correspondences
+from sgprep.products.temporal import correspondences, renames
 from sgprep.products.views import object_views
-from sgprep.store.manifest import config_hash, write_manifest
+from sgprep.store.manifest import config_hash
 from sgprep.store.output import locked
-from sgprep.store.runner import ordered_map, run_scans, scan_errors
-from sgprep.store.schemas import project_schemas
+from sgprep.store.runner import ordered_map, scan_errors
+from sgprep.store.schemas import PROJECT_TABLES, project_schemas
+from sgprep.store.stage import Stage, run_stage
 from sgprep.store.shards import write_shard
 
 
@@ -79,7 +80,7 @@ def _write(job: ScanJob, scan: Scan, projector: FrameProjector, rows: FrameRows,
     reference = scan.reference()
     schemas = project_schemas(reference is not None, cells, p.crop_levels)
     reference_ids = None if reference is None else set(reference.objects())
-    tables = rows.tables(job.scan_id, schemas, cells, reference_ids)
+    tables = rows.tables(job.scan_id, schemas, cells, reference_ids, renames(scan.changes()))
     views = object_views(job.scan_id, rows.frame_objects(), projector.color_cam, p, scan.dataset.sideways,
                          schemas["object_views"])
     report["never_visible"] = sorted(projector.mesh_ids - set(views.column("object_id").to_pylist()))
@@ -107,12 +108,12 @@ def run_metadata(cfg: Config) -> dict:
             "id_zero": "unannotated or no surface"}
 
 
-def run(cfg: Config, on_scan: Callable[[dict], None] | None = None,
-        on_frame: Callable[[], None] | None = None) -> tuple[Path, list[dict]]:
-    """Project every selected scan (``cfg.jobs`` processes) and write the manifest."""
+def run(cfg: Config, on_scan: Callable[[dict], None] | None = None, on_frame: Callable[[], None] | None = None,
+        force: bool = False, on_note: Callable[[str], None] | None = None) -> tuple[Path, list[dict]]:
+    """Project every selected scan (``cfg.jobs`` processes), resuming: scans whose shards are complete
+    and made from the same inputs under the same settings are kept (``force`` recomputes them)."""
     with locked(cfg.out):
         splits, scans = select_scans(cfg)
         meta = run_metadata(cfg)
-        results = run_scans(project_scan, [ScanJob(cfg, s, meta) for s in scans], cfg.jobs, on_scan,
-                            on_frame=on_frame)
-        return write_manifest(cfg, "project", splits, results, {"config_hash": config_hash(cfg)}), results
+        stage = Stage("project", PROJECT_TABLES, config_hash(cfg), project_scan, lambda s: ScanJob(cfg, s, meta))
+        return run_stage(cfg, stage, splits, scans, on_scan, force, on_note, on_frame=on_frame)

@@ -174,8 +174,11 @@ def write_rscan(out: str | Path, rooms: int = 2, rescans: int = 2, frames: int =
                 scene["scans"].append({
                     "reference": scan_id, "transform": rounded(to_column_major(to_ref)),
                     "nonrigid": changes.nonrigid, "removed": changes.removed,
+                    # 3RScan (rio_lib) reads a rigid matrix as: reference-frame points → the moved
+                    # object in the rescan's own frame; the room frame is the reference's here
                     "rigid": [{"instance_reference": i, "instance_rescan": i, "symmetry": 0,
-                               "transform": rounded(to_column_major(t))} for i, t in sorted(changes.rigid.items())]})
+                               "transform": rounded(to_column_major(invert_rigid(to_ref) @ t))}
+                              for i, t in sorted(changes.rigid.items())]})
         meta.append(scene)
     write_json(out / layout.META_FILE, meta)
     write_json(out / layout.OBJECTS_FILE, {"scans": objects})

@@ -1,6 +1,13 @@
-"""``OUT/manifest.json``: what each stage wrote (shards with sha256, per-scan reports, totals), the
-splits and the config, merged per dataset and stage; and the hash of the settings that shape a
-stage's products.
+"""``OUT/manifest.json``: per dataset and stage, what was written (shards with sha256, per-scan
+reports, totals), from which inputs and under which settings; merged per scan across runs and
+splits and rewritten atomically after every scan (docs/reliability.md).
+
+Layout::
+
+    {"sgprep_version": …, "datasets": {<dataset>: {"splits": {...},
+        <stage>: {"config_hash": …, "config": {...}, "totals": {...}, …extra,
+                  "scans": {<scan_id>: {"shards": {<table>: {path, rows, bytes, sha256}},
+                                        "report": {...}, "inputs": <fingerprint>}}}}}}
 """
 
 from __future__ import annotations
@@ -12,40 +19,117 @@ from pathlib import Path
 
 from sgprep import __version__
 from sgprep.config import Config
-from sgprep.store.shards import write_json_atomic
+from sgprep.errors import DataError
+from sgprep.store.shards import sha256, write_json_atomic
+
+MANIFEST = "manifest.json"
+
+
+def settings_hash(settings: dict) -> str:
+    """16 hex digits of the settings that shape a stage's products."""
+    return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
 
 
 def config_hash(cfg: Config) -> str:
     """Hash of every setting that shapes the projection products: the dataset and the ``project``
     section (not the data location, output folder, split selection or executor)."""
-    product = {"dataset": cfg.dataset, **cfg.project.model_dump(mode="json")}
-    return hashlib.sha256(json.dumps(product, sort_keys=True).encode()).hexdigest()[:16]
+    return settings_hash({"dataset": cfg.dataset, **cfg.project.model_dump(mode="json")})
 
 
-def write_manifest(cfg: Config, stage: str, splits: dict, results: list[dict], extra: dict | None = None) -> Path:
-    """Merge one stage's run into OUT/manifest.json (``datasets.<dataset>.<stage>``)."""
-    path = Path(cfg.out) / "manifest.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    manifest = json.loads(path.read_text()) if path.is_file() else {"datasets": {}}
-    results = sorted(results, key=lambda r: r["scan_id"])
-    totals: dict[str, int] = defaultdict(int)
-    for r in results:
-        for key, value in r["report"].items():
+def totals(entries: list[dict]) -> dict[str, int]:
+    """Report values summed over scans: counts add up, lists and {reason: [frames]} count their
+    items, flags and errors count the scans that have them."""
+    out: dict[str, int] = defaultdict(int)
+    for entry in entries:
+        for key, value in entry["report"].items():
             if isinstance(value, bool) or value is None:
-                totals[f"{key}_scans"] += bool(value)
+                out[f"{key}_scans"] += bool(value)
             elif isinstance(value, int):
-                totals[key] += value
-            elif isinstance(value, dict):  # e.g. {reason: [frames]} or {reason: count}
-                totals[key] += sum(v if isinstance(v, int) else len(v) for v in value.values())
+                out[key] += value
+            elif isinstance(value, dict):
+                out[key] += sum(v if isinstance(v, int) else len(v) for v in value.values())
             elif isinstance(value, list):
-                totals[key] += len(value)
+                out[key] += len(value)
             elif isinstance(value, str):
-                totals[f"{key}_scans"] += 1
-    manifest["sgprep_version"] = __version__
-    section = manifest["datasets"].setdefault(cfg.dataset, {})
-    section["splits"] = splits
-    section[stage] = {"config": json.loads(cfg.model_dump_json()), "totals": dict(sorted(totals.items())),
-                      **(extra or {}),
-                      "scans": {r["scan_id"]: {"shards": r["shards"], "report": r["report"]} for r in results}}
-    write_json_atomic(path, manifest)
-    return path
+                out[f"{key}_scans"] += 1
+    return dict(sorted(out.items()))
+
+
+class Manifest:
+    """One stage's section of ``OUT/manifest.json``, updated scan by scan."""
+
+    def __init__(self, out: Path, dataset: str, stage: str):
+        self.out, self.dataset, self.stage = Path(out), dataset, stage
+        self.path = self.out / MANIFEST
+        self.data = read_manifest(self.path) if self.path.is_file() else {"datasets": {}}
+        self.section: dict = self.data["datasets"].setdefault(dataset, {}).get(stage, {})
+        # shards of another sgprep version may differ in their bytes: recompute them, never reuse
+        self.same_version = self.data.get("sgprep_version", __version__) == __version__
+
+    def begin(self, cfg: Config, settings: str, splits: dict, extra: dict | None, force: bool) -> list[str]:
+        """Start a run under settings hash ``settings``. Outputs of other settings are refused, or
+        with ``force`` removed; returns the shard paths removed."""
+        old = self.section.get("config_hash")
+        removed = []
+        if old is not None and old != settings:
+            if not force:
+                raise DataError(self.out, f"holds {self.dataset} '{self.stage}' outputs of other settings (hash {old}, "
+                                f"this run {settings})", "pass --force to replace them, or pass another --out")
+            removed = [p for entry in self.section.get("scans", {}).values() for p in self.shard_paths(entry)]
+            self.section = {}
+        self.data["datasets"][self.dataset]["splits"] = splits
+        self.section = {**self.section, "config_hash": settings, "config": json.loads(cfg.model_dump_json()),
+                        **(extra or {}), "scans": self.section.get("scans", {})}
+        self.data["datasets"][self.dataset][self.stage] = self.section
+        return removed
+
+    def shard_paths(self, entry: dict) -> list[Path]:
+        return [self.out / shard["path"] for shard in entry["shards"].values()]
+
+    def reusable(self, scan_id: str, inputs: str | None) -> dict | None:
+        """The scan's entry when its shards are complete (present, with the recorded size and sha256)
+        and were made from the same inputs under the same settings; else None."""
+        entry = self.section["scans"].get(scan_id)
+        if entry is None or inputs is None or not self.same_version or entry.get("inputs") != inputs or entry["report"].get("error"):
+            return None
+        for shard in entry["shards"].values():
+            path = self.out / shard["path"]
+            if not path.is_file() or path.stat().st_size != shard["bytes"] or sha256(path) != shard["sha256"]:
+                return None
+        return entry
+
+    def record(self, result: dict, inputs: str | None) -> None:
+        """Merge one scan's entry and write the manifest (atomically)."""
+        self.section["scans"][result["scan_id"]] = {"shards": result["shards"], "report": result["report"],
+                                                    "inputs": inputs}
+        self.write()
+
+    def forget(self, scan_ids: list[str]) -> list[Path]:
+        """Drop the entries of scans the dataset no longer has; returns their shard paths."""
+        paths = [p for s in scan_ids for p in self.shard_paths(self.section["scans"].pop(s))]
+        self.write()
+        return paths
+
+    def listed(self) -> set[Path]:
+        """Every shard path the section lists."""
+        return {p for entry in self.section["scans"].values() for p in self.shard_paths(entry)}
+
+    def write(self) -> Path:
+        scans = dict(sorted(self.section["scans"].items()))
+        self.section["scans"] = scans
+        self.section["totals"] = totals(list(scans.values()))
+        self.data["sgprep_version"] = __version__
+        write_json_atomic(self.path, self.data)
+        return self.path
+
+
+def read_manifest(path: Path) -> dict:
+    """``OUT/manifest.json``; a corrupt one is a one-line error that says how to recover."""
+    try:
+        data = json.loads(path.read_text())
+        if not isinstance(data.get("datasets"), dict):
+            raise ValueError("no 'datasets' object")
+        return data
+    except (ValueError, AttributeError, UnicodeDecodeError) as err:
+        raise DataError(path, f"is corrupt ({err})", "move it aside and rerun: the stages then recompute every scan "
+                        "(pass --force to overwrite the shards in place)") from None

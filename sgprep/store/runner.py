@@ -6,6 +6,8 @@ threads through :func:`ordered_map`. Entries go to :mod:`sgprep.store.manifest`.
 from __future__ import annotations
 
 import os
+import threading
+import time
 from collections import deque
 from contextlib import contextmanager
 from typing import Callable, Iterator
@@ -35,6 +37,18 @@ def scan_errors(scan_id: str, report: dict) -> Iterator[ScanFailure]:
         report["error"] = f"scan {scan_id}: internal error {type(err).__name__}: {err} (a bug in sgprep: please report it)"
 
 
+def follow_parent(parent: int) -> None:
+    """Worker initializer: exit as soon as process ``parent`` (the main process) is gone, even before
+    the worker's first task. A ``kill -9`` of the main process must not leave workers running."""
+
+    def watch():
+        while os.getppid() == parent:  # a dead parent's children are re-parented at once
+            time.sleep(0.1)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="sgprep-follow-parent", daemon=True).start()
+
+
 def _in_worker(fn, job, threads: int):
     """Process entry point: cap numba/BLAS threads first (oversubscription costs more than it gives)."""
     import numba
@@ -48,7 +62,8 @@ def _in_worker(fn, job, threads: int):
 def run_scans(fn: Callable, jobs: list, processes: int, on_scan: Callable[[dict], None] | None = None,
               **serial_kwargs) -> list[dict]:
     """Run ``fn(job, threads=…)`` for every job: in this process with all cores as threads when
-    ``processes == 1``, else in ``processes`` loky workers sharing the cores."""
+    ``processes == 1``, else in ``processes`` loky workers sharing the cores (results in the order
+    they finish)."""
     import numba
     from threadpoolctl import threadpool_limits
 
@@ -62,14 +77,16 @@ def run_scans(fn: Callable, jobs: list, processes: int, on_scan: Callable[[dict]
                 if on_scan:
                     on_scan(results[-1])
         return results
-    from joblib import Parallel, delayed
+    from concurrent.futures import as_completed
+
+    from joblib.externals.loky import get_reusable_executor
 
     threads = max(1, cores // processes)
-    parallel = Parallel(n_jobs=processes, backend="loky", return_as="generator_unordered")
-    for result in parallel(delayed(_in_worker)(fn, job, threads) for job in jobs):
-        results.append(result)
+    executor = get_reusable_executor(max_workers=processes, initializer=follow_parent, initargs=(os.getpid(),))
+    for future in as_completed([executor.submit(_in_worker, fn, job, threads) for job in jobs]):
+        results.append(future.result())
         if on_scan:
-            on_scan(result)
+            on_scan(results[-1])
     return results
 
 

@@ -47,7 +47,7 @@ def correspondence_schema(has_reference: bool) -> pa.Schema:
     """Per object and scan against its reference (3RScan), else one row per scan naming its room."""
     if has_reference:
         return pa.schema([("scan_id", pa.string()), ("reference_id", pa.string()), ("object_id", pa.uint16()),
-                          ("change", pa.string()), ("in_reference", pa.bool_()), ("in_scan", pa.bool_()),
+                          ("reference_object_id", pa.uint16()), ("change", pa.string()), ("in_reference", pa.bool_()), ("in_scan", pa.bool_()),
                           ("rescan_to_reference", pose_type()), ("symmetry", pa.int8())])
     return pa.schema([("scan_id", pa.string()), ("room_id", pa.string()), ("room_scans", pa.list_(pa.string()))])
 

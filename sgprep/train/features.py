@@ -8,6 +8,7 @@ features go in through ``FrameDataset(features=...)`` with the same layout.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -16,12 +17,18 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from sgprep.config import Config
-from sgprep.datasets import open_dataset
+from sgprep.datasets import open_dataset, select_scans
+from sgprep.store.manifest import Manifest, config_hash, settings_hash
+from sgprep.store.output import locked
+from sgprep.store.runner import scan_errors
 from sgprep.store.schemas import patch_feature_schema, view_feature_schema
 from sgprep.store.shards import write_shard
+from sgprep.store.stage import Stage, run_stage
 
 CELLS = 4
 DIMS = 3 * CELLS * CELLS + 3
+PATCH_DESCRIPTOR, VIEW_DESCRIPTOR = "sgprep builtin v1", "sgprep builtin view v1"
+FEATURE_TABLES = ("patch_features", "object_view_features")
 
 
 def patch_descriptors(rgb: np.ndarray, rows: int, cols: int) -> np.ndarray:
@@ -42,23 +49,16 @@ def _projected_rgb(frame, cfg: Config) -> np.ndarray:
     return rgb
 
 
-def write_patch_features(cfg: Config, scan_ids: list[str]) -> Path:
-    """``OUT/<dataset>/patch_features/part-<scan>.parquet`` for the frames ``project`` kept."""
-    ds = open_dataset(cfg.dataset, cfg.root)
+def patch_table(cfg: Config, scan, kept: set[int]) -> pa.Table:
+    """``patch_features`` of one scan: the descriptors of the frames ``project`` kept."""
     rows, cols = cfg.project.patch_grid
-    folder = Path(cfg.out) / cfg.dataset / "patch_features"
-    for scan_id in scan_ids:
-        kept = set(pq.read_table(Path(cfg.out) / cfg.dataset / "patches" / f"part-{scan_id}.parquet",
-                                 columns=["frame_idx"]).column("frame_idx").to_pylist())
-        frames, feats = [], []
-        for frame in ds.scan(scan_id).frames():
-            if frame.index in kept:
-                frames.append(frame.index)
-                feats.append(patch_descriptors(_projected_rgb(frame, cfg), rows, cols).reshape(-1))
-        table = pa.table({"scan_id": [scan_id] * len(frames), "frame_idx": frames, "features": feats},
-                         patch_feature_schema(rows * cols * DIMS))
-        write_shard(table, folder / f"part-{scan_id}.parquet", {"descriptor": "sgprep builtin v1", "dims": DIMS})
-    return folder
+    frames, feats = [], []
+    for frame in scan.frames():
+        if frame.index in kept:
+            frames.append(frame.index)
+            feats.append(patch_descriptors(_projected_rgb(frame, cfg), rows, cols).reshape(-1))
+    return pa.table({"scan_id": [scan.scan_id] * len(frames), "frame_idx": frames, "features": feats},
+                    patch_feature_schema(rows * cols * DIMS))
 
 
 def view_descriptor(rgb: np.ndarray, crops) -> np.ndarray:
@@ -71,26 +71,63 @@ def view_descriptor(rgb: np.ndarray, crops) -> np.ndarray:
     return np.mean(cells, 0).astype(np.float32)
 
 
-def write_view_features(cfg: Config, scan_ids: list[str]) -> Path:
-    """``OUT/<dataset>/object_view_features/part-<scan>.parquet``: per object, the mean descriptor of
-    its top-K views' multi-level crops (the image modality I; objects never seen get no row)."""
-    ds = open_dataset(cfg.dataset, cfg.root)
-    folder = Path(cfg.out) / cfg.dataset / "object_view_features"
-    for scan_id in scan_ids:
-        views = pq.read_table(Path(cfg.out) / cfg.dataset / "object_views" / f"part-{scan_id}.parquet").to_pylist()
-        wanted: dict[int, list] = {}
-        for row in views:
-            for v in row["views"]:
-                wanted.setdefault(v["frame_idx"], []).append((row["object_id"], v["crops"]))
-        per_object: dict[int, list] = {}
-        for frame in ds.scan(scan_id).frames():
-            if frame.index not in wanted:
-                continue
-            rgb = _projected_rgb(frame, cfg)
-            for oid, crops in wanted[frame.index]:
-                per_object.setdefault(oid, []).append(view_descriptor(rgb, crops))
-        ids = sorted(per_object)
-        table = pa.table({"scan_id": [scan_id] * len(ids), "object_id": ids,
-                          "features": [np.mean(per_object[i], 0) for i in ids]}, view_feature_schema(3 * CELLS * CELLS))
-        write_shard(table, folder / f"part-{scan_id}.parquet", {"descriptor": "sgprep builtin view v1"})
-    return folder
+def view_table(cfg: Config, scan, views: list[dict]) -> pa.Table:
+    """``object_view_features`` of one scan: per object, the mean descriptor of its top-K views'
+    multi-level crops (the image modality I; objects never seen get no row)."""
+    wanted: dict[int, list] = {}
+    for row in views:
+        for v in row["views"]:
+            wanted.setdefault(v["frame_idx"], []).append((row["object_id"], v["crops"]))
+    per_object: dict[int, list] = {}
+    for frame in scan.frames():
+        if frame.index not in wanted:
+            continue
+        rgb = _projected_rgb(frame, cfg)
+        for oid, crops in wanted[frame.index]:
+            per_object.setdefault(oid, []).append(view_descriptor(rgb, crops))
+    ids = sorted(per_object)
+    return pa.table({"scan_id": [scan.scan_id] * len(ids), "object_id": ids,
+                     "features": [np.mean(per_object[i], 0) for i in ids]}, view_feature_schema(3 * CELLS * CELLS))
+
+
+@dataclass(frozen=True)
+class FeatureJob:
+    """Everything :func:`feature_scan` needs; plain data, so it pickles to any worker."""
+
+    cfg: Config
+    scan_id: str
+
+
+def feature_scan(job: FeatureJob, threads: int = 1) -> dict:
+    """Write one scan's ``patch_features`` and ``object_view_features``; returns its manifest entry."""
+    cfg, scan_id = job.cfg, job.scan_id
+    report = {"frames": 0, "objects": 0, "error": None}
+    with scan_errors(scan_id, report) as failed:
+        scan = open_dataset(cfg.dataset, cfg.root).scan(scan_id)
+        folder = Path(cfg.out) / cfg.dataset
+        kept = set(pq.read_table(folder / "patches" / f"part-{scan_id}.parquet", columns=["frame_idx"])
+                   .column("frame_idx").to_pylist())
+        views = pq.read_table(folder / "object_views" / f"part-{scan_id}.parquet").to_pylist()
+        tables = {"patch_features": (patch_table(cfg, scan, kept), {"descriptor": PATCH_DESCRIPTOR, "dims": DIMS}),
+                  "object_view_features": (view_table(cfg, scan, views), {"descriptor": VIEW_DESCRIPTOR})}
+        shards = {}
+        for name, (table, meta) in tables.items():
+            path = folder / name / f"part-{scan_id}.parquet"
+            shards[name] = {"path": str(path.relative_to(Path(cfg.out))), **write_shard(table, path, meta)}
+        report["frames"], report["objects"] = tables["patch_features"][0].num_rows, \
+            tables["object_view_features"][0].num_rows
+        return {"scan_id": scan_id, "shards": shards, "report": report}
+    return failed
+
+
+def run(cfg: Config, on_scan=None, force: bool = False, on_note=None) -> tuple[Path, list[dict]]:
+    """The built-in features of every selected scan that ``project`` wrote, resuming: a scan is
+    recomputed when its frames or its ``patches``/``object_views`` shards changed."""
+    with locked(cfg.out):
+        splits, scans = select_scans(cfg)
+        projected = Manifest(cfg.out, cfg.dataset, "project").section.get("scans", {})
+        scans = [s for s in scans if s in projected and not projected[s]["report"]["error"]]
+        settings = settings_hash({"project": config_hash(cfg), "patch": PATCH_DESCRIPTOR, "view": VIEW_DESCRIPTOR})
+        stage = Stage("features", FEATURE_TABLES, settings, feature_scan, lambda s: FeatureJob(cfg, s),
+                      inputs=lambda s: " ".join(projected[s]["shards"][t]["sha256"] for t in ("patches", "object_views")))
+        return run_stage(cfg, stage, splits, scans, on_scan, force, on_note)

@@ -66,6 +66,11 @@ def _check_alignment(ds: RScan, c: Collector) -> None:
             if unknown and ref_objects:
                 c.add("unknown-instance", meta, f"rescan {sid} lists changes of instances {unknown} that the "
                       f"reference {scene['reference']} does not have", "fix the rigid/removed/nonrigid lists")
+            own = {int(o["id"]) for o in ds.object_entries(sid) or []}
+            moved = sorted({int(r["instance_rescan"]) for r in rescan.get("rigid", [])} - own)
+            if moved and own:
+                c.add("unknown-instance", meta, f"rescan {sid} lists rigid moves to instances {moved} (instance_rescan) "
+                      "that it does not have", "fix the rigid list")
 
 
 def _check_rscan_scan(scan: RScanScan, predicates: list[str], c: Collector, quick: bool, on_frame) -> None:

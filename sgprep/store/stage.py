@@ -1,0 +1,127 @@
+"""A resumable stage run: which scans need (re)computing, recording each one in the manifest as it
+finishes, and removing shards that no longer belong to the outputs (docs/reliability.md).
+
+A scan is skipped when its manifest entry has no error, its shards are all present with the
+recorded size and sha256, and it was made under the same settings hash from the same inputs: the
+sizes and modification times of every file the scan reads (:func:`fingerprint`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from sgprep.config import Config
+from sgprep.datasets import open_dataset
+from sgprep.errors import DataError
+from sgprep.store.manifest import Manifest
+from sgprep.store.runner import run_scans
+
+
+@dataclass(frozen=True)
+class Stage:
+    """What the runner needs of a stage.
+
+    Attributes:
+        name: its manifest section (``project``, ``graphs``, ``features``).
+        tables: its table folders under ``OUT/<dataset>/``: shards there that the manifest does not
+            list are stale and removed.
+        settings: hash of the settings that shape its products; other settings' outputs are refused.
+        unit: the pure per-scan function ``unit(job, threads=…) -> entry``.
+        job: scan id → the job ``unit`` takes.
+        inputs: scan id → extra input fingerprint text (e.g. the shards a stage reads), or None.
+        extra: extra fields of the manifest section.
+    """
+
+    name: str
+    tables: tuple[str, ...]
+    settings: str
+    unit: Callable
+    job: Callable[[str], object]
+    inputs: Callable[[str], str] | None = None
+    extra: dict = field(default_factory=dict)
+
+
+def fingerprint(paths: list[Path], root: Path) -> str:
+    """sha256 of (path relative to ``root``, size, mtime) of every file: what a scan was made from."""
+    h = hashlib.sha256()
+    for path in sorted(paths):
+        stat = path.stat()
+        h.update(f"{path.relative_to(root)}\t{stat.st_size}\t{stat.st_mtime_ns}\n".encode())
+    return h.hexdigest()
+
+
+def scan_inputs(cfg: Config, scan_id: str) -> str | None:
+    """The fingerprint of one scan's input files; None when the scan cannot be opened (it is then
+    recomputed, and fails with its reason)."""
+    try:
+        scan = open_dataset(cfg.dataset, cfg.root).scan(scan_id)
+        return fingerprint(scan.input_files(), Path(cfg.root))
+    except (DataError, OSError, ValueError):
+        return None
+
+
+def run_stage(cfg: Config, stage: Stage, splits: dict, scans: list[str], on_scan: Callable[[dict], None] | None = None,
+              force: bool = False, on_note: Callable[[str], None] | None = None,
+              **serial_kwargs) -> tuple[Path, list[dict]]:
+    """Run ``stage`` over ``scans``, resuming: returns (manifest path, one entry per scan, reused ones
+    marked ``"reused": True``). The manifest is written after every scan."""
+    manifest = Manifest(cfg.out, cfg.dataset, stage.name)
+    stale = manifest.begin(cfg, stage.settings, splits, stage.extra, force)
+    present = set(open_dataset(cfg.dataset, cfg.root).scan_ids())
+    stale += manifest.forget([s for s in manifest.section["scans"] if s not in present])
+    inputs = {s: _inputs(cfg, stage, s) for s in scans}
+    results, todo = [], []
+    for scan_id in scans:
+        entry = None if force else manifest.reusable(scan_id, inputs[scan_id])
+        if entry is None:
+            todo.append(scan_id)
+            continue
+        results.append({"scan_id": scan_id, "shards": entry["shards"], "report": entry["report"], "reused": True})
+        if on_scan:
+            on_scan(results[-1])
+
+    def done(result: dict) -> None:
+        manifest.record(result, inputs[result["scan_id"]])
+        results.append(result)
+        if on_scan:
+            on_scan(result)
+
+    run_scans(stage.unit, [stage.job(s) for s in todo], cfg.jobs, done, **serial_kwargs)
+    stale += _unlisted(Path(cfg.out) / cfg.dataset, stage.tables, manifest.listed())
+    removed = _remove(stale, manifest.listed())
+    if removed and on_note:
+        on_note(f"removed {removed} stale shard(s) of {cfg.dataset} '{stage.name}' (other settings, scans no "
+                "longer in the dataset, or left by an interrupted run)")
+    order = {s: n for n, s in enumerate(scans)}
+    return manifest.write(), sorted(results, key=lambda r: order[r["scan_id"]])
+
+
+def _inputs(cfg: Config, stage: Stage, scan_id: str) -> str | None:
+    own = scan_inputs(cfg, scan_id)
+    if own is None or stage.inputs is None:
+        return own
+    extra = stage.inputs(scan_id)
+    return None if extra is None else hashlib.sha256(f"{own}\n{extra}".encode()).hexdigest()
+
+
+def _unlisted(folder: Path, tables: tuple[str, ...], listed: set[Path]) -> list[Path]:
+    """Shards (and temporary files of interrupted writes) in the stage's table folders that the
+    manifest does not list."""
+    out = []
+    for table in tables:
+        if (folder / table).is_dir():
+            out += [p for p in (folder / table).iterdir() if p.is_file() and p not in listed
+                    and (p.suffix == ".parquet" or p.name.endswith(".tmp"))]
+    return out
+
+
+def _remove(paths: list[Path], keep: set[Path]) -> int:
+    removed = 0
+    for path in set(paths) - keep:
+        if path.is_file():
+            path.unlink()
+            removed += 1
+    return removed

@@ -1,0 +1,178 @@
+"""Crash safety and resume (docs/reliability.md): reruns keep complete scans, the manifest merges
+per scan across runs and splits, stale shards are removed, other settings are refused, one run at a
+time per ``--out``, and a ``kill -9`` at any moment followed by a rerun gives the same bytes as an
+uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+import faults as F
+from sgprep.config import load_config
+from sgprep.products.project import run
+from sgprep.sample import write_rscan
+
+
+def _cfg(root, out, **kw):
+    return load_config("3rscan", root=str(root), out=str(out), **kw)
+
+
+def _bytes(out: Path) -> dict[str, bytes]:
+    """Every shard and the manifest, by path (the lock file and exports aside)."""
+    return {str(p.relative_to(out)): p.read_bytes() for p in sorted(out.rglob("*"))
+            if p.is_file() and (p.suffix == ".parquet" or p.name == "manifest.json")}
+
+
+def _sgprep(*args, cwd) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "sgprep", *map(str, args)], cwd=cwd, capture_output=True, text=True,
+                          timeout=300, env={**os.environ, "COLUMNS": "300"})
+
+
+def test_a_rerun_keeps_complete_scans_and_recomputes_changed_ones(rscan_copy, tmp_path):
+    out = tmp_path / "out"
+    first_manifest, first = run(_cfg(rscan_copy, out))
+    before = _bytes(out)
+    _, again = run(_cfg(rscan_copy, out))
+    assert all(r.get("reused") for r in again) and not any(r.get("reused") for r in first)
+    assert _bytes(out) == before
+    touched = F.rscan_file(rscan_copy, "labels.instances.annotated.v2.ply", scan=2)
+    os.utime(touched, ns=(time.time_ns(), time.time_ns()))
+    _, third = run(_cfg(rscan_copy, out))
+    assert [r["scan_id"] for r in third if not r.get("reused")] == [touched.parent.name]
+    shards = {k: v for k, v in before.items() if k != "manifest.json"}
+    assert {k: v for k, v in _bytes(out).items() if k != "manifest.json"} == shards  # same content, same bytes
+    _, forced = run(_cfg(rscan_copy, out), force=True)
+    assert not any(r.get("reused") for r in forced)
+    assert {k: v for k, v in _bytes(out).items() if k != "manifest.json"} == shards
+
+
+def test_the_manifest_merges_runs_and_splits(rscan_copy, tmp_path):
+    out = tmp_path / "out"
+    run(_cfg(rscan_copy, out, split="train"))
+    run(_cfg(rscan_copy, out, split="val"))
+    scans = json.loads((out / "manifest.json").read_text())["datasets"]["3rscan"]["project"]["scans"]
+    splits = json.loads((out / "manifest.json").read_text())["datasets"]["3rscan"]["splits"]
+    assert set(scans) == set(splits["train"]) | set(splits["val"]) and splits["train"] and splits["val"]
+
+
+def test_other_settings_are_refused_then_replaced_with_force(rscan_copy, tmp_path):
+    out = tmp_path / "out"
+    run(_cfg(rscan_copy, out))
+    refused = _sgprep("project", "--dataset", "3rscan", "--root", rscan_copy, "--out", out, "--resolution", "480x270",
+                      cwd=tmp_path)
+    assert refused.returncode == 2 and "--force" in refused.stderr and "Traceback" not in refused.stderr
+    done = _sgprep("project", "--dataset", "3rscan", "--root", rscan_copy, "--out", out, "--resolution", "480x270",
+                   "--force", cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    manifest = json.loads((out / "manifest.json").read_text())["datasets"]["3rscan"]["project"]
+    listed = {out / s["path"] for e in manifest["scans"].values() for s in e["shards"].values()}
+    assert listed == set((out / "3rscan").rglob("*.parquet"))  # nothing of the old settings is left to read
+    assert manifest["config"]["project"]["resolution"] == [480, 270]
+
+
+def test_stale_shards_are_removed(rscan_copy, tmp_path):
+    out = tmp_path / "out"
+    run(_cfg(rscan_copy, out))
+    orphan = out / "3rscan" / "patches" / "part-left-by-a-crash.parquet"
+    shutil.copy(next((out / "3rscan" / "patches").iterdir()), orphan)
+    (out / "3rscan" / "frames" / ".part-x.parquet.tmp").write_bytes(b"half a shard")
+    gone = F.rscan_ids(rscan_copy)[-1]
+    F.edit_json(rscan_copy / "3RScan.json", lambda d: d[-1]["scans"].pop())  # the last rescan leaves the dataset
+    notes = []
+    _, results = run(_cfg(rscan_copy, out), on_note=notes.append)
+    assert gone not in {r["scan_id"] for r in results} and notes and "stale" in notes[0]
+    manifest = json.loads((out / "manifest.json").read_text())["datasets"]["3rscan"]["project"]
+    assert gone not in manifest["scans"]
+    files = set((out / "3rscan").rglob("*"))
+    assert not any(gone in p.name for p in files) and orphan not in files
+    assert not any(p.name.endswith(".tmp") for p in files)
+
+
+def test_a_corrupt_manifest_is_one_line_with_the_fix(rscan_copy, tmp_path):
+    out = tmp_path / "out"
+    run(_cfg(rscan_copy, out))
+    (out / "manifest.json").write_text('{"datasets": {"3rscan": ')
+    result = _sgprep("project", "--dataset", "3rscan", "--root", rscan_copy, "--out", out, cwd=tmp_path)
+    assert result.returncode == 2 and "manifest.json" in result.stderr and "move it aside" in result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def test_a_second_run_on_the_same_out_is_refused(rscan_copy, tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    with open(out / ".sgprep.lock", "a+") as held:
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        result = _sgprep("project", "--dataset", "3rscan", "--root", rscan_copy, "--out", out, cwd=tmp_path)
+    assert result.returncode == 2 and "in use by another sgprep run" in result.stderr
+    assert not (out / "manifest.json").exists()
+
+
+# -- kill -9 --------------------------------------------------------------------------------
+def _descendants(pid: int) -> set[int]:
+    out, todo = set(), [pid]
+    while todo:
+        p = todo.pop()
+        for task in Path(f"/proc/{p}/task").glob("*"):
+            try:
+                children = [int(c) for c in (task / "children").read_text().split()]
+            except OSError:
+                continue
+            out.update(children)
+            todo += children
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split(") ")[1][0] not in "ZX"
+    except (OSError, IndexError):
+        return False
+
+
+@pytest.fixture(scope="module")
+def six_scans(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("kill") / "3rscan"
+    write_rscan(root, rooms=3, rescans=1, frames=16, seed=11, detail=2.0)
+    return root
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc to find the worker processes")
+def test_kill_9_then_rerun_gives_the_uninterrupted_bytes(six_scans, tmp_path):
+    out = tmp_path / "out"
+    command = ["project", "--dataset", "3rscan", "--root", six_scans, "--out", out, "--jobs", "2"]
+    start = time.monotonic()
+    assert _sgprep(*command, cwd=tmp_path).returncode == 0
+    duration = time.monotonic() - start
+    reference = _bytes(out)
+    shutil.rmtree(out)
+    for share in (0.35, 0.6, 0.85):  # of an uninterrupted run: during start-up, early scans, late scans
+        proc = subprocess.Popen([sys.executable, "-m", "sgprep", *map(str, command)], cwd=tmp_path,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        workers: set[int] = set()
+        deadline = time.monotonic() + share * duration
+        while time.monotonic() < deadline and proc.poll() is None:
+            workers |= _descendants(proc.pid)
+            time.sleep(0.02)
+        if proc.poll() is not None:
+            pytest.skip("the run finished before it could be killed (machine faster than expected)")
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        stop = time.monotonic() + 5
+        while any(_alive(w) for w in workers) and time.monotonic() < stop:
+            time.sleep(0.1)
+        assert not any(_alive(w) for w in workers), "workers outlived their killed parent"
+        rerun = _sgprep(*command, cwd=tmp_path)
+        assert rerun.returncode == 0, rerun.stderr
+        assert _bytes(out) == reference, f"killed at {share:.0%} of a run"
+        shutil.rmtree(out)
