@@ -249,10 +249,48 @@ def train_minimal(dataset: str = typer.Option("3rscan", "--dataset", "-d", help=
     _run_stage("features", features_stage.run, cfg=cfg, force=force)
     report_path = report or cfg.out / dataset / "train" / "report.json"
     result = train(cfg.out, dataset, TrainSettings(epochs=epochs, modalities=modalities, seed=seed), report_path)
-    table = Table(title=f"room retrieval ({dataset}, modalities {modalities})")
-    for col in ("setting", "queries", "R@1", "R@3", "R@5", "oracle R@1", "chance R@1"):
-        table.add_column(col)
-    for name, r in result["retrieval"].items():
-        table.add_row(name, str(r["queries"]), *(f"{r[k]:.3f}" for k in ("R@1", "R@3", "R@5", "oracle_R@1", "chance_R@1")))
-    console.print(table)
+    _retrieval_table(result, f"room retrieval ({dataset}, modalities {modalities})")
     console.print(f"report {report_path}, checkpoint {report_path.with_suffix('.pt')}")
+
+
+def _retrieval_table(report: dict, title: str) -> None:
+    """The paper's layout: R@1/3/5 per scenario and candidate count, with the reference rows."""
+    table = Table(title=title)
+    for col in ("method", "scenario", "scenes", "queries", "R@1", "R@3", "R@5"):
+        table.add_column(col)
+    rows = [("model", report["retrieval"]), *((name, r) for name, r in report["reference"].items())]
+    for method, section in rows:
+        for scenario, settings in section.items():
+            for name, r in settings.items():
+                table.add_row(method, scenario, f"{name} ({r['candidates']})", str(r["queries"]),
+                              *(f"{r[f'R@{k}']:.3f}" for k in (1, 3, 5)))
+                if method == "model":
+                    table.add_row("chance", scenario, f"{name} ({r['candidates']})", str(r["queries"]),
+                                  *(f"{r[f'chance_R@{k}']:.3f}" for k in (1, 3, 5)))
+    console.print(table)
+    console.print(f"{report['storage_mb_per_scene']:.4f} MB per scene, {report['retrieval_ms_per_query']:.2f} ms per "
+                  f"query, {report['unlabelled']} frames without a labelled patch not scored", highlight=False)
+
+
+@app.command()
+@_data_errors
+def evaluate(dataset: str = DatasetOpt, out: Optional[Path] = OutOpt,
+             patches: Path = typer.Option(..., help="Parquet (file or folder): scan_id, frame_idx, embeddings"),
+             nodes: Path = typer.Option(..., help="Parquet (file or folder): scan_id, node_id, embedding"),
+             seed: int = typer.Option(0, help="seed of the candidate draws"),
+             report: Optional[Path] = typer.Option(None, help="write the JSON report here"),
+             config: Optional[Path] = ConfigOpt) -> None:
+    """Room retrieval on any model's embeddings, as SceneGraphLoc defines it: static and temporal
+    R@1/3/5 among 10, 50 (or all) scenes of the query's split, pessimistic ties, with chance, the
+    semantic oracle and a constant-encoder control. Queries: the val and test frames embedded."""
+    import json
+
+    from sgprep.train.benchmark import evaluate_embeddings, read_node_embeddings, read_patch_embeddings
+
+    cfg = load_config(dataset, config, out=str(out) if out else None)
+    result = evaluate_embeddings(cfg.out, dataset, read_patch_embeddings(patches), read_node_embeddings(nodes), seed)
+    _retrieval_table(result, f"room retrieval ({dataset})")
+    if report:
+        report.parent.mkdir(parents=True, exist_ok=True)
+        report.write_text(json.dumps(result, indent=1) + "\n")
+        console.print(f"report {report}")

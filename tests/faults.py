@@ -92,6 +92,15 @@ def set_object_id(root: Path, scan: int, old: int, new: int) -> None:
     path.write_text("\n".join(lines) + "\n")
 
 
+def set_vertex_x(root: Path, scan: int, value: str) -> None:
+    """Overwrite the x coordinate of the labels PLY's first vertex (ASCII v2)."""
+    path = rscan_file(root, "labels.instances.annotated.v2.ply", scan)
+    lines = path.read_text().splitlines()
+    first = lines.index("end_header") + 1
+    lines[first] = " ".join([value] + lines[first].split()[1:])
+    path.write_text("\n".join(lines) + "\n")
+
+
 def first_object_id(root: Path, scan: int = 0) -> int:
     entry = next(s for s in json.loads((root / "objects.json").read_text())["scans"]
                  if s["scan"] == rscan_ids(root)[scan])

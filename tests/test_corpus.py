@@ -55,6 +55,7 @@ class Case:
     args: tuple = ()
     layout: str = ""  # "export": a ScanNet scan with only SensReader folders, no .sens
     change: dict = field(default_factory=dict)  # object id → its expected change class
+    ignored: list = field(default_factory=list)  # folders of the root the manifest says were not read
 
 
 def _frame(kind, edit, frame=2, scan=0):
@@ -92,6 +93,12 @@ RSCAN = [
          names="frame-000002.depth.pgm"),
     Case("depth-missing", "3rscan", _frame("depth.pgm", lambda d: None), skipped={NO_DEPTH_QA: 1},
          names="frame-000002.depth.pgm"),
+    Case("colour-wrong-size", "3rscan", _frame("color.jpg", lambda d: _jpeg(480, 270)), skipped={UNREADABLE_COLOUR: 1},
+         names="frame-000002.color.jpg"),
+    Case("ply-vertex-nan", "3rscan", lambda r: F.set_vertex_x(r, 0, "nan"), project=1, graphs=1, failed=1,
+         names="labels.instances.annotated.v2.ply"),
+    Case("semseg-wrong-shape", "3rscan", lambda r: F.rscan_file(r, "semseg.v2.json").write_text("[]"), graphs=1,
+         names="semseg.v2.json"),
     Case("depth-wrong-size", "3rscan", _frame("depth.pgm", lambda d: d.replace(b"224 172", b"112 172", 1)),
          skipped={NO_DEPTH_QA: 1}, names="frame-000002.depth.pgm"),
     # scan-level faults: the scan is reported with a one-line reason, the other scans go on
@@ -123,7 +130,9 @@ RSCAN = [
 
 SCANNET = [
     Case("misnamed-scene-folder", "scannet", lambda r: (r / "scans" / F.scannet_ids(r)[1]).rename(
-        r / "scans" / "scene0000_1"), names="scene0000_1"),
+        r / "scans" / "scene0000_1"), names="scene0000_1", ignored=["scans/scene0000_1"]),
+    Case("unlisted-scan-folder", "3rscan", lambda r: (r / "not-a-listed-scan").mkdir(), names="not-a-listed-scan",
+         ignored=["not-a-listed-scan"]),
     Case("invalid-pose", "scannet", lambda r: _sens_pose(r, 2, float("-inf")), check=0, skipped={INVALID_POSE: 1},
          names=".sens"),
     Case("aggregation-id-over-65535", "scannet", lambda r: F.edit_json(
@@ -144,6 +153,14 @@ SCANNET = [
     Case("export-depth-empty", "scannet", lambda r: F.empty(_export(r) / "depth" / "3.png"),
          skipped={NO_DEPTH_QA: 1}, names="3.png", layout="export"),
 ]
+
+
+def _jpeg(width: int, height: int) -> bytes:
+    import numpy as np
+
+    from sgprep.io.images import encode_jpeg
+
+    return encode_jpeg(np.full((height, width, 3), 128, np.uint8))
 
 
 def _unzip_beside(root: Path, drop: str) -> None:
@@ -289,6 +306,9 @@ def test_bad_input(case: Case, samples: Path, tmp_path: Path):
             assert skipped == case.skipped
         assert all(case.names in e for e in errors), errors
         assert (expected == 1) == bool(errors)
+        assert section.get("ignored", []) == case.ignored
+        if expected == 0 and case.ignored:
+            assert case.ignored[0] in result.stderr  # and the run says so
         if case.change and stage == "project":
             rows = pq.read_table(out / case.dataset / "correspondences").to_pylist()
             assert {r["object_id"]: r["change"] for r in rows}.items() >= case.change.items()

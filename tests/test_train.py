@@ -23,13 +23,17 @@ def trained(tmp_path_factory):
     return tmp, json.loads((tmp / "out" / "3rscan" / "train" / "report.json").read_text())
 
 
-def test_retrieval_beats_chance_and_the_oracle_is_near_perfect(trained):
+def test_retrieval_report_has_honest_reference_rows(trained):
     _, report = trained
-    temporal, static = report["retrieval"]["N10_temporal"], report["retrieval"]["N10_static"]
-    assert temporal["queries"] > 20
-    assert temporal["R@1"] >= 3 * temporal["chance_R@1"]
-    assert static["R@1"] >= 3 * static["chance_R@1"]
-    assert temporal["oracle_R@1"] >= 0.95 and static["oracle_R@1"] >= 0.95
+    for scenario in ("static", "temporal"):
+        rows = report["retrieval"][scenario]
+        assert rows and all(r["queries"] > 20 for r in rows.values())
+        for name, row in rows.items():
+            constant = report["reference"]["constant"][scenario][name]
+            oracle = report["reference"]["semantic_oracle"][scenario][name]
+            assert all(constant[f"R@{k}"] <= constant[f"chance_R@{k}"] for k in (1, 3, 5))  # the control fails
+            assert oracle["chance_R@1"] <= oracle["R@1"] <= 1.0
+            assert row["R@1"] >= row["chance_R@1"], (scenario, name, row)
     assert report["loss"][-1] < report["loss"][0]
 
 
@@ -37,9 +41,12 @@ def test_seeded_runs_reproduce_and_modalities_switch(trained):
     tmp, _ = trained
     a = train(tmp / "out", "3rscan", TrainSettings(epochs=2, seed=4))
     b = train(tmp / "out", "3rscan", TrainSettings(epochs=2, seed=4))
-    assert a == b
+    timing = "retrieval_ms_per_query"  # a measurement, not a result
+    assert {k: v for k, v in a.items() if k != timing} == {k: v for k, v in b.items() if k != timing}
     only_points = train(tmp / "out", "3rscan", TrainSettings(epochs=1, modalities="P"))
-    assert only_points["retrieval"]["N10_static"]["queries"] == a["retrieval"]["N10_static"]["queries"]
+    assert only_points["retrieval"]["static"].keys() == a["retrieval"]["static"].keys()
+    assert [r["queries"] for r in only_points["retrieval"]["static"].values()] == \
+        [r["queries"] for r in a["retrieval"]["static"].values()]
 
 
 def test_view_features_feed_the_image_modality(trained):

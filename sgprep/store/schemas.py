@@ -92,3 +92,14 @@ def view_feature_schema(width: int) -> pa.Schema:
     """``object_view_features``: per object, the descriptor of its top-K view crops."""
     return pa.schema([("scan_id", pa.string()), ("object_id", pa.uint16()),
                       ("features", pa.list_(pa.float32(), width))])
+
+
+def patch_embedding_schema() -> pa.Schema:
+    """``sgprep evaluate`` input: per query frame, its patch embeddings flattened row-major
+    (patches × dims, patches in the ``patches`` table's order)."""
+    return pa.schema([("scan_id", pa.string()), ("frame_idx", pa.int32()), ("embeddings", pa.list_(pa.float32()))])
+
+
+def node_embedding_schema() -> pa.Schema:
+    """``sgprep evaluate`` input: per scene-graph node (``nodes.node_id``), its embedding."""
+    return pa.schema([("scan_id", pa.string()), ("node_id", pa.uint16()), ("embedding", pa.list_(pa.float32()))])

@@ -70,8 +70,14 @@ def run_stage(cfg: Config, stage: Stage, splits: dict, scans: list[str], on_scan
     marked ``"reused": True``). The manifest is written after every scan."""
     manifest = Manifest(cfg.out, cfg.dataset, stage.name)
     stale = manifest.begin(cfg, stage.settings, splits, stage.extra, force)
-    present = set(open_dataset(cfg.dataset, cfg.root).scan_ids())
+    dataset = open_dataset(cfg.dataset, cfg.root)
+    present = set(dataset.scan_ids())
     stale += manifest.forget([s for s in manifest.section["scans"] if s not in present])
+    ignored = [str(p.relative_to(dataset.root)) for p in dataset.ignored()]
+    manifest.section["ignored"] = ignored
+    if ignored and on_note:
+        on_note(f"ignored {len(ignored)} folder(s) of {cfg.root} that are not scans of the dataset "
+                f"(misnamed or unlisted): {', '.join(ignored[:5])}{' …' if len(ignored) > 5 else ''}")
     inputs = {s: _inputs(cfg, stage, s) for s in scans}
     results, todo = [], []
     for scan_id in scans:

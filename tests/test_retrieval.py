@@ -1,0 +1,107 @@
+"""The retrieval protocol on embeddings whose answer is known: perfect embeddings find every room,
+a constant encoder scores at or below chance, a permutation of rooms scores chance, the semantic
+oracle is neither 0 nor 1 where rooms share furniture classes. Each metric has a control that fails."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sgprep.train.retrieval import Query, rank_of_target, retrieval, semantic_embeddings
+
+ROOMS, OBJECTS, FRAMES, PATCHES, DIMS = 24, 8, 8, 30, 32
+
+
+def _world(seed: int = 0):
+    """24 rooms of two scans each (reference + rescan, shared instance ids), all in one split."""
+    rng = np.random.default_rng(seed)
+    objects = rng.normal(size=(ROOMS, OBJECTS + 1, DIMS)).astype(np.float32)  # [room, instance]; 0 unused
+    scans = {f"r{r:02d}_{k}": r for r in range(ROOMS) for k in (0, 1)}
+    room_of = {s: f"room{r}" for s, r in scans.items()}
+    split_of = {s: "test" for s in scans}
+    references = {s for s in scans if s.endswith("_0")}
+    nodes = {s: objects[r, 1:] for s, r in scans.items()}
+    queries = []
+    for s, r in scans.items():
+        for f in range(FRAMES):
+            labels = rng.integers(0, OBJECTS + 1, PATCHES)
+            patches = objects[r, labels] + 0.05 * rng.normal(size=(PATCHES, DIMS))
+            patches[labels == 0] = rng.normal(size=(int((labels == 0).sum()), DIMS))  # background: noise
+            queries.append(Query(s, f, patches.astype(np.float32), labels))
+    return queries, nodes, split_of, room_of, references, scans
+
+
+def test_pessimistic_ranking_counts_ties_against_the_target():
+    assert rank_of_target(np.array([0.5, 0.5, 0.5])) == 2
+    assert rank_of_target(np.array([0.9, 0.5, 0.5])) == 0
+    assert rank_of_target(np.array([0.4, 0.5, 0.3])) == 1
+
+
+def test_perfect_embeddings_find_every_room():
+    queries, nodes, split_of, room_of, references, _ = _world()
+    report = retrieval(queries, nodes, split_of, room_of, references)
+    for scenario in ("static", "temporal"):
+        for n in ("N10", "all"):
+            row = report[scenario][n]
+            assert row["R@1"] == 1.0 and row["queries"] == len(queries), (scenario, n, row)
+    # the target and every scan of the 23 other rooms: 47 candidates, fewer than 50, so 'all'
+    assert report["static"]["all"]["candidates"] == 2 * (ROOMS - 1) + 1
+    assert "N50" not in report["static"]
+
+
+def test_a_constant_encoder_scores_at_or_below_chance():
+    queries, nodes, split_of, room_of, references, _ = _world()
+    constant = [Query(q.scan_id, q.frame_idx, np.ones_like(q.patches), q.labels) for q in queries]
+    report = retrieval(constant, {s: np.ones_like(v) for s, v in nodes.items()}, split_of, room_of, references)
+    for scenario in ("static", "temporal"):
+        for row in report[scenario].values():
+            assert all(row[f"R@{k}"] <= row[f"chance_R@{k}"] for k in (1, 3, 5)), row
+            assert row["R@1"] == 0.0  # every candidate ties the target: it ranks last
+
+
+def test_a_permutation_of_rooms_scores_chance():
+    queries, nodes, split_of, room_of, references, scans = _world()
+    rng = np.random.default_rng(5)
+    order = rng.permutation(ROOMS)
+    while (order == np.arange(ROOMS)).any():  # a derangement: no room keeps its own graph
+        order = rng.permutation(ROOMS)
+    shuffled = {s: nodes[f"r{order[r]:02d}_{s[-1]}"] for s, r in scans.items()}
+    report = retrieval(queries, shuffled, split_of, room_of, references)
+    n10 = report["static"]["N10"]
+    # 384 queries, chance 0.1: a binomial's 3 σ is 0.046; the tolerance is 0.06
+    assert abs(n10["R@1"] - 0.1) < 0.06 and abs(n10["R@5"] - 0.5) < 0.12, n10
+
+
+def test_queries_without_a_labelled_patch_are_counted_not_scored():
+    queries, nodes, split_of, room_of, references, _ = _world()
+    blank = [Query(q.scan_id, q.frame_idx, q.patches, np.zeros_like(q.labels)) for q in queries[:5]]
+    report = retrieval(blank + queries[5:], nodes, split_of, room_of, references)
+    assert report["unlabelled"] == 5 and report["static"]["N10"]["queries"] == len(queries) - 5
+
+
+def test_candidates_come_from_the_query_split_only():
+    queries, nodes, split_of, room_of, references, scans = _world()
+    halves = {s: ("val" if r < ROOMS // 2 else "test") for s, r in scans.items()}
+    report = retrieval(queries, nodes, halves, room_of, references)
+    assert report["static"]["all"]["candidates"] == 2 * (ROOMS // 2 - 1) + 1
+    # a control: a pool drawn across splits would offer the 46 scans of every other room
+    assert retrieval(queries, nodes, split_of, room_of, references)["static"]["all"]["candidates"] == 47
+
+
+@pytest.mark.parametrize("shared", [3, 8])
+def test_the_semantic_oracle_is_a_ceiling_not_one_by_construction(shared):
+    queries, nodes, split_of, room_of, references, scans = _world()
+    # each room's objects take `shared` common classes (wall, floor, chair…) and the rest its own
+    room_classes = {r: np.concatenate([np.arange(shared), 100 + r * OBJECTS + np.arange(OBJECTS - shared)])
+                    for r in range(ROOMS)}
+    node_classes = {s: room_classes[r] for s, r in scans.items()}
+    class_of = {(s, i + 1): int(room_classes[r][i]) for s, r in scans.items() for i in range(OBJECTS)}
+    # half the frames see only objects of the shared classes (a view of the floor and a chair)
+    seen = [Query(q.scan_id, q.frame_idx, q.patches, np.where(q.labels > shared, 1, q.labels) if q.frame_idx % 2
+                  else q.labels) for q in queries]
+    oracle_queries, oracle_nodes = semantic_embeddings(seen, node_classes, class_of)
+    row = retrieval(oracle_queries, oracle_nodes, split_of, room_of, references)["static"]["N10"]
+    if shared == OBJECTS:  # every room has the same classes: a class-level matcher cannot tell them apart
+        assert row["R@1"] == 0.0
+    else:
+        assert row["chance_R@1"] < row["R@1"] < 1.0, row
