@@ -255,6 +255,10 @@ def train_minimal(dataset: str = typer.Option("3rscan", "--dataset", "-d", help=
 
 def _retrieval_table(report: dict, title: str) -> None:
     """The paper's layout: R@1/3/5 per scenario and candidate count, with the reference rows."""
+    if not any(report["retrieval"].values()):
+        console.print("[yellow]no held-out query has a scene of another room in its split to be told from[/]: "
+                      "nothing to rank (generate more rooms)", highlight=False)
+        return
     table = Table(title=title)
     for col in ("method", "scenario", "scenes", "queries", "R@1", "R@3", "R@5"):
         table.add_column(col)

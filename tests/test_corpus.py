@@ -55,7 +55,7 @@ class Case:
     args: tuple = ()
     layout: str = ""  # "export": a ScanNet scan with only SensReader folders, no .sens
     change: dict = field(default_factory=dict)  # object id → its expected change class
-    ignored: list = field(default_factory=list)  # folders of the root the manifest says were not read
+    ignored: list | int = field(default_factory=list)  # root folders the manifest says were not read (or how many)
 
 
 def _frame(kind, edit, frame=2, scan=0):
@@ -69,7 +69,7 @@ RSCAN = [
     # scan ids become paths: never outside --root or --out
     # (graphs builds its vocabulary from every training scan: one it cannot read stops it, exit 2)
     Case("id-traversal-out", "3rscan", lambda r: F.rename_rscan_scan(r, 1, "x/../../../../evil", move_folder=False),
-         project=1, graphs=2, failed=1, names="3RScan.json"),
+         project=1, graphs=2, failed=1, names="3RScan.json", ignored=1),  # (its old folder is now unlisted)
     Case("id-traversal-root", "3rscan", lambda r: F.rename_rscan_scan(r, 1, "../outside"), project=1, graphs=2,
          failed=1, names="3RScan.json"),
     # frame-level faults: that frame is skipped under its reason, every other frame is processed
@@ -306,8 +306,9 @@ def test_bad_input(case: Case, samples: Path, tmp_path: Path):
             assert skipped == case.skipped
         assert all(case.names in e for e in errors), errors
         assert (expected == 1) == bool(errors)
-        assert section.get("ignored", []) == case.ignored
-        if expected == 0 and case.ignored:
+        ignored = section.get("ignored", [])
+        assert len(ignored) == case.ignored if isinstance(case.ignored, int) else ignored == case.ignored
+        if expected == 0 and isinstance(case.ignored, list) and case.ignored:
             assert case.ignored[0] in result.stderr  # and the run says so
         if case.change and stage == "project":
             rows = pq.read_table(out / case.dataset / "correspondences").to_pylist()

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Callable
 
 from sgprep.config import Config
-from sgprep.datasets import open_dataset
+from sgprep.datasets import Dataset, open_dataset
 from sgprep.errors import DataError
 from sgprep.store.manifest import Manifest
 from sgprep.store.runner import run_scans
@@ -53,12 +53,11 @@ def fingerprint(paths: list[Path], root: Path) -> str:
     return h.hexdigest()
 
 
-def scan_inputs(cfg: Config, scan_id: str) -> str | None:
+def scan_inputs(dataset: Dataset, scan_id: str) -> str | None:
     """The fingerprint of one scan's input files; None when the scan cannot be opened (it is then
     recomputed, and fails with its reason)."""
     try:
-        scan = open_dataset(cfg.dataset, cfg.root).scan(scan_id)
-        return fingerprint(scan.input_files(), Path(cfg.root))
+        return fingerprint(dataset.scan(scan_id).input_files(), dataset.root)
     except (DataError, OSError, ValueError):
         return None
 
@@ -78,7 +77,7 @@ def run_stage(cfg: Config, stage: Stage, splits: dict, scans: list[str], on_scan
     if ignored and on_note:
         on_note(f"ignored {len(ignored)} folder(s) of {cfg.root} that are not scans of the dataset "
                 f"(misnamed or unlisted): {', '.join(ignored[:5])}{' …' if len(ignored) > 5 else ''}")
-    inputs = {s: _inputs(cfg, stage, s) for s in scans}
+    inputs = {s: _inputs(dataset, stage, s) for s in scans}
     results, todo = [], []
     for scan_id in scans:
         entry = None if force else manifest.reusable(scan_id, inputs[scan_id])
@@ -105,8 +104,8 @@ def run_stage(cfg: Config, stage: Stage, splits: dict, scans: list[str], on_scan
     return manifest.write(), sorted(results, key=lambda r: order[r["scan_id"]])
 
 
-def _inputs(cfg: Config, stage: Stage, scan_id: str) -> str | None:
-    own = scan_inputs(cfg, scan_id)
+def _inputs(dataset: Dataset, stage: Stage, scan_id: str) -> str | None:
+    own = scan_inputs(dataset, scan_id)
     if own is None or stage.inputs is None:
         return own
     extra = stage.inputs(scan_id)

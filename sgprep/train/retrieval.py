@@ -114,7 +114,10 @@ def retrieval(queries: list[Query], nodes: dict[str, np.ndarray], split_of: dict
 
 
 def _settings(available: int, sizes: tuple[int, ...]) -> list[tuple[str, int]]:
-    """(name, N) of each candidate count the split allows; "all" when it is smaller than the largest."""
+    """(name, N) of each candidate count the split allows; "all" when it is smaller than the largest;
+    nothing when the target has no other scene to be told from."""
+    if available < 2:
+        return []
     out = [(f"N{n}", n) for n in sizes if n <= available]
     if available < max(sizes):
         out.append(("all", available))

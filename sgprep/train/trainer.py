@@ -6,7 +6,7 @@ paper in small: a patch MLP; a node encoder fusing point cloud (PointNet), image
 descriptor of the top-K view crops), attribute and relationship bags of words and structure
 (relative translation to the root) with learned softmax
 modality weights and a fusion MLP; cosine similarity; the bi-directional N-pair loss, static +
-temporal (α = 0.5), temperature τ, negatives from the other scans of the batch.
+temporal (α = 0.5), temperature τ, negatives from each image's N candidate graphs (:mod:`.loss`).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import torch
 from sgprep.train.data import FrameMapDataset
 from sgprep.train.index import ShardIndex, load_graphs
 from sgprep.train.evaluate import evaluate
-from sgprep.train.loss import batch_targets, npair_loss
+from sgprep.train.loss import batch_loss
 from sgprep.train.model import build_models
 from sgprep.train.settings import MODALITIES, TrainSettings
 
@@ -65,21 +65,11 @@ def train(out: Path, dataset: str, s: TrainSettings, report_path: Path | None = 
 
 
 def _batch_loss(items: list[dict], graphs: dict, tensors: dict, patch_enc, node_enc, s: TrainSettings):
-    """Static + temporal N-pair loss of one batch against the nodes of its scans; None without positives."""
-    scans = sorted({it["scan_id"] for it in items} | {it["temporal_scan"] for it in items} - {None})
-    embs, emb_index, n = [], {}, 0
-    for scan in scans:
-        e = node_enc(tensors[scan])
-        emb_index[scan] = (n, graphs[scan]["ids"])
-        embs.append(e)
-        n += len(e)
-    node_emb = torch.cat(embs)
+    """The batch's loss (:func:`sgprep.train.loss.batch_loss`), encoding each scan it needs once."""
+    wanted = {it["scan_id"] for it in items} | {c for it in items for c in it["candidates"]}
+    if "labels_reference" in items[0]:
+        wanted |= {it["temporal_scan"] for it in items} - {None}
+    node_emb = {scan: node_enc(tensors[scan]) for scan in sorted(wanted)}
+    node_ids = {scan: torch.as_tensor(graphs[scan]["ids"], dtype=torch.int64) for scan in node_emb}
     patch_emb = patch_enc(torch.cat([it["patch_features"] for it in items]))
-    loss = None
-    temporal_key = "labels_reference" if "labels_reference" in items[0] else "patch_labels"
-    for weight, key, scan_key in ((1 - s.alpha, "patch_labels", "scan_id"), (s.alpha, temporal_key, "temporal_scan")):
-        rows, nodes = batch_targets(items, graphs, key, scan_key, emb_index)
-        if rows:
-            term = weight * npair_loss(patch_emb[rows], node_emb, torch.tensor(nodes), s.tau)
-            loss = term if loss is None else loss + term
-    return loss
+    return batch_loss(items, patch_emb, node_emb, node_ids, s.alpha, s.tau)
