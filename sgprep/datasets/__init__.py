@@ -30,9 +30,23 @@ def reader(name: str) -> type:
     return lookup(READERS, name)
 
 
+#: Readers opened in this process, by (name, root, size and mtime of each dataset-level file): a
+#: stage and its per-scan jobs parse 3RScan.json / objects.json once, not once per scan, and a
+#: changed file opens the dataset afresh.
+_OPENED: dict[tuple, Dataset] = {}
+
+
 def open_dataset(name: str, root: str | Path) -> Dataset:
-    """The reader of dataset ``name`` over ``root``."""
-    return reader(name)(root)
+    """The reader of dataset ``name`` over ``root`` (one per process while its files are unchanged)."""
+    cls, root = reader(name), Path(root)
+    stamps = tuple((p.name, p.stat().st_size, p.stat().st_mtime_ns) for p in cls.shared_files(root)) \
+        if root.is_dir() else ()
+    key = (name, str(root.resolve()), stamps)
+    if key not in _OPENED:
+        if len(_OPENED) > 8:
+            _OPENED.clear()
+        _OPENED[key] = cls(root)
+    return _OPENED[key]
 
 
 def select_scans(cfg: Config) -> tuple[dict[str, list[str]], list[str]]:

@@ -211,5 +211,9 @@ class Dataset(Protocol):
     def validate(self) -> None:
         """Parse every dataset-level file; DataError for the first broken one."""
 
+    @staticmethod
+    def shared_files(root: Path) -> list[Path]:
+        """The dataset-level files present under ``root``."""
+
     def ignored(self) -> list[Path]:
         """Entries of the root that look like scans but are not read (misnamed or unlisted folders)."""

@@ -190,6 +190,12 @@ class RScan:
     def _objects(self) -> dict[str, list[dict]]:
         return _per_scan(self.root / OBJECTS_FILE, "objects")
 
+    @staticmethod
+    def shared_files(root: Path) -> list[Path]:
+        """The dataset-level files present under ``root`` (every scan's products may depend on them)."""
+        names = (META_FILE, OBJECTS_FILE, RELATIONSHIPS_FILE, PREDICATES_FILE, MAPPING_FILE)
+        return [root / n for n in names if (root / n).is_file()]
+
     def validate(self) -> None:
         """Parse every dataset-level file now (``3RScan.json``, ``objects.json``, ``relationships.json``,
         ``relationships.txt``, the mapping CSV when present) and check that every annotated
@@ -402,9 +408,7 @@ class RScanScan:
         return {int(i) for i in (self._rescan or {}).get("removed", [])}
 
     def input_files(self) -> list[Path]:
-        root = self.dataset.root
-        shared = [root / n for n in (META_FILE, OBJECTS_FILE, RELATIONSHIPS_FILE, PREDICATES_FILE, MAPPING_FILE)]
-        return [p for p in shared if p.is_file()] + sorted(p for p in self.folder.rglob("*") if p.is_file())
+        return RScan.shared_files(self.dataset.root) + sorted(p for p in self.folder.rglob("*") if p.is_file())
 
     def changes(self) -> ObjectChanges:
         return ObjectChanges(tuple(self.rigid), frozenset(self.nonrigid), frozenset(self.removed))

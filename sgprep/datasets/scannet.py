@@ -103,6 +103,12 @@ class ScanNet:
             raise DataError(path, f"row {short} does not have the header's columns (truncated?)", "use the official TSV")
         return {r["raw_category"]: r for r in rows}
 
+    @staticmethod
+    def shared_files(root: Path) -> list[Path]:
+        """The dataset-level files present under ``root`` (every scan's products may depend on them; the
+        split lists are read afresh each time and shape no product)."""
+        return [root / LABEL_MAP_FILE] if (root / LABEL_MAP_FILE).is_file() else []
+
     def validate(self) -> None:
         """Parse the dataset-level label TSV now: a broken root is one error, before any scan starts."""
         _ = self.label_map
@@ -219,8 +225,7 @@ class ScanNetScan:
         return None
 
     def input_files(self) -> list[Path]:
-        shared = self.dataset.root / LABEL_MAP_FILE
-        return ([shared] if shared.is_file() else []) + sorted(p for p in self.folder.rglob("*") if p.is_file())
+        return ScanNet.shared_files(self.dataset.root) + sorted(p for p in self.folder.rglob("*") if p.is_file())
 
     def changes(self) -> ObjectChanges:
         """None known: the scans of a room share no instance ids."""
