@@ -194,29 +194,37 @@ def _export(root: Path, scan: int = 0) -> Path:
 # Every file of both layouts, missing, empty or truncated: check names it; project and graphs fail
 # the scans whose own file it is when they read it (exit 1), the whole run when it is a dataset-level
 # file (exit 2: a broken root), and go on where they do not read it (exit 0).
-#   file: (locate, check exit, project exit, graphs exit, scans failed by project)
+#   file: (check exit, project exit, graphs exit, scans failed by project); a scan's own files are
+#   those of its first scan, the others sit at the dataset root
 RSCAN_FILES = {
-    "labels.instances.annotated.v2.ply": (lambda r: F.rscan_file(r, "labels.instances.annotated.v2.ply"), 1, 1, 1, 1),
-    "sequence.zip": (lambda r: F.rscan_file(r, "sequence.zip"), 1, 1, 0, 1),
-    "semseg.v2.json": (lambda r: F.rscan_file(r, "semseg.v2.json"), 1, 0, 1, 0),
-    "mesh.refined.0.010000.segs.v2.json": (lambda r: F.rscan_file(r, "mesh.refined.0.010000.segs.v2.json"), 1, 0, 0, 0),
-    "mesh.refined.v2.obj": (lambda r: F.rscan_file(r, "mesh.refined.v2.obj"), 1, 0, 0, 0),
-    "mesh.refined.mtl": (lambda r: F.rscan_file(r, "mesh.refined.mtl"), 1, 0, 0, 0),
-    "mesh.refined_0.png": (lambda r: F.rscan_file(r, "mesh.refined_0.png"), 1, 0, 0, 0),
-    "3RScan.json": (lambda r: r / "3RScan.json", 1, 2, 2, 0),
-    "objects.json": (lambda r: r / "objects.json", 1, 2, 2, 0),
-    "relationships.json": (lambda r: r / "relationships.json", 1, 2, 2, 0),
-    "relationships.txt": (lambda r: r / "relationships.txt", 1, 2, 2, 0),
+    "labels.instances.annotated.v2.ply": (1, 1, 1, 1),
+    "sequence.zip": (1, 1, 0, 1),
+    "semseg.v2.json": (1, 0, 1, 0),
+    "mesh.refined.0.010000.segs.v2.json": (1, 0, 0, 0),
+    "mesh.refined.v2.obj": (1, 0, 0, 0),
+    "mesh.refined.mtl": (1, 0, 0, 0),
+    "mesh.refined_0.png": (1, 0, 0, 0),
+    "3RScan.json": (1, 2, 2, 0),
+    "objects.json": (1, 2, 2, 0),
+    "relationships.json": (1, 2, 2, 0),
+    "relationships.txt": (1, 2, 2, 0),
 }
 SCANNET_FILES = {
-    ".sens": (lambda r: F.scannet_file(r, ".sens"), 1, 1, 0, 1),
-    ".txt": (lambda r: F.scannet_file(r, ".txt"), 1, 0, 1, 0),
-    "_vh_clean_2.ply": (lambda r: F.scannet_file(r, "_vh_clean_2.ply"), 1, 1, 1, 1),
-    "_vh_clean_2.labels.ply": (lambda r: F.scannet_file(r, "_vh_clean_2.labels.ply"), 1, 1, 1, 1),
-    "_vh_clean_2.0.010000.segs.json": (lambda r: F.scannet_file(r, "_vh_clean_2.0.010000.segs.json"), 1, 1, 1, 1),
-    ".aggregation.json": (lambda r: F.scannet_file(r, ".aggregation.json"), 1, 1, 1, 1),
-    "scannetv2-labels.combined.tsv": (lambda r: r / "scannetv2-labels.combined.tsv", 1, 2, 2, 0),
+    ".sens": (1, 1, 0, 1),
+    ".txt": (1, 0, 1, 0),
+    "_vh_clean_2.ply": (1, 1, 1, 1),
+    "_vh_clean_2.labels.ply": (1, 1, 1, 1),
+    "_vh_clean_2.0.010000.segs.json": (1, 1, 1, 1),
+    ".aggregation.json": (1, 1, 1, 1),
+    "scannetv2-labels.combined.tsv": (1, 2, 2, 0),
 }
+ROOT_FILES = {"3RScan.json", "objects.json", "relationships.json", "relationships.txt", "scannetv2-labels.combined.tsv"}
+
+
+def _locate(dataset: str, name: str, root: Path) -> Path:
+    if name in ROOT_FILES:
+        return root / name
+    return F.rscan_file(root, name) if dataset == "3rscan" else F.scannet_file(root, name)
 
 
 #: Where a kind of fault on a file is not detectable as such: half of relationships.txt is still a
@@ -228,10 +236,10 @@ def _file_cases(dataset: str, files: dict) -> list[Case]:
     cases = []
     for name, expected in files.items():
         for kind, fault in F.FILE_FAULTS.items():
-            locate = expected[0]
-            check, project, graphs, failed = OVERRIDES.get((name, kind), expected[1:])
-            cases.append(Case(f"{name}-{kind}", dataset, lambda r, locate=locate, fault=fault: fault(locate(r)),
-                              check=check, project=project, graphs=graphs, failed=failed, names=name))
+            check, project, graphs, failed = OVERRIDES.get((name, kind), expected)
+            corrupt = lambda r, name=name, fault=fault: fault(_locate(dataset, name, r))  # noqa: E731
+            cases.append(Case(f"{name}-{kind}", dataset, corrupt, check=check, project=project, graphs=graphs,
+                              failed=failed, names=name))
     return cases
 
 
