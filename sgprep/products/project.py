@@ -80,9 +80,9 @@ def _write(job: ScanJob, scan: Scan, projector: FrameProjector, rows: FrameRows,
     reference = scan.reference()
     schemas = project_schemas(reference is not None, cells, p.crop_levels)
     reference_ids = None if reference is None else set(reference.objects())
-    tables = rows.tables(job.scan_id, schemas, cells, reference_ids, renames(scan.changes()))
-    views = object_views(job.scan_id, rows.frame_objects(), projector.color_cam, p, scan.dataset.sideways,
-                         schemas["object_views"])
+    objects = rows.frame_objects()
+    tables = rows.tables(job.scan_id, schemas, cells, reference_ids, renames(scan.changes()), objects)
+    views = object_views(job.scan_id, objects, projector.color_cam, p, scan.dataset.sideways, schemas["object_views"])
     report["never_visible"] = sorted(projector.mesh_ids - set(views.column("object_id").to_pylist()))
     tables["object_views"] = views
     tables["correspondences"] = correspondences(scan, reference, projector.mesh_ids, reference_ids,

@@ -65,9 +65,9 @@ class FrameRows:
                 "visibility": _concat(self.objects["visibility"], np.float32)}
 
     def tables(self, scan_id: str, schemas: dict[str, pa.Schema], cells: int, reference_ids: set[int] | None,
-               renamed: dict[int, int]) -> dict[str, pa.Table]:
+               renamed: dict[int, int], objects: dict[str, np.ndarray]) -> dict[str, pa.Table]:
         """``frames``, ``patches`` (with ``labels_reference`` when ``reference_ids`` is given; ``renamed``:
-        rescan → reference ids) and ``frame_objects``."""
+        rescan → reference ids) and ``frame_objects`` (from ``objects``, :meth:`frame_objects`)."""
         n = len(self)
         columns = {k: self.frames[k] for k in schemas["frames"].names}
         columns.update(scan_id=[scan_id] * n, pose=fixed_size_list(self.frames["pose"], 16, np.float64))
@@ -78,7 +78,6 @@ class FrameRows:
         if reference_ids is not None:
             patches["labels_reference"] = fixed_size_list(labels_in_reference(labels, reference_ids, renamed), cells,
                                                           np.uint16)
-        objects = self.frame_objects()
         m = len(objects["object_id"])
         return {"frames": pa.table(columns, schemas["frames"]),
                 "patches": pa.table(patches, schemas["patches"]),
