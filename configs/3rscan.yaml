@@ -12,6 +12,7 @@ sample:
   frames: 12
   seed: 0
   detail: 2.5
+  validation: null        # rooms marked validation (the last ones); null: every third from the second
 project:
   engine: zbuffer
   resolution: null          # native 960x540 (raw sideways orientation)

@@ -12,6 +12,7 @@ sample:
   frames: 10
   seed: 0
   detail: 2.5
+  validation: null        # rooms marked validation (the last ones); null: every third from the second
   invalid_pose: false
   export: false
 project:

@@ -106,13 +106,15 @@ def sample(dataset: str = DatasetOpt,
                                                        help="ScanNet: one -inf pose per scan"),
            export: Optional[bool] = typer.Option(None, "--export/--no-export",
                                                  help="ScanNet: also write the SensReader export folders"),
+           validation: Optional[int] = typer.Option(None, help="rooms marked validation (default: every third)"),
            config: Optional[Path] = ConfigOpt) -> None:
     """Generate a synthetic dataset in the exact 3RScan(+3DSSG) or ScanNet release layout."""
     from sgprep.sample import write_sample
 
     cfg = load_config(dataset, config, **{"sample.rooms": rooms, "sample.rescans": rescans, "sample.frames": frames,
                                          "sample.seed": seed, "sample.detail": detail,
-                                         "sample.invalid_pose": invalid_pose, "sample.export": export}).sample
+                                         "sample.invalid_pose": invalid_pose, "sample.export": export,
+                                         "sample.validation": validation}).sample
     total = cfg.rooms * (1 + cfg.rescans) * cfg.frames
     with _progress() as bar:
         task = bar.add_task(f"rendering {dataset} frames", total=total)
@@ -225,6 +227,7 @@ def train_minimal(dataset: str = typer.Option("3rscan", "--dataset", "-d", help=
                   epochs: int = typer.Option(40, help="training epochs"),
                   modalities: str = typer.Option("PIASR", help="node modalities: any of P, I, A, S, R"),
                   seed: int = typer.Option(0, help="random seed (same seed → same metrics)"),
+                  frame: str = typer.Option("reference", help="rescan graphs in their reference's frame, or 'scan'"),
                   report: Optional[Path] = typer.Option(None, help="JSON report path (default OUT/<dataset>/train/report.json)"),
                   force: bool = ForceOpt, config: Optional[Path] = ConfigOpt) -> None:
     """Train a small SceneGraphLoc-style model on the shards and report room retrieval. Runs the
@@ -241,16 +244,39 @@ def train_minimal(dataset: str = typer.Option("3rscan", "--dataset", "-d", help=
     from sgprep.train.settings import MODALITIES, TrainSettings
     from sgprep.train.trainer import train
 
+    if frame not in ("reference", "scan"):
+        raise DataError("--frame", f"'{frame}' is not 'reference' or 'scan'", "see --help")
     if not modalities or set(modalities) - set(MODALITIES):
         raise DataError("--modalities", f"'{modalities}' is not a combination of {''.join(MODALITIES)}", "e.g. PASR")
+    if root is None and config is None:
+        root, out = _training_set(dataset), out or Path(load_config(dataset).out) / "synthetic"
     cfg = load_config(dataset, config, root=str(root) if root else None, out=str(out) if out else None)
     _run_stage("projecting", project_stage.run, frames=True, cfg=cfg, force=force)
     _run_stage("scene graphs", graphs_stage.run, cfg=cfg, force=force)
     _run_stage("features", features_stage.run, cfg=cfg, force=force)
     report_path = report or cfg.out / dataset / "train" / "report.json"
-    result = train(cfg.out, dataset, TrainSettings(epochs=epochs, modalities=modalities, seed=seed), report_path)
+    result = train(cfg.out, dataset, TrainSettings(epochs=epochs, modalities=modalities, seed=seed, frame=frame), report_path)
     _retrieval_table(result, f"room retrieval ({dataset}, modalities {modalities})")
     console.print(f"report {report_path}, checkpoint {report_path.with_suffix('.pt')}")
+
+
+def _training_set(dataset: str) -> Path:
+    """The generated 12-room set train-minimal uses without --root (:mod:`sgprep.sample.cache`)."""
+    from sgprep.sample import write_sample
+    from sgprep.sample.cache import TRAINING_SET as c, ready, training_set, training_set_path
+
+    path = training_set_path(dataset)
+    console.print(f"no --root given: training on a synthetic {dataset} set of {c.rooms} rooms × {1 + c.rescans} scans "
+                  f"× {c.frames} frames ({c.validation} rooms held out) in {path} (pass --root DIR for real data)",
+                  highlight=False)
+    if ready(path):
+        console.print("  generated on an earlier run and kept (delete the folder to regenerate)")
+        return path
+    total = c.rooms * (1 + c.rescans) * c.frames
+    with _progress() as bar:
+        task = bar.add_task("first use: generating it", total=total)
+        path, _ = training_set(dataset, lambda folder: write_sample(dataset, folder, c, lambda: bar.advance(task)))
+    return path
 
 
 def _retrieval_table(report: dict, title: str) -> None:

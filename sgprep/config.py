@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Literal, Optional
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, PositiveInt, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, NonNegativeInt, PositiveInt, ValidationError
 
 from sgprep.errors import DataError
 
@@ -33,6 +33,9 @@ class SampleConfig(_Strict):
     detail: float = Field(gt=0, le=200, description="mesh grid cells per metre (triangles grow with its square)")
     invalid_pose: bool = Field(False, description="ScanNet only: one all -inf pose per scan, as in real data")
     export: bool = Field(False, description="ScanNet only: also write SensReader's color/ depth/ pose/ intrinsic/")
+    validation: Optional[NonNegativeInt] = Field(
+        None, description="rooms marked validation (the last ones; resplit divides them into val and test); "
+        "null: every third room from the second on")
 
 
 class ProjectConfig(_Strict):

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sgprep.train.retrieval import Query, rank_of_target, retrieval, semantic_embeddings
+from sgprep.train.retrieval import Query, rank_of_target, retrieval, with_classes
 
 ROOMS, OBJECTS, FRAMES, PATCHES, DIMS = 24, 8, 8, 30, 32
 
@@ -88,20 +88,52 @@ def test_candidates_come_from_the_query_split_only():
     assert retrieval(queries, nodes, split_of, room_of, references)["static"]["all"]["candidates"] == 47
 
 
-@pytest.mark.parametrize("shared", [3, 8])
-def test_the_semantic_oracle_is_a_ceiling_not_one_by_construction(shared):
-    queries, nodes, split_of, room_of, references, scans = _world()
-    # each room's objects take `shared` common classes (wall, floor, chair…) and the rest its own
+def _classes(scans, shared: int):
+    """Each room's objects take ``shared`` common classes (wall, floor, chair…) and the rest its own."""
     room_classes = {r: np.concatenate([np.arange(shared), 100 + r * OBJECTS + np.arange(OBJECTS - shared)])
                     for r in range(ROOMS)}
     node_classes = {s: room_classes[r] for s, r in scans.items()}
     class_of = {(s, i + 1): int(room_classes[r][i]) for s, r in scans.items() for i in range(OBJECTS)}
-    # half the frames see only objects of the shared classes (a view of the floor and a chair)
-    seen = [Query(q.scan_id, q.frame_idx, q.patches, np.where(q.labels > shared, 1, q.labels) if q.frame_idx % 2
-                  else q.labels) for q in queries]
-    oracle_queries, oracle_nodes = semantic_embeddings(seen, node_classes, class_of)
-    row = retrieval(oracle_queries, oracle_nodes, split_of, room_of, references)["static"]["N10"]
-    if shared == OBJECTS:  # every room has the same classes: a class-level matcher cannot tell them apart
+    return node_classes, class_of
+
+
+def _seen(queries, nodes, shared: int, noise: float, seed: int = 2):
+    """Frames again, the odd ones showing only objects of the shared classes (a view of the floor
+    and a chair), patches at ``noise`` around their object (a weaker model as it grows)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for q in queries:
+        labels = q.labels if q.frame_idx % 2 == 0 else np.where(q.labels > shared, 1 + q.labels % shared, q.labels)
+        patches = nodes[q.scan_id][np.maximum(labels, 1) - 1] + noise * rng.normal(size=q.patches.shape)
+        patches[labels == 0] = rng.normal(size=(int((labels == 0).sum()), DIMS))
+        out.append(Query(q.scan_id, q.frame_idx, patches.astype(np.float32), labels))
+    return out
+
+
+@pytest.mark.parametrize("shared", [3, OBJECTS])
+def test_the_semantic_oracle_adds_class_knowledge_not_answers(shared):
+    queries, nodes, split_of, room_of, references, scans = _world()
+    node_classes, class_of = _classes(scans, shared)
+    seen = _seen(queries, nodes, shared, 0.05)
+    constant = with_classes([Query(q.scan_id, q.frame_idx, np.ones_like(q.patches), q.labels) for q in seen], class_of)
+    flat = {s: np.ones_like(v) for s, v in nodes.items()}
+    row = retrieval(constant, flat, split_of, room_of, references, node_classes=node_classes)["static"]["N10"]
+    if shared == OBJECTS:  # every room has the same classes: class knowledge alone tells no room apart
         assert row["R@1"] == 0.0
-    else:
-        assert row["chance_R@1"] < row["R@1"] < 1.0, row
+    else:  # class sets alone find the rooms of the frames that see a room's own classes, and only those
+        assert row["chance_R@1"] < row["R@1"] < 1.0 and abs(row["R@1"] - 0.5) < 0.05, row
+    perfect = retrieval(with_classes(seen, class_of), nodes, split_of, room_of, references, node_classes=node_classes)
+    assert perfect["static"]["N10"]["R@1"] == 1.0  # embeddings that tell instances apart need no class help
+
+
+def test_the_semantic_oracle_is_not_one_by_construction():
+    queries, nodes, split_of, room_of, references, scans = _world()
+    node_classes, class_of = _classes(scans, 3)
+    noisy = _seen(queries, nodes, 3, 10.0)  # a weak model
+    model = retrieval(noisy, nodes, split_of, room_of, references)["static"]["N10"]
+    oracle = retrieval(with_classes(noisy, class_of), nodes, split_of, room_of, references,
+                       node_classes=node_classes)["static"]["N10"]
+    assert model["chance_R@1"] < model["R@1"] < oracle["R@1"] < 1.0, (model, oracle)
+    wiped = [Query(q.scan_id, q.frame_idx, q.patches, q.labels, np.full(len(q.labels), -1))
+             for q in with_classes(noisy, class_of)]  # no class known: the oracle is the model
+    assert retrieval(wiped, nodes, split_of, room_of, references, node_classes=node_classes)["static"]["N10"] == model

@@ -88,7 +88,7 @@ def scan_tables(job: GraphJob, report: dict) -> dict[str, pa.Table]:
     for oid, pts in nodes:
         samples = cascade(pts, g.resolutions, np.random.default_rng([g.seed, zlib.crc32(job.scan_id.encode()), oid]))
         report["padded_nodes"] += any(padded for _, padded in samples.values())
-        row = _node_row(oid, pts, scene, root, root_centroid, rel_bow[oid], samples)
+        row = _node_row(oid, pts, scene, root, root_centroid, rel_bow[oid], samples, scan.dataset.has_reference)
         row.update(_attribute_columns(scene.records[oid], word_index, oov))
         rows.append(row)
         point_rows.append(_point_row(oid, pts, samples, scene.to_ref, scan.dataset.has_reference))
@@ -166,19 +166,22 @@ def _obb(scene: Scene, oid: int, pts: np.ndarray) -> tuple[np.ndarray, np.ndarra
 
 
 def _node_row(oid: int, pts: np.ndarray, scene: Scene, root: int, root_centroid: np.ndarray,
-              rel_bow: np.ndarray, samples: dict) -> dict:
+              rel_bow: np.ndarray, samples: dict, has_reference: bool) -> dict:
     """A ``nodes`` row without its attribute columns."""
     obj = scene.records[oid]
     nyu = int(obj.nyu40)
     centroid = pts.mean(0)
     obb = _obb(scene, oid, pts)
+    rel = root_centroid - centroid
+    frames = {} if not has_reference else \
+        {"rel_translation_reference": None if scene.to_ref is None else (scene.to_ref[:3, :3] @ rel).tolist()}
     return {"node_id": oid, "label": obj.label, "nyu40": nyu,
             "global_id": int(obj.global_id), "eigen13": int(obj.eigen13), "rio27": int(obj.rio27),
             "scannet20": SCANNET20.index(nyu) + 1 if nyu in SCANNET20 else 0,
             "num_points": len(pts), "centroid": centroid.tolist(), "obb_centroid": obb[0].tolist(),
             "obb_axes": obb[1].reshape(-1).tolist(), "obb_lengths": obb[2].tolist(), "is_root": oid == root,
-            "rel_translation": (root_centroid - centroid).tolist(), "rel_bow": rel_bow.tolist(),
-            "padded": [r for r in sorted(samples, reverse=True) if samples[r][1]]}
+            "rel_translation": rel.tolist(), "rel_bow": rel_bow.tolist(),
+            "padded": [r for r in sorted(samples, reverse=True) if samples[r][1]], **frames}
 
 
 def _attribute_columns(obj, word_index: dict[str, int], oov: set[str]) -> dict:

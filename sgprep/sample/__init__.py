@@ -18,9 +18,10 @@ from sgprep.sample.scannet import write_scannet
 #: Dataset name → writer of a sample from its ``sample`` config section.
 WRITERS: dict[str, Callable] = {
     "3rscan": lambda out, c, on_frame: write_rscan(out, c.rooms, c.rescans, c.frames, c.seed, c.detail,
-                                                   on_frame=on_frame),
+                                                   on_frame=on_frame, validation=c.validation),
     "scannet": lambda out, c, on_frame: write_scannet(out, c.rooms, c.rescans, c.frames, c.seed, c.detail,
-                                                      c.invalid_pose, c.export, on_frame=on_frame),
+                                                      c.invalid_pose, c.export, on_frame=on_frame,
+                                                      validation=c.validation),
 }
 
 

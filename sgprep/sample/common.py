@@ -16,6 +16,16 @@ SEGS_PARAMS = {"kThresh": "0.0001", "segMinVerts": "20", "minPoints": "750", "ma
                "thinThresh": "0.05", "flatThresh": "0.001", "minLength": "0.02", "maxLength": "1"}
 
 
+def held_out_rooms(rooms: int, validation: int | None) -> set[int]:
+    """Indices of the rooms a writer marks as validation: the last ``validation`` rooms, or by default
+    every third room from the second on (the bundled sample's layout)."""
+    if validation is None:
+        return {r for r in range(rooms) if r % 3 == 1}
+    if not 0 <= validation <= rooms:
+        raise ValueError(f"validation rooms must be between 0 and {rooms}, not {validation}")
+    return set(range(rooms - validation, rooms))
+
+
 def random_frame(rng: np.random.Generator, shift: float = 2.0) -> np.ndarray:
     """(4, 4) gravity-preserving rigid transform: any yaw, a translation of up to ``shift`` metres."""
     yaw = rng.uniform(0, 2 * math.pi)

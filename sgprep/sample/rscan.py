@@ -18,8 +18,8 @@ from sgprep.io.images import encode_jpeg, encode_pgm16, encode_png
 from sgprep.io.obj import write_obj
 from sgprep.io.ply import write_ply
 from sgprep.sample.catalog import CLASSES
-from sgprep.sample.common import (SEGS_PARAMS, instance_color, obb, object_axes, random_frame, rounded, scan_points,
-                                  write_json)
+from sgprep.sample.common import (SEGS_PARAMS, held_out_rooms, instance_color, obb, object_axes, random_frame, rounded,
+                                  scan_points, write_json)
 from sgprep.sample.render import Renderer
 from sgprep.sample.room import RescanChanges, Room, attributes, build_mesh, camera_path, make_rescan, make_room, \
     relationships
@@ -141,11 +141,13 @@ def _write_sequence(path: Path, renderer: Renderer, room: Room, to_scan: np.ndar
 
 
 def write_rscan(out: str | Path, rooms: int = 2, rescans: int = 2, frames: int = 12, seed: int = 0,
-                detail: float = 4.0, on_frame: Callable[[], None] | None = None, extra_boxes: int = 0) -> list[str]:
+                detail: float = 4.0, on_frame: Callable[[], None] | None = None, extra_boxes: int = 0,
+                validation: int | None = None) -> list[str]:
     """Generate a 3RScan-layout dataset under ``out``; returns the scan ids written.
 
     Args:
-        rooms: reference scans (one per room); every third room from the second on is ``validation``.
+        rooms: reference scans (one per room); every third room from the second on is ``validation``,
+            or the last ``validation`` rooms when that is given.
         rescans: rescans per room, each with moved, removed, deformed and new objects.
         frames: frames per scan (960×540 colour, 224×172 depth, as the real sensor).
         seed: same seed → byte-identical files.
@@ -156,10 +158,11 @@ def write_rscan(out: str | Path, rooms: int = 2, rescans: int = 2, frames: int =
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
     meta, objects, rels, written = [], [], [], []
+    held_out = held_out_rooms(rooms, validation)
     for r in range(rooms):
         room = make_room(rng, extra_boxes=extra_boxes)
         ref_id = _scan_id(rng)
-        scene = {"reference": ref_id, "type": "validation" if r % 3 == 1 else "train", "ambiguity": [], "scans": []}
+        scene = {"reference": ref_id, "type": "validation" if r in held_out else "train", "ambiguity": [], "scans": []}
         versions: list[tuple[str, Room, np.ndarray, RescanChanges | None]] = [(ref_id, room, np.eye(4), None)]
         for _ in range(rescans):
             later, changes = make_rescan(room, rng)

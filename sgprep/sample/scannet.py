@@ -15,7 +15,7 @@ from sgprep.io.images import encode_jpeg, encode_png
 from sgprep.io.ply import write_ply
 from sgprep.io.sens import SensHeader, write_sens
 from sgprep.sample.catalog import CLASSES
-from sgprep.sample.common import SEGS_PARAMS, random_frame, scan_points, write_json
+from sgprep.sample.common import SEGS_PARAMS, held_out_rooms, random_frame, scan_points, write_json
 from sgprep.sample.render import Renderer
 from sgprep.sample.room import build_mesh, camera_path, make_rescan, make_room
 
@@ -130,11 +130,12 @@ def _write_export(folder: Path, images, stored, color: Camera, depth: Camera) ->
 
 def write_scannet(out: str | Path, rooms: int = 2, rescans: int = 1, frames: int = 12, seed: int = 0,
                   detail: float = 4.0, invalid_pose: bool = False, export: bool = False,
-                  on_frame: Callable[[], None] | None = None) -> list[str]:
+                  on_frame: Callable[[], None] | None = None, validation: int | None = None) -> list[str]:
     """Generate a ScanNet-layout dataset under ``out``; returns the scan ids written.
 
     Args:
-        rooms: rooms ``scene0000``…; every third room from the second on goes to ``scannetv2_val.txt``.
+        rooms: rooms ``scene0000``…; every third room from the second on (or the last ``validation``
+            rooms when that is given) goes to ``scannetv2_val.txt``.
         rescans: extra scans per room (``_01``…), with objects moved and a new coordinate frame.
         frames: frames per scan, inside ``.sens`` (1296×968 JPEG colour, 640×480 zlib depth).
         seed: same seed → byte-identical files.
@@ -145,6 +146,7 @@ def write_scannet(out: str | Path, rooms: int = 2, rescans: int = 1, frames: int
     (out / "scans").mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
     written, splits = [], {"train": [], "val": []}
+    held_out = held_out_rooms(rooms, validation)
     for r in range(rooms):
         room = make_room(rng)
         versions = [room] + [make_rescan(room, rng)[0] for _ in range(rescans)]
@@ -153,7 +155,7 @@ def write_scannet(out: str | Path, rooms: int = 2, rescans: int = 1, frames: int
             _write_scan(out / "scans" / scan_id, scan_id, version, random_frame(rng), frames, rng, detail,
                         invalid_pose, export, on_frame)
             written.append(scan_id)
-            splits["val" if r % 3 == 1 else "train"].append(scan_id)
+            splits["val" if r in held_out else "train"].append(scan_id)
     for name, ids in splits.items():
         (out / f"scannetv2_{name}.txt").write_text("".join(f"{s}\n" for s in ids))
     rows = ["\t".join(TSV_COLUMNS)]

@@ -62,6 +62,8 @@ def graph_schemas(resolutions, has_reference: bool, vocab: dict) -> dict[str, pa
         ("num_points", pa.int32()), ("centroid", vec3), ("obb_centroid", vec3), ("obb_axes", pa.list_(pa.float64(), 9)),
         ("obb_lengths", vec3), ("is_root", pa.bool_()), ("rel_translation", vec3),
         ("rel_bow", pa.list_(pa.float32(), len(vocab["predicates"]))), ("padded", pa.list_(pa.int32()))])
+    if has_reference:  # the structure vector in the reference scan's frame, as node_points' *_reference
+        nodes = nodes.insert(nodes.get_field_index("rel_bow"), pa.field("rel_translation_reference", vec3))
     if vocab["attributes"]:  # no attributes (ScanNet): no zero-width column (Arrow cannot read one back)
         nodes = nodes.insert(nodes.get_field_index("rel_bow"), pa.field("attr_bow", pa.list_(pa.float32(),
                                                                                        len(vocab["attributes"]))))

@@ -19,7 +19,7 @@ import pyarrow.parquet as pq
 from sgprep.errors import DataError
 from sgprep.graphs.io import read_rows
 from sgprep.train.index import ShardIndex
-from sgprep.train.retrieval import Query, retrieval, semantic_embeddings
+from sgprep.train.retrieval import Query, retrieval, with_classes
 
 HELD_OUT = ("val", "test")
 
@@ -95,9 +95,9 @@ def evaluate_embeddings(out: str | Path, dataset: str, patches: dict[tuple[str, 
     classes = {s: {int(r["node_id"]): int(r["nyu40"]) for r in read_rows(out, dataset, "nodes", s)} for s in nodes}
     node_classes = {s: np.array([classes[s].get(int(i), 0) for i in ids]) for s, (ids, _) in nodes.items()}
     class_of = {(s, n): c for s, m in classes.items() for n, c in m.items()}
-    oracle_queries, oracle_nodes = semantic_embeddings(queries, node_classes, class_of)
     constant_queries = [Query(q.scan_id, q.frame_idx, np.ones_like(q.patches), q.labels) for q in queries]
-    reference = {"semantic_oracle": retrieval(oracle_queries, oracle_nodes, split_of, index.room_of, references, seed),
+    reference = {"semantic_oracle": retrieval(with_classes(queries, class_of), embeddings, split_of, index.room_of,
+                                              references, seed, node_classes=node_classes),
                  "constant": retrieval(constant_queries, {s: np.ones_like(e) for s, e in embeddings.items()},
                                        split_of, index.room_of, references, seed)}
     storage = np.mean([e.nbytes for e in embeddings.values()]) / 1e6

@@ -44,7 +44,7 @@ class ShardIndex:
 
 
 def load_graphs(out: Path, dataset: str, scan_ids: list[str], resolution: int = 64,
-                view_features: str | Path | None = None) -> dict[str, dict]:
+                view_features: str | Path | None = None, frame: str = "reference") -> dict[str, dict]:
     """Per scan the node encoder's inputs, as float32 arrays over its nodes (in ``nodes`` order).
 
     ``ids`` (N,) instance ids; ``P`` (N, resolution, 3) points centred on each node (the shape;
@@ -54,27 +54,43 @@ def load_graphs(out: Path, dataset: str, scan_ids: list[str], resolution: int = 
     ``part-<scan>.parquet`` with ``scan_id``, ``object_id``, ``features``, e.g. DINOv2 CLS tokens of
     the crops, or sgprep's built-in ``object_view_features``) also ``I`` (N, dims), zeros for
     objects never seen, as SceneGraphLoc does.
+
+    ``frame``: ``"reference"`` (default) gives ``P`` and ``S`` of a rescan in its reference scan's
+    frame, as the original aligns rescans to their reference before training (datasets without
+    reference scans, and scans without a transform, stay in their own frame); ``"scan"`` keeps every
+    scan in its own frame.
     """
+    if frame not in ("reference", "scan"):
+        raise ValueError(f"frame must be 'reference' or 'scan', not {frame!r}")
     graphs = {}
     for scan_id in scan_ids:
         nodes = read_rows(out, dataset, "nodes", scan_id)
-        points = {r["node_id"]: np.asarray(r[f"points_{resolution}"], np.float32).reshape(-1, 3)
-                  for r in read_rows(out, dataset, "node_points", scan_id)}
-        pts = np.stack([points[n["node_id"]] for n in nodes])
-        views_path = Path(out) / dataset / "object_views" / f"part-{scan_id}.parquet"
-        views = {r["object_id"]: r["views"] for r in pq.read_table(views_path).to_pylist()} if views_path.is_file() \
-            else {}
-        graphs[scan_id] = {
-            "ids": np.array([n["node_id"] for n in nodes]), "P": pts - pts.mean(1, keepdims=True),
-            "S": np.array([n["rel_translation"] for n in nodes], np.float32),
+        graphs[scan_id] = _graph(out, dataset, scan_id, nodes, resolution, frame == "reference")
+        if view_features is not None:
+            graphs[scan_id]["I"] = _view_features(Path(view_features) / f"part-{scan_id}.parquet", nodes)
+    return graphs
+
+
+def _graph(out: Path, dataset: str, scan_id: str, nodes: list[dict], resolution: int, aligned: bool) -> dict:
+    rows = {r["node_id"]: r for r in read_rows(out, dataset, "node_points", scan_id)}
+    column = f"points_{resolution}"
+
+    def chosen(row: dict, key: str):  # the reference-frame value where asked for and present
+        return row[key + "_reference"] if aligned and row.get(key + "_reference") is not None else row[key]
+
+    pts = np.stack([np.asarray(chosen(rows[n["node_id"]], column), np.float32).reshape(-1, 3) for n in nodes])
+    views_path = Path(out) / dataset / "object_views" / f"part-{scan_id}.parquet"
+    views = {r["object_id"]: r["views"] for r in pq.read_table(views_path).to_pylist()} if views_path.is_file() else {}
+    return {"ids": np.array([n["node_id"] for n in nodes]), "P": pts - pts.mean(1, keepdims=True),
+            "S": np.array([chosen(n, "rel_translation") for n in nodes], np.float32),
             "A": np.array([n.get("attr_bow", [0.0]) for n in nodes], np.float32),
             "R": np.array([n["rel_bow"] for n in nodes], np.float32),
             "views": {int(n["node_id"]): views.get(n["node_id"], []) for n in nodes}}
-        if view_features is not None:
-            path = Path(view_features) / f"part-{scan_id}.parquet"
-            if not path.is_file():
-                raise DataError(path, "is missing", "supply view features for every scan (scan_id, object_id, features)")
-            rows = {r["object_id"]: r["features"] for r in pq.read_table(path).to_pylist()}
-            dims = len(next(iter(rows.values()))) if rows else 1
-            graphs[scan_id]["I"] = np.array([rows.get(n["node_id"], [0.0] * dims) for n in nodes], np.float32)
-    return graphs
+
+
+def _view_features(path: Path, nodes: list[dict]) -> np.ndarray:
+    if not path.is_file():
+        raise DataError(path, "is missing", "supply view features for every scan (scan_id, object_id, features)")
+    rows = {r["object_id"]: r["features"] for r in pq.read_table(path).to_pylist()}
+    dims = len(next(iter(rows.values()))) if rows else 1
+    return np.array([rows.get(n["node_id"], [0.0] * dims) for n in nodes], np.float32)

@@ -12,6 +12,12 @@
 
 Queries are the frames given; a frame is a query when at least one of its patches carries an object
 label (an unlabelled frame cannot be told from any room, and is counted as ``unlabelled``).
+
+**Semantic oracle.** Given each patch's ground-truth class (:func:`with_classes`) and each node's,
+a patch is matched to the best-scoring node *of its class* (a scene without that class matches it
+at −1, the least cosine); unlabelled patches match as the model does. It is the model with perfect
+class knowledge: the ceiling of a class-level matcher, 1 only when the embeddings already tell
+instances apart, and for a constant encoder no better than what class sets alone tell apart.
 """
 
 from __future__ import annotations
@@ -29,12 +35,14 @@ SIZES = (10, 50)
 
 @dataclass(frozen=True)
 class Query:
-    """One query frame: its scan, frame index, (P, D) patch embeddings and (P,) patch labels."""
+    """One query frame: its scan, frame index, (P, D) patch embeddings, (P,) patch labels and,
+    for the semantic oracle, (P,) ground-truth classes of the patches (−1: unlabelled)."""
 
     scan_id: str
     frame_idx: int
     patches: np.ndarray
     labels: np.ndarray
+    classes: np.ndarray | None = None
 
 
 def normalized(x: np.ndarray) -> np.ndarray:
@@ -44,11 +52,18 @@ def normalized(x: np.ndarray) -> np.ndarray:
     return np.divide(x, norm, out=np.zeros_like(x), where=norm > 0)
 
 
-def scene_score(patches: np.ndarray, nodes: np.ndarray) -> float:
-    """s(G, I) for (P, D) unit patch embeddings and (M, D) unit node embeddings of G."""
+def scene_score(patches: np.ndarray, nodes: np.ndarray, patch_classes: np.ndarray | None = None,
+                node_classes: np.ndarray | None = None) -> float:
+    """s(G, I) for (P, D) unit patch embeddings and (M, D) unit node embeddings of G; with (P,)
+    ``patch_classes`` and (M,) ``node_classes``, the semantic oracle's class-restricted score."""
     if len(nodes) == 0:
         return -1.0  # a scene without nodes matches no patch
-    return float((patches @ nodes.T).max(1).mean())
+    sims = patches @ nodes.T
+    best = sims.max(1)
+    if patch_classes is not None:
+        same = patch_classes[:, None] == node_classes[None, :]
+        best = np.where(patch_classes >= 0, np.where(same, sims, -1.0).max(1), best)
+    return float(best.mean())
 
 
 def rank_of_target(scores: np.ndarray) -> int:
@@ -71,13 +86,15 @@ def temporal_target(scan_id: str, room_of: dict[str, str], rooms: dict[str, list
 
 def retrieval(queries: list[Query], nodes: dict[str, np.ndarray], split_of: dict[str, str],
               room_of: dict[str, str], references: set[str] = frozenset(), seed: int = 0,
-              sizes: tuple[int, ...] = SIZES) -> dict:
+              sizes: tuple[int, ...] = SIZES, node_classes: dict[str, np.ndarray] | None = None) -> dict:
     """R@1/3/5 with chance levels for static and temporal retrieval at each candidate count.
 
     Args:
         queries: the query frames (any split; each is evaluated against its own split's scenes).
         nodes: scan id → (M, D) node embeddings (unit length or not: cosine is taken).
         split_of, room_of: scan id → split / room; ``references``: scan ids of reference scans.
+        node_classes: scan id → (M,) node classes; with queries carrying ``classes``, scores are the
+            semantic oracle's.
     Returns:
         ``{"static"|"temporal": {"N10"|"N50"|"all": {R@k, chance_R@k, queries, candidates}}, …}``
         plus ``unlabelled`` (frames with no labelled patch) and ``retrieval_ms_per_query``.
@@ -100,7 +117,9 @@ def retrieval(queries: list[Query], nodes: dict[str, np.ndarray], split_of: dict
                                                                                        q.frame_idx))
             start = time.perf_counter()
             for name, n in _settings(len(others) + 1, sizes):
-                scores = np.array([scene_score(patches, unit[c]) for c in [target] + others[:n - 1]])
+                scores = np.array([scene_score(patches, unit[c], q.classes,
+                                               None if node_classes is None else node_classes[c])
+                                   for c in [target] + others[:n - 1]])
                 rank = rank_of_target(scores)
                 row = hits.setdefault(scenario, {}).setdefault(name, {"n": n, "queries": 0, "hits": np.zeros(len(KS))})
                 row["queries"] += 1
@@ -132,26 +151,11 @@ def _row(r: dict) -> dict:
     return out
 
 
-def semantic_embeddings(queries: list[Query], node_classes: dict[str, np.ndarray], class_of: dict[tuple, int]) \
-        -> tuple[list[Query], dict[str, np.ndarray]]:
-    """The semantic oracle as embeddings: a patch is the one-hot of its ground-truth object's class
-    (zero when unlabelled), a node the one-hot of its class. Each patch then matches the best node of
-    its class, whatever the instance: the ceiling of a class-level matcher, not 1 by construction
-    where rooms share furniture.
-
-    Args:
-        node_classes: scan id → (M,) class ids of its nodes. ``class_of``: (scan id, instance id) → class.
-    """
-    classes = sorted({int(c) for v in node_classes.values() for c in v} | set(class_of.values()))
-    index = {c: i for i, c in enumerate(classes)}
-    eye = np.eye(len(classes), dtype=np.float32)
-    nodes = {s: eye[[index[int(c)] for c in v]] for s, v in node_classes.items()}
+def with_classes(queries: list[Query], class_of: dict[tuple[str, int], int]) -> list[Query]:
+    """The queries with each patch's ground-truth class, from ``class_of``: (scan id, instance id) →
+    class id (≥ 0); unlabelled patches and unknown instances get −1."""
     out = []
     for q in queries:
-        rows = np.zeros((len(q.labels), len(classes)), np.float32)
-        for p, label in enumerate(q.labels.tolist()):
-            c = class_of.get((q.scan_id, int(label)))
-            if label and c is not None:
-                rows[p, index[c]] = 1.0
-        out.append(Query(q.scan_id, q.frame_idx, rows, q.labels))
-    return out, nodes
+        classes = np.array([class_of.get((q.scan_id, int(label)), -1) if label else -1 for label in q.labels.tolist()])
+        out.append(Query(q.scan_id, q.frame_idx, q.patches, q.labels, classes))
+    return out

@@ -21,4 +21,5 @@ class TrainSettings:
     modalities: str = "PIASR"
     resolution: int = 64
     candidates: int = 10
+    frame: str = "reference"  # rescan graphs in their reference scan's frame ("scan": their own)
     seed: int = 0

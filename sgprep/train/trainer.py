@@ -11,13 +11,13 @@ temporal (α = 0.5), temperature τ, negatives from each image's N candidate gra
 
 from __future__ import annotations
 
+import itertools
 import json
 from pathlib import Path
 
-import numpy as np
 import torch
 
-from sgprep.train.data import FrameMapDataset
+from sgprep.train.data import FrameDataset
 from sgprep.train.index import ShardIndex, load_graphs
 from sgprep.train.evaluate import evaluate
 from sgprep.train.loss import batch_loss
@@ -32,22 +32,20 @@ def train(out: Path, dataset: str, s: TrainSettings, report_path: Path | None = 
     torch.use_deterministic_algorithms(True)
     out = Path(out)
     index = ShardIndex(out, dataset)
-    train_set = FrameMapDataset(out, dataset, "train", out / dataset / "patch_features", s.candidates, s.seed)
+    train_set = FrameDataset(out, dataset, "train", out / dataset / "patch_features", s.candidates, s.seed, shuffle=True)
     views = out / dataset / "object_view_features" if "I" in s.modalities else None
-    graphs = load_graphs(out, dataset, index.scans, s.resolution, views)
+    graphs = load_graphs(out, dataset, index.scans, s.resolution, views, s.frame)
     mods = [m for m in MODALITIES if m in s.modalities]
     dims = {m: graphs[index.scans[0]][m].shape[-1] for m in mods}
-    patch_enc, node_enc = build_models(train_set[0]["patch_features"].shape[1], dims, s)
+    patch_enc, node_enc = build_models(train_set.feature_dims(), dims, s)
     opt = torch.optim.Adam(list(patch_enc.parameters()) + list(node_enc.parameters()), lr=s.lr)
     tensors = {k: {m: torch.from_numpy(g[m]) for m in mods} for k, g in graphs.items()}
-    rng = np.random.default_rng(s.seed)
     history = []
-    for _ in range(s.epochs):
-        order = rng.permutation(len(train_set))
-        total = 0.0
-        for start in range(0, len(order), s.batch):
-            items = [train_set[int(i)] for i in order[start:start + s.batch]]
-            loss = _batch_loss(items, graphs, tensors, patch_enc, node_enc, s)
+    for epoch in range(s.epochs):
+        train_set.set_epoch(epoch)
+        total, items = 0.0, iter(train_set)
+        while batch := list(itertools.islice(items, s.batch)):
+            loss = _batch_loss(batch, graphs, tensors, patch_enc, node_enc, s)
             if loss is None:
                 continue
             opt.zero_grad()
