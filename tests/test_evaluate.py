@@ -29,15 +29,15 @@ def shards(tmp_path_factory):
     return tmp / "out"
 
 
-def _write(out, tmp_path, embed_patch, embed_node):
+def _write(out, tmp_path, embed_patch, embed_node, dataset="3rscan"):
     """Parquet inputs from functions of the ground truth: (room, label) → vector."""
-    index = ShardIndex(out, "3rscan")
-    nodes = pq.read_table(out / "3rscan" / "nodes", columns=["scan_id", "node_id"]).to_pylist()
+    index = ShardIndex(out, dataset)
+    nodes = pq.read_table(out / dataset / "nodes", columns=["scan_id", "node_id"]).to_pylist()
     pq.write_table(pa.Table.from_pylist([{"scan_id": n["scan_id"], "node_id": n["node_id"],
                                           "embedding": embed_node(index.room_of[n["scan_id"]], n["node_id"])}
                                          for n in nodes], node_embedding_schema()), tmp_path / "nodes.parquet")
     rows = []
-    for r in pq.read_table(out / "3rscan" / "patches", columns=["scan_id", "frame_idx", "labels"]).to_pylist():
+    for r in pq.read_table(out / dataset / "patches", columns=["scan_id", "frame_idx", "labels"]).to_pylist():
         room = index.room_of[r["scan_id"]]
         rows.append({"scan_id": r["scan_id"], "frame_idx": r["frame_idx"],
                      "embeddings": np.concatenate([embed_patch(room, lab) for lab in r["labels"]]).tolist()})
@@ -45,8 +45,8 @@ def _write(out, tmp_path, embed_patch, embed_node):
     return tmp_path / "patches.parquet", tmp_path / "nodes.parquet"
 
 
-def _evaluate(out, patches, nodes, tmp_path) -> dict:
-    result = CliRunner().invoke(app, ["evaluate", "--dataset", "3rscan", "--out", str(out), "--patches", str(patches),
+def _evaluate(out, patches, nodes, tmp_path, dataset="3rscan") -> dict:
+    result = CliRunner().invoke(app, ["evaluate", "--dataset", dataset, "--out", str(out), "--patches", str(patches),
                                       "--nodes", str(nodes), "--report", str(tmp_path / "r.json")])
     assert result.exit_code == 0, result.output
     return json.loads((tmp_path / "r.json").read_text())
@@ -85,3 +85,17 @@ def test_shuffled_embeddings_are_not_perfect(shards, tmp_path):
                                        if (shift[room], lab) in slot else zero,
                                        lambda room, node: eye[slot[(room, node)]]), tmp_path)
     assert all(r["R@1"] < 1.0 for r in report["retrieval"]["static"].values())
+
+
+def test_scannet_is_evaluated_temporally_only(tmp_path):
+    from sgprep.sample import write_scannet
+
+    write_scannet(tmp_path / "data", rooms=9, rescans=1, frames=3, seed=2, detail=2.0, validation=6)
+    cfg = load_config("scannet", root=str(tmp_path / "data"), out=str(tmp_path / "out"))
+    project(cfg)
+    build_graphs(cfg)
+    rng = np.random.default_rng(0)
+    report = _evaluate(tmp_path / "out", *_write(tmp_path / "out", tmp_path, lambda room, lab: rng.normal(size=4),
+                                                 lambda room, node: rng.normal(size=4), "scannet"), tmp_path, "scannet")
+    assert set(report["retrieval"]) == {"temporal"} and report["retrieval"]["temporal"]
+    assert all(set(rows) == {"temporal"} for rows in report["reference"].values())

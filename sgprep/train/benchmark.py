@@ -101,8 +101,9 @@ def evaluate_embeddings(out: str | Path, dataset: str, patches: dict[tuple[str, 
                  "constant": retrieval(constant_queries, {s: np.ones_like(e) for s, e in embeddings.items()},
                                        split_of, index.room_of, references, seed)}
     storage = np.mean([e.nbytes for e in embeddings.values()]) / 1e6
-    return {"retrieval": {k: v for k, v in result.items() if k in ("static", "temporal")},
-            "reference": {name: {k: v for k, v in r.items() if k in ("static", "temporal")}
-                          for name, r in reference.items()},
+    # as in the paper, datasets without reference scans (ScanNet) are evaluated temporally only
+    scenarios = ("static", "temporal") if index.has_reference else ("temporal",)
+    return {"retrieval": {k: v for k, v in result.items() if k in scenarios},
+            "reference": {name: {k: v for k, v in r.items() if k in scenarios} for name, r in reference.items()},
             "unlabelled": result["unlabelled"], "storage_mb_per_scene": float(storage),
             "retrieval_ms_per_query": result["retrieval_ms_per_query"]}

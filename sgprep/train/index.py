@@ -27,12 +27,13 @@ class ShardIndex:
             raise DataError(manifest, f"has no '{dataset}' projection", f"run `sgprep project --dataset {dataset}`")
         self.splits: dict[str, list[str]] = section["splits"]
         self.scans = sorted(s for s, e in section["project"]["scans"].items() if e["shards"])
-        self.room_of = self._rooms()
+        self.room_of = self._rooms()  # also sets has_reference: scans relate to a reference scan (3RScan)
 
     def _rooms(self) -> dict[str, str]:
         """Scan → room, from ``correspondences``: the reference scan where there is one, else the room."""
         table = pq.read_table(self.out / self.dataset / "correspondences")
-        key = "reference_id" if "reference_id" in table.column_names else "room_id"
+        self.has_reference = "reference_id" in table.column_names
+        key = "reference_id" if self.has_reference else "room_id"
         return dict(zip(table.column("scan_id").to_pylist(), table.column(key).to_pylist()))
 
     def split_scans(self, split: str) -> list[str]:
