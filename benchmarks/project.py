@@ -1,13 +1,19 @@
-"""Projection speed, measured side by side in one run on one generated scan.
+"""Projection speed, measured side by side in one run on one generated scan (3RScan or ScanNet).
 
 Prints raw engine throughput (zbuffer, embree), sgprep's end-to-end ``project`` throughput, and a
 re-implementation of SceneGraphLoc's original pipeline on the same scan (Open3D raycast per frame,
 id maps written as JPEG images plus a pickle, per-patch ``np.unique`` loops, pickled patch labels).
 
-    python benchmarks/project.py [--frames 100] [--detail 17]   # ~200k triangles at detail 17
+    python benchmarks/project.py [--dataset 3rscan|scannet] [--frames 100] [--detail 17]   # ~175k triangles
+    python benchmarks/project.py --frames 500 --detail 30 --skip-original   # ~500k triangles: memory
+
+It also runs ``sgprep project`` once more in a subprocess and prints that process's peak RSS
+(target: ≤ 1.5 GB for 500k triangles and 500 frames; frames are streamed, so it must not grow
+with the frame count).
 
 Needs open3d for the original pipeline (``pip install open3d``; on Debian also ``libusb-1.0-0``);
-without it that row is skipped. Mpix/s = projected pixels per second (frames × 960 × 540).
+without it that row is skipped. Mpix/s = projected pixels per second (frames × width × height at
+the resolution ``project`` labels at: 960×540 for 3RScan, 448×336 for ScanNet).
 """
 
 from __future__ import annotations
@@ -15,6 +21,9 @@ from __future__ import annotations
 import argparse
 import os
 import pickle
+import resource
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -24,7 +33,7 @@ import numpy as np
 EMBREE_PACKET_LIMIT = 58.0  # Mrays/s, 2 cores, 960×540, C++ 16-ray packets (shared/reference/projection-engines.md)
 
 
-def original_pipeline(scan, frames, workdir: Path) -> float:
+def original_pipeline(scan, frames, cam, grid: tuple[int, int], workdir: Path) -> float:
     """SceneGraphLoc's scan3r_obj_projector + scan3r_obj_img_associate, reduced to their work."""
     import cv2
     import open3d as o3d
@@ -35,9 +44,7 @@ def original_pipeline(scan, frames, workdir: Path) -> float:
                                        o3d.utility.Vector3iVector(mesh.faces))
     rc = o3d.t.geometry.RaycastingScene()
     rc.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(legacy))
-    info = scan.info()
-    K = info.color_camera.K
-    w, h = info.color_camera.width, info.color_camera.height
+    K, w, h = cam.K, cam.width, cam.height
     obj_ids = mesh.instance.astype(np.int32)
     maps = {}
     for f in frames:
@@ -54,10 +61,11 @@ def original_pipeline(scan, frames, workdir: Path) -> float:
     annos = {}
     for f in frames:
         ids = cv2.imread(str(workdir / f"frame-{f.index:06d}.jpg"), cv2.IMREAD_UNCHANGED)
-        out = np.zeros((9, 16), np.int32)
-        ph, pw = h / 9, w / 16
-        for r in range(9):
-            for c in range(16):
+        rows, cols = grid
+        out = np.zeros((rows, cols), np.int32)
+        ph, pw = h / rows, w / cols
+        for r in range(rows):
+            for c in range(cols):
                 patch = ids[round(r * ph):round((r + 1) * ph), round(c * pw):round((c + 1) * pw)]
                 u, n = np.unique(patch, return_counts=True)
                 k = np.argmax(n)
@@ -70,31 +78,38 @@ def original_pipeline(scan, frames, workdir: Path) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--dataset", choices=("3rscan", "scannet"), default="3rscan")
     ap.add_argument("--frames", type=int, default=100)
     ap.add_argument("--detail", type=float, default=17.0)
+    ap.add_argument("--skip-original", action="store_true", help="leave out the original pipeline's row")
     args = ap.parse_args()
 
     import numba
     from threadpoolctl import threadpool_limits
 
     from sgprep.config import load_config
+    from sgprep.datasets import open_dataset
     from sgprep.geometry.engines import make_engine
     from sgprep.products.project import run
-    from sgprep.datasets.rscan import RScan
-    from sgprep.sample import write_rscan
+    from sgprep.config import SampleConfig
+    from sgprep.sample import write_sample
 
     cores = os.cpu_count() or 1
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        print(f"generating a scan: {args.frames} frames at 960×540, detail {args.detail} …", flush=True)
-        write_rscan(tmp / "data", rooms=1, rescans=0, frames=args.frames, seed=11, detail=args.detail)
-        ds = RScan(tmp / "data")
+        cfg = load_config(args.dataset, root=str(tmp / "data"), out=str(tmp / "out"))
+        print(f"generating a {args.dataset} scan: {args.frames} frames, detail {args.detail} …", flush=True)
+        write_sample(args.dataset, tmp / "data", SampleConfig(rooms=1, rescans=0, frames=args.frames, seed=11,
+                                                              detail=args.detail))
+        ds = open_dataset(args.dataset, tmp / "data")
         scan = ds.scan(ds.scan_ids()[0])
-        mesh, info = scan.mesh(), scan.info()
-        frames = list(scan.frames())
-        cam = info.color_camera
+        mesh, frames = scan.mesh(), list(scan.frames())
+        cam = scan.cameras()[0]
+        if cfg.project.resolution is not None:
+            cam = cam.scaled(*cfg.project.resolution)
         mpix = len(frames) * cam.width * cam.height / 1e6
-        print(f"scan: {len(mesh.faces):,} triangles, {len(frames)} frames, {mpix:.1f} Mpix; {cores} cores\n")
+        print(f"scan: {len(mesh.faces):,} triangles, {len(frames)} frames at {cam.width}×{cam.height}, "
+              f"{mpix:.1f} Mpix; {cores} cores\n")
         rows = []
         with threadpool_limits(1):
             numba.set_num_threads(min(cores, numba.config.NUMBA_NUM_THREADS))
@@ -105,7 +120,6 @@ def main() -> None:
                 for f in frames:
                     engine.render(cam, f.pose)
                 rows.append((f"raw engine: {name} ({cores} threads)", time.perf_counter() - t0))
-        cfg = load_config("3rscan", root=str(tmp / "data"), out=str(tmp / "out"))
         run(cfg)  # warm-up: numba loads its cache once per process
         t0 = time.perf_counter()
         run(cfg, force=True)  # recompute: a plain rerun keeps the complete scans
@@ -115,11 +129,16 @@ def main() -> None:
         run(cfg)
         rows.append(("sgprep project rerun, nothing changed (resume check only)", time.perf_counter() - t0))
         try:
-            work = tmp / "orig"
-            work.mkdir()
-            rows.append(("original pipeline (Open3D + JPEG + np.unique + pickles)", original_pipeline(scan, frames, work)))
+            if not args.skip_original:
+                work = tmp / "orig"
+                work.mkdir()
+                rows.append(("original pipeline (Open3D + JPEG + np.unique + pickles)",
+                             original_pipeline(scan, frames, cam, tuple(cfg.project.patch_grid), work)))
         except ImportError as err:
             print(f"original pipeline skipped: {err}")
+        subprocess.run([sys.executable, "-m", "sgprep", "project", "--dataset", args.dataset, "--root", str(tmp / "data"),
+                        "--out", str(tmp / "rss")], check=True, capture_output=True)
+        peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024  # kB on Linux
         width = max(len(r[0]) for r in rows)
         print(f"{'path':<{width}}  {'s':>7}  {'Mpix/s':>7}  {'vs original':>11}  {'vs packet limit':>15}")
         orig = next((t for name, t in rows if name.startswith("original")), None)
@@ -127,7 +146,9 @@ def main() -> None:
             speed = mpix / t
             ratio = f"{orig / t:10.1f}×" if orig else "        n/a"
             print(f"{name:<{width}}  {t:7.2f}  {speed:7.1f}  {ratio}  {speed / EMBREE_PACKET_LIMIT:14.2f}×")
-        print(f"\npacket limit = {EMBREE_PACKET_LIMIT} Mrays/s (C++ Embree 16-ray packets, 2 cores, from the "
+        print(f"\npeak RSS of `sgprep project` on this scan ({len(mesh.faces):,} triangles, {len(frames)} frames), "
+              f"in a subprocess: {peak:.0f} MB")
+        print(f"packet limit = {EMBREE_PACKET_LIMIT} Mrays/s (C++ Embree 16-ray packets, 2 cores, from the "
               "engines reference; not measurable from Python)")
 
 

@@ -55,7 +55,10 @@ def test_zbuffer_clips_triangles_through_the_near_plane():
     fz, dz = make_engine("zbuffer", pts, faces).render(cam, np.eye(4))
     fe, de = make_engine("embree", pts, faces).render(cam, np.eye(4))
     assert (fz >= 0).sum() > 0.4 * fz.size
-    assert ((fz >= 0) != (fe >= 0)).sum() <= 3  # pixel centres exactly on the far silhouette edge
+    # they differ only at pixel centres exactly on a silhouette edge (the sides x = ±5 project to
+    # |u − cx| = 5 (v − cy), the far edge to v = 26), where the fill rule and Embree decide differently
+    v, u = np.nonzero((fz >= 0) != (fe >= 0))
+    assert len(v) <= 8 and np.all((np.abs(np.abs(u - 31.5) - 5 * (v - 23.5)) < 1e-9) | (v == 26)), (v, u)
     both = (fz >= 0) & (fe >= 0)
     np.testing.assert_allclose(dz[both], de[both], rtol=1e-4)
 

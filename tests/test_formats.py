@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from sgprep.errors import DataError
-from sgprep.io.images import decode_pgm16, encode_pgm16
+from sgprep.io.images import color_size, decode_color, decode_pgm16, encode_jpeg, encode_png, encode_pgm16
 from sgprep.io.obj import read_obj, write_obj
 from sgprep.io.ply import read_ply, write_ply
 from sgprep.io.sens import SensFile, SensHeader, write_sens
@@ -25,6 +25,26 @@ def test_ply_round_trip(tmp_path, binary):
     assert ply.vertex["objectId"].dtype == np.uint16
     np.testing.assert_array_equal(ply.faces, f)
     assert ply.properties == [("x", "float"), ("y", "float"), ("z", "float"), ("objectId", "ushort")]
+
+
+@pytest.mark.parametrize("layout", ["lines", "double spaces", "crlf and blank lines", "one token per line"])
+def test_ascii_ply_reads_the_same_whatever_its_whitespace(tmp_path, layout):
+    # pyarrow's CSV reader takes the one-row-per-line layout; any other falls back to tokenizing
+    rng = np.random.default_rng(0)
+    v = rng.normal(size=(500, 3)).astype(np.float32)
+    ids = rng.integers(0, 65535, 500).astype(np.uint16)
+    f = rng.integers(0, 500, (900, 3))
+    path = tmp_path / "m.ply"
+    write_ply(path, [("x", v[:, 0]), ("y", v[:, 1]), ("z", v[:, 2]), ("objectId", ids)], f)
+    reference = read_ply(path)
+    head, body = path.read_bytes().split(b"end_header\n")
+    body = {"lines": body, "double spaces": body.replace(b" ", b"  "),
+            "crlf and blank lines": body.replace(b"\n", b"\r\n\n"), "one token per line": body.replace(b" ", b"\n")}[layout]
+    path.write_bytes(head + b"end_header\n" + body)
+    ply = read_ply(path)
+    for name in reference.vertex:
+        np.testing.assert_array_equal(ply.vertex[name], reference.vertex[name])
+    np.testing.assert_array_equal(ply.faces, reference.faces)
 
 
 @pytest.mark.parametrize("binary", [False, True])
@@ -89,3 +109,15 @@ def test_truncated_sens_reports_the_frame(tmp_path):
     path.write_bytes(path.read_bytes()[:-30])
     with pytest.raises(DataError, match="truncated inside frame 1"):
         SensFile(path)
+
+
+@pytest.mark.parametrize("encode", [encode_jpeg, encode_png])
+def test_colour_size_reads_the_header_as_decoding_would(encode):
+    img = np.random.default_rng(0).integers(0, 255, (37, 53, 3)).astype(np.uint8)
+    data = encode(img)
+    assert color_size(data) == decode_color(data).shape[:2] == (37, 53)
+    for bad in (b"", data[: len(data) // 2], data[:2] + bytes(200) + data[-2:]):
+        with pytest.raises(ValueError):
+            color_size(bad)
+        with pytest.raises(ValueError):
+            decode_color(bad)

@@ -55,6 +55,21 @@ def test_cascade_subsets_padding_and_seed():
     assert tiny[64][1] and set(tiny[64][0]) == {0, 1}
 
 
+def test_cascade_samples_distinct_positions_and_flags_padding():
+    # 40 positions, each stored 5 times (a mesh's duplicated vertices along seams), shuffled
+    rng = np.random.default_rng(2)
+    pts = np.repeat(rng.normal(size=(40, 3)), 5, axis=0)[rng.permutation(200)]
+    out = cascade(pts, [64, 32], np.random.default_rng(0))
+    idx, padded = out[64]
+    assert padded  # 200 vertices but only 40 positions: 64 needs padding
+    assert len(np.unique(pts[idx[:40]], axis=0)) == 40  # every distinct position first, each once
+    idx, padded = out[32]
+    assert not padded and len(np.unique(pts[idx], axis=0)) == 32  # no position repeats unflagged
+    # the control: FPS over indices alone would repeat a position here without flagging it
+    by_index = farthest_points(pts, 64, 0)
+    assert len(np.unique(pts[by_index], axis=0)) < 64
+
+
 def test_rel_bow_counts_each_edge_including_multi_label_pairs(built, rscan_root):
     cfg, out, results = built
     ds = RScan(rscan_root)

@@ -29,6 +29,9 @@ class FrameSource(Protocol):
     def color(self, index: int) -> np.ndarray:
         """(H, W, 3) uint8 RGB of frame ``index`` in the stored orientation."""
 
+    def color_size(self, index: int) -> tuple[int, int]:
+        """(H, W) of frame ``index``'s colour image from its header; raises as :meth:`color` does."""
+
     def depth(self, index: int) -> np.ndarray:
         """(h, w) uint16 depth of frame ``index`` in millimetres (0 = invalid)."""
 
@@ -70,6 +73,11 @@ class Frame:
         """(H, W, 3) uint8 RGB."""
         img = self.source.color(self.index)
         return rotate_image_cw(img) if self.turned else img
+
+    def color_shape(self) -> tuple[int, int]:
+        """(H, W) of :meth:`color`, read from the image's header (nothing decoded)."""
+        h, w = self.source.color_size(self.index)
+        return (w, h) if self.turned else (h, w)
 
     def depth(self) -> np.ndarray:
         """(h, w) uint16 depth in 1/``depth_shift`` metres (millimetres in both datasets), registered

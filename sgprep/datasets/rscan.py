@@ -25,7 +25,7 @@ from sgprep.datasets.splits import rscan_splits
 from sgprep.errors import DataError, MissingFileError
 from sgprep.geometry.camera import Camera, camera_problem
 from sgprep.geometry.transforms import matrix_from_column_major, rigid_problem
-from sgprep.io.images import decode_color, decode_pgm16
+from sgprep.io.images import color_size, decode_color, decode_pgm16
 from sgprep.io.obj import read_obj
 from sgprep.io.ply import read_ply
 from sgprep.io.text import load_json, parse_key_values, parse_matrix, parse_pose
@@ -134,18 +134,19 @@ class Sequence:
         return f"{self.path}/frame-{index:06d}.{ {'colour': 'color.jpg', 'depth': 'depth.pgm'}.get(kind, 'pose.txt')}"
 
     def color(self, index: int) -> np.ndarray:
-        name = f"frame-{index:06d}.color.jpg"
+        return self._decode(f"frame-{index:06d}.color.jpg", decode_color)
+
+    def color_size(self, index: int) -> tuple[int, int]:
+        return self._decode(f"frame-{index:06d}.color.jpg", color_size)
+
+    def _decode(self, name: str, decode):
         try:
-            return decode_color(self.read(name))
+            return decode(self.read(name))
         except ValueError as err:
             raise DataError(f"{self.path}/{name}", str(err), "re-download sequence.zip") from None
 
     def depth(self, index: int) -> np.ndarray:
-        name = f"frame-{index:06d}.depth.pgm"
-        try:
-            return decode_pgm16(self.read(name))
-        except ValueError as err:
-            raise DataError(f"{self.path}/{name}", str(err), "re-download sequence.zip") from None
+        return self._decode(f"frame-{index:06d}.depth.pgm", decode_pgm16)
 
     def close(self) -> None:
         if self._zip is not None:

@@ -28,7 +28,7 @@ from sgprep.datasets.base import PREDICATES
 from sgprep.datasets.splits import scannet_splits
 from sgprep.errors import DataError, MissingFileError
 from sgprep.geometry.camera import Camera, camera_problem
-from sgprep.io.images import decode_color, decode_png16
+from sgprep.io.images import color_size, decode_color, decode_png16
 from sgprep.io.ply import read_ply
 from sgprep.io.sens import SensFile
 from sgprep.io.text import load_json, parse_key_values, parse_matrix, parse_pose
@@ -164,6 +164,9 @@ class ExportFolder:
 
     def color(self, index: int) -> np.ndarray:
         return self._decode(self.folder / "color" / f"{index}.jpg", decode_color)
+
+    def color_size(self, index: int) -> tuple[int, int]:
+        return self._decode(self.folder / "color" / f"{index}.jpg", color_size)
 
     def depth(self, index: int) -> np.ndarray:
         return self._decode(self.folder / "depth" / f"{index}.png", decode_png16)

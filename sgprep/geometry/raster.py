@@ -1,9 +1,22 @@
-"""An exact CPU z-buffer (numba): triangles rasterized at pixel centres, perspective-correct depth.
+"""An exact, watertight CPU z-buffer (numba): triangles rasterized at pixel centres, perspective-correct depth.
 
 It samples exactly the points a ray caster shoots its rays through (pixel (u, v) ↔ ``K⁻¹ (u, v, 1)``,
-see :mod:`sgprep.geometry.camera`), so it returns the same first-hit triangle as Embree everywhere except
-on shared triangle edges, where the two break ties differently. Triangles crossing the near plane
-are clipped, triangles outside the image culled. Rows are split into bands that run in parallel.
+see :mod:`sgprep.geometry.camera`). Coverage is decided as GPUs decide it:
+
+* **Fixed point.** Screen vertices are snapped to 1/256 px (:data:`SUBPIXEL`) and edge functions are
+  evaluated in exact int64 arithmetic; triangles reaching past a guard band of :data:`GUARD` px around
+  the image are clipped in camera space first, which bounds every product below 2⁶¹.
+* **Top-left fill rule.** A pixel centre exactly on an edge belongs to the triangle for which that
+  edge is a top or left edge, so a pixel on an edge shared by two triangles belongs to exactly one of
+  them: no holes, no double cover (tests/test_raster.py).
+* **Incremental.** Edge values are stepped across the bounding box by exact integer additions,
+  so every test is the direct per-pixel one: speed never changes a label.
+* **Depth ties.** Coplanar ties go to the lower face index, whatever the order triangles are drawn in.
+
+Triangles crossing the near plane are clipped (at canonically ordered edges, so two triangles sharing
+an edge clip it to the same point), triangles outside the image culled. Rows are split into bands
+that run in parallel; banded and serial output are identical. Against Embree (float32, its own tie
+rules) ids agree everywhere except pixel centres on or within rounding of an edge.
 """
 
 from __future__ import annotations
@@ -13,104 +26,246 @@ import numpy as np
 from numba import njit, prange
 
 NEAR = 0.01  # metres; geometry closer to the camera than this is clipped
+SHIFT = 8
+SUBPIXEL = 1 << SHIFT  # vertices snap to 1/SUBPIXEL px
+GUARD = float(2 ** 20)  # px beyond the image edges a screen vertex may lie; farther, triangles are clipped
+
+
+@njit(cache=True, inline="always")
+def _plane(k, x, y, z, planes):
+    """Signed distance-like value of camera point (x, y, z) to clip plane ``k`` (≥ 0 inside)."""
+    return planes[k, 0] * x + planes[k, 1] * y + planes[k, 2] * z + planes[k, 3]
+
+
+@njit(cache=True, inline="always")
+def _before(p, q):
+    """Whether point ``p`` orders before ``q`` (lexicographic): edges are always clipped from their first point."""
+    for k in range(3):
+        if p[k] != q[k]:
+            return p[k] < q[k]
+    return False
 
 
 @njit(cache=True, nogil=True)
-def _emit(out, n, f, x0, y0, z0, x1, y1, z1, x2, y2, z2, fx, fy, cx, cy, width, height):
-    """Project one camera-space triangle (all z ≥ near) and append it if it touches the image."""
-    u0, v0 = fx * x0 / z0 + cx, fy * y0 / z0 + cy
-    u1, v1 = fx * x1 / z1 + cx, fy * y1 / z1 + cy
-    u2, v2 = fx * x2 / z2 + cx, fy * y2 / z2 + cy
-    umin, umax = min(u0, u1, u2), max(u0, u1, u2)
-    vmin, vmax = min(v0, v1, v2), max(v0, v1, v2)
-    if umax < 0 or vmax < 0 or umin > width - 1 or vmin > height - 1:
-        return n
-    area = (u1 - u0) * (v2 - v0) - (v1 - v0) * (u2 - u0)
-    if area == 0.0:
-        return n
-    out[n, 0], out[n, 1], out[n, 2] = u0, v0, 1.0 / z0
-    out[n, 3], out[n, 4], out[n, 5] = u1, v1, 1.0 / z1
-    out[n, 6], out[n, 7], out[n, 8] = u2, v2, 1.0 / z2
+def _clip(poly, m, planes, scratch):
+    """Sutherland–Hodgman of the ``m``-gon ``poly`` against every plane; returns the vertex count left."""
+    for k in range(planes.shape[0]):
+        n = 0
+        for i in range(m):
+            p, q = poly[i], poly[(i + 1) % m]
+            dp, dq = _plane(k, p[0], p[1], p[2], planes), _plane(k, q[0], q[1], q[2], planes)
+            if dp >= 0:
+                scratch[n, :] = p
+                n += 1
+            if (dp >= 0) != (dq >= 0):
+                a, b, da, db = (p, q, dp, dq) if _before(p, q) else (q, p, dq, dp)
+                t = da / (da - db)
+                for c in range(3):
+                    scratch[n, c] = a[c] + t * (b[c] - a[c])
+                if k == 0:
+                    scratch[n, 2] = planes[0, 3] * -1.0  # exactly on the near plane
+                n += 1
+        poly[:n] = scratch[:n]
+        m = n
+        if m < 3:
+            return 0
+    return m
+
+
+@njit(cache=True, nogil=True)
+def _emit(out, n, f, x0, y0, z0, x1, y1, z1, x2, y2, z2, fx, fy, cx, cy):
+    """Project one clipped camera-space triangle (all z ≥ near) and append it."""
+    out[n, 0], out[n, 1], out[n, 2] = fx * x0 / z0 + cx, fy * y0 / z0 + cy, 1.0 / z0
+    out[n, 3], out[n, 4], out[n, 5] = fx * x1 / z1 + cx, fy * y1 / z1 + cy, 1.0 / z1
+    out[n, 6], out[n, 7], out[n, 8] = fx * x2 / z2 + cx, fy * y2 / z2 + cy, 1.0 / z2
     out[n, 9] = f
     return n + 1
+
+
+#: Outcode bits of a camera-space vertex: behind the near plane, outside the guard band (must clip),
+#: and beyond each image border (a triangle with all three vertices beyond one border covers no pixel).
+_NEAR, _GUARD, _LEFT, _RIGHT, _TOP, _BOTTOM = 1, 2, 4, 8, 16, 32
+
+
+@njit(cache=True, nogil=True)
+def _vertices(points, rot, trans, fx, fy, cx, cy, width, height, near):
+    """Per vertex: camera point, screen (u, v, 1/z) where in front of the near plane, and its outcode."""
+    nv = points.shape[0]
+    cam, screen = np.empty((nv, 3)), np.empty((nv, 3))
+    code = np.zeros(nv, np.int64)
+    for i in range(nv):  # world → camera: Rᵀ (p − t)
+        px, py, pz = points[i, 0] - trans[0], points[i, 1] - trans[1], points[i, 2] - trans[2]
+        for k in range(3):
+            cam[i, k] = rot[0, k] * px + rot[1, k] * py + rot[2, k] * pz
+        z = cam[i, 2]
+        if z < near:
+            code[i] = _NEAR
+            continue
+        u, v = fx * cam[i, 0] / z + cx, fy * cam[i, 1] / z + cy
+        screen[i, 0], screen[i, 1], screen[i, 2] = u, v, 1.0 / z
+        c = 0
+        if u < -GUARD or u > width + GUARD or v < -GUARD or v > height + GUARD:
+            c |= _GUARD
+        if u < -0.5:
+            c |= _LEFT
+        if u > width - 0.5:
+            c |= _RIGHT
+        if v < -0.5:
+            c |= _TOP
+        if v > height - 0.5:
+            c |= _BOTTOM
+        code[i] = c
+    return cam, screen, code
 
 
 @njit(cache=True, nogil=True)
 def _project(points, faces, rot, trans, fx, fy, cx, cy, width, height, near):
     """Screen-space triangles: (N, 10) rows ``u0 v0 1/z0 u1 v1 1/z1 u2 v2 1/z2 face``."""
-    nv = points.shape[0]
-    cam = np.empty((nv, 3))
-    for i in range(nv):  # world → camera: Rᵀ (p − t)
-        px, py, pz = points[i, 0] - trans[0], points[i, 1] - trans[1], points[i, 2] - trans[2]
-        for k in range(3):
-            cam[i, k] = rot[0, k] * px + rot[1, k] * py + rot[2, k] * pz
-    out = np.empty((2 * faces.shape[0] + 1, 10))
-    n = 0
-    poly = np.empty((4, 3))
+    cam, screen, code = _vertices(points, rot, trans, fx, fy, cx, cy, width, height, near)
+    # near, then the guard band u ∈ [−G, W + G], v ∈ [−G, H + G] written as planes in camera space
+    planes = np.array([[0.0, 0.0, 1.0, -near],
+                       [fx, 0.0, cx + GUARD, 0.0], [-fx, 0.0, width + GUARD - cx, 0.0],
+                       [0.0, fy, cy + GUARD, 0.0], [0.0, -fy, height + GUARD - cy, 0.0]])
+    kind = np.zeros(faces.shape[0], np.int8)  # 0: culled, 1: in the guard band as it is, 2: to clip
+    rows = 0
     for f in range(faces.shape[0]):
+        ca, cb, cc = code[faces[f, 0]], code[faces[f, 1]], code[faces[f, 2]]
+        if ca & cb & cc:  # all behind the near plane, or all beyond one image border
+            continue
+        kind[f] = 1 if ((ca | cb | cc) & (_NEAR | _GUARD)) == 0 else 2
+        rows += 1 if kind[f] == 1 else 6  # a clipped face becomes at most 6 triangles
+    out = np.empty((rows, 10))
+    n = 0
+    poly, scratch = np.empty((8, 3)), np.empty((8, 3))
+    for f in range(faces.shape[0]):
+        if kind[f] == 0:
+            continue
         a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
-        za, zb, zc = cam[a, 2], cam[b, 2], cam[c, 2]
-        if za < near and zb < near and zc < near:
+        if kind[f] == 1:
+            out[n, 0], out[n, 1], out[n, 2] = screen[a, 0], screen[a, 1], screen[a, 2]
+            out[n, 3], out[n, 4], out[n, 5] = screen[b, 0], screen[b, 1], screen[b, 2]
+            out[n, 6], out[n, 7], out[n, 8] = screen[c, 0], screen[c, 1], screen[c, 2]
+            out[n, 9] = f
+            n += 1
             continue
-        if za >= near and zb >= near and zc >= near:
-            n = _emit(out, n, f, cam[a, 0], cam[a, 1], za, cam[b, 0], cam[b, 1], zb, cam[c, 0], cam[c, 1], zc,
-                      fx, fy, cx, cy, width, height)
-            continue
-        # Sutherland–Hodgman against z = near: a triangle becomes a triangle or a quad.
-        m = 0
-        idx = (a, b, c)
-        for k in range(3):
-            p, q = idx[k], idx[(k + 1) % 3]
-            zp, zq = cam[p, 2], cam[q, 2]
-            if zp >= near:
-                poly[m, 0], poly[m, 1], poly[m, 2] = cam[p, 0], cam[p, 1], zp
-                m += 1
-            if (zp >= near) != (zq >= near):
-                t = (near - zp) / (zq - zp)
-                poly[m, 0] = cam[p, 0] + t * (cam[q, 0] - cam[p, 0])
-                poly[m, 1] = cam[p, 1] + t * (cam[q, 1] - cam[p, 1])
-                poly[m, 2] = near
-                m += 1
+        for j in range(3):
+            poly[j, :] = cam[faces[f, j]]
+        m = _clip(poly, 3, planes, scratch)
         for k in range(1, m - 1):
             n = _emit(out, n, f, poly[0, 0], poly[0, 1], poly[0, 2], poly[k, 0], poly[k, 1], poly[k, 2],
-                      poly[k + 1, 0], poly[k + 1, 1], poly[k + 1, 2], fx, fy, cx, cy, width, height)
+                      poly[k + 1, 0], poly[k + 1, 1], poly[k + 1, 2], fx, fy, cx, cy)
     return out[:n]
 
 
 @njit(cache=True, inline="always")
-def _edge(ax, ay, bx, by, px, py):
-    return (bx - ax) * (py - ay) - (by - ay) * (px - ax)
+def _snap(u):
+    """Screen coordinate (px) → fixed point (1/SUBPIXEL px), rounding half up."""
+    return np.int64(np.floor(u * SUBPIXEL + 0.5))
+
+
+@njit(cache=True, nogil=True)
+def _setup(u0, v0, u1, v1, u2, v2, edges):
+    """Fixed-point edge functions of a triangle, oriented so its inside is positive.
+
+    Fills ``edges`` (3, 4) int64 rows ``A B C bias`` of E(x, y) = A·x + B·y + C at pixel centre (x, y)
+    (integers), each row the edge opposite vertex 0, 1, 2; a pixel is covered when E + bias ≥ 0 for all
+    three (bias −1 off the top-left edges). Returns (area, swapped) in 1/SUBPIXEL² px² (area 0: skip);
+    ``swapped`` tells the vertex order was reversed (vertices 1 and 2 exchanged).
+    """
+    X0, Y0, X1, Y1, X2, Y2 = _snap(u0), _snap(v0), _snap(u1), _snap(v1), _snap(u2), _snap(v2)
+    area = (X1 - X0) * (Y2 - Y0) - (Y1 - Y0) * (X2 - X0)
+    swapped = area < 0
+    if swapped:
+        X1, Y1, X2, Y2 = X2, Y2, X1, Y1
+        area = -area
+    for i in range(3):  # edge i runs between the two vertices other than i, in positive order
+        if i == 0:
+            ax, ay, bx, by = X1, Y1, X2, Y2
+        elif i == 1:
+            ax, ay, bx, by = X2, Y2, X0, Y0
+        else:
+            ax, ay, bx, by = X0, Y0, X1, Y1
+        dx, dy = bx - ax, by - ay
+        # E(p) = dx·(py − ay) − dy·(px − ax) with p = SUBPIXEL·(x, y)
+        edges[i, 0], edges[i, 1], edges[i, 2] = -dy * SUBPIXEL, dx * SUBPIXEL, dy * ax - dx * ay
+        edges[i, 3] = 0 if (dy < 0 or (dy == 0 and dx > 0)) else -1  # top-left edges keep their pixels
+    return area, swapped
 
 
 @njit(cache=True, inline="always")
-def _barycentric(u0, v0, u1, v1, u2, v2, inv_area, x, y):
-    """Barycentric coordinates of pixel centre (x, y); all ≥ 0 inside or on the edges."""
-    b0 = _edge(u1, v1, u2, v2, x, y) * inv_area
-    b1 = _edge(u2, v2, u0, v0, x, y) * inv_area
-    return b0, b1, 1.0 - b0 - b1
+def _range(a, b, c, lo, hi):
+    """Pixel centres [first, last] between fixed-point coordinates min(a, b, c) and max(a, b, c), within [lo, hi]."""
+    small, big = min(_snap(a), _snap(b), _snap(c)), max(_snap(a), _snap(b), _snap(c))
+    return max(lo, -((-small) >> SHIFT)), min(hi, big >> SHIFT)  # arithmetic shifts: floor division
+
+
+@njit(cache=True, nogil=True)
+def _draw(u0, v0, w0, u1, v1, w1, u2, v2, w2, face, row0, row1, width, edges, iz_buf, face_buf,
+          obj, stamp, cover):
+    """Z-buffer one triangle into rows [row0, row1): nearest 1/z wins, coplanar ties the lower face.
+
+    The pixel centres of its bounding box are tested with the edge values stepped along each row by
+    exact integer additions, so every test is the direct per-pixel one: speed never changes a label.
+    1/z comes from its plane through vertex 0's pixel, a function of (triangle, x, y) only, so row
+    bands and the order of drawing cannot change it either.
+    With a non-empty ``stamp`` it also counts, in ``cover[obj]``, the pixels the triangle covers that
+    ``obj`` had not covered yet (the no-occlusion count of :func:`_visibility`).
+    """
+    ys, ye = _range(v0, v1, v2, row0, row1 - 1)
+    xs, xe = _range(u0, u1, u2, 0, width - 1)
+    if ys > ye or xs > xe:  # no pixel centre in its box (most triangles of a reduced-size pass)
+        return
+    area, swapped = _setup(u0, v0, u1, v1, u2, v2, edges)
+    if area == 0:
+        return
+    if swapped:
+        w1, w2 = w2, w1
+    inv = 1.0 / area
+    a0, a1, a2 = edges[0, 0], edges[1, 0], edges[2, 0]
+    b0, b1, b2 = edges[0, 1], edges[1, 1], edges[2, 1]
+    k0, k1, k2 = edges[0, 3], edges[1, 3], edges[2, 3]
+    # 1/z is affine in screen space: its plane from the exact edge values at a pixel of the triangle's own
+    # (vertex 0's), so it does not depend on where a band clips the triangle
+    xo, yo = _snap(u0) >> SHIFT, _snap(v0) >> SHIFT
+    iz0 = ((a0 * xo + b0 * yo + edges[0, 2]) * w0 + (a1 * xo + b1 * yo + edges[1, 2]) * w1
+           + (a2 * xo + b2 * yo + edges[2, 2]) * w2) * inv
+    dzx = (a0 * w0 + a1 * w1 + a2 * w2) * inv
+    dzy = (b0 * w0 + b1 * w1 + b2 * w2) * inv
+    r0 = a0 * xs + b0 * ys + edges[0, 2] + k0
+    r1 = a1 * xs + b1 * ys + edges[1, 2] + k1
+    r2 = a2 * xs + b2 * ys + edges[2, 2] + k2
+    counting = stamp.shape[0] > 0
+    for y in range(ys, ye + 1):
+        e0, e1, e2 = r0, r1, r2
+        izrow = iz0 + dzy * (y - yo)
+        entered = False
+        for x in range(xs, xe + 1):
+            if (e0 | e1 | e2) >= 0:
+                entered = True
+                if counting and stamp[y, x] != obj:
+                    stamp[y, x] = obj
+                    cover[obj] += 1
+                iz = izrow + dzx * (x - xo)
+                if iz > iz_buf[y, x] or (iz == iz_buf[y, x] and face < face_buf[y, x]):
+                    iz_buf[y, x] = iz
+                    face_buf[y, x] = face
+            elif entered:  # a triangle's pixels in a row are contiguous: past them, the row is done
+                break
+            e0 += a0
+            e1 += a1
+            e2 += a2
+        r0 += b0
+        r1 += b1
+        r2 += b2
 
 
 @njit(cache=True, nogil=True)
 def _raster_band(tris, order, row0, row1, width, face_out, iz_out):
+    edges = np.empty((3, 4), np.int64)
+    none, nothing = np.empty((0, 0), np.int64), np.empty(0, np.int64)
     for t in order:
-        u0, v0, w0 = tris[t, 0], tris[t, 1], tris[t, 2]
-        u1, v1, w1 = tris[t, 3], tris[t, 4], tris[t, 5]
-        u2, v2, w2 = tris[t, 6], tris[t, 7], tris[t, 8]
-        ys = max(row0, int(np.ceil(min(v0, v1, v2))))
-        ye = min(row1 - 1, int(np.floor(max(v0, v1, v2))))
-        xs = max(0, int(np.ceil(min(u0, u1, u2))))
-        xe = min(width - 1, int(np.floor(max(u0, u1, u2))))
-        inv = 1.0 / _edge(u0, v0, u1, v1, u2, v2)
-        f = int(tris[t, 9])
-        for y in range(ys, ye + 1):
-            for x in range(xs, xe + 1):
-                b0, b1, b2 = _barycentric(u0, v0, u1, v1, u2, v2, inv, x, y)
-                if b0 < 0.0 or b1 < 0.0 or b2 < 0.0:
-                    continue
-                iz = b0 * w0 + b1 * w1 + b2 * w2  # 1/z is affine in screen space
-                if iz > iz_out[y, x]:
-                    iz_out[y, x] = iz
-                    face_out[y, x] = f
+        _draw(tris[t, 0], tris[t, 1], tris[t, 2], tris[t, 3], tris[t, 4], tris[t, 5], tris[t, 6], tris[t, 7],
+              tris[t, 8], np.int32(tris[t, 9]), row0, row1, width, edges, iz_out, face_out, 0, none, nothing)
 
 
 @njit(cache=True, nogil=True)
@@ -120,8 +275,7 @@ def _bin_rows(tris, height, bands):
     last = np.empty(tris.shape[0], np.int64)
     counts = np.zeros(bands + 1, np.int64)
     for t in range(tris.shape[0]):
-        ys = max(0, int(np.ceil(min(tris[t, 1], tris[t, 4], tris[t, 7]))))
-        ye = min(height - 1, int(np.floor(max(tris[t, 1], tris[t, 4], tris[t, 7]))))
+        ys, ye = _range(tris[t, 1], tris[t, 4], tris[t, 7], 0, height - 1)
         # band b holds rows [b·H//B, (b+1)·H//B); the band of row y is ((y+1)·B − 1)//H
         first[t], last[t] = ((ys + 1) * bands - 1) // height, ((ye + 1) * bands - 1) // height
         if ys > ye:  # covers no pixel-centre row
@@ -168,37 +322,19 @@ def _visibility(tris, tri_object, n_objects, ax, bx, ay, by, width, height):
     Triangles must come grouped by object, so the no-occlusion count sees each object's pixel once.
     """
     stamp = np.full((height, width), -1, np.int64)
-    owner = np.full((height, width), -1, np.int64)
+    face = np.full((height, width), -1, np.int32)
     iz_buf = np.zeros((height, width))
     cover = np.zeros(n_objects, np.int64)
     seen = np.zeros(n_objects, np.int64)
+    edges = np.empty((3, 4), np.int64)
     for t in range(tris.shape[0]):
-        u0, v0, w0 = ax * tris[t, 0] + bx, ay * tris[t, 1] + by, tris[t, 2]
-        u1, v1, w1 = ax * tris[t, 3] + bx, ay * tris[t, 4] + by, tris[t, 5]
-        u2, v2, w2 = ax * tris[t, 6] + bx, ay * tris[t, 7] + by, tris[t, 8]
-        o = tri_object[t]
-        ys, ye = max(0, int(np.ceil(min(v0, v1, v2)))), min(height - 1, int(np.floor(max(v0, v1, v2))))
-        xs, xe = max(0, int(np.ceil(min(u0, u1, u2)))), min(width - 1, int(np.floor(max(u0, u1, u2))))
-        area = _edge(u0, v0, u1, v1, u2, v2)
-        if area == 0.0:
-            continue
-        inv = 1.0 / area
-        for y in range(ys, ye + 1):
-            for x in range(xs, xe + 1):
-                b0, b1, b2 = _barycentric(u0, v0, u1, v1, u2, v2, inv, x, y)
-                if b0 < 0.0 or b1 < 0.0 or b2 < 0.0:
-                    continue
-                if stamp[y, x] != o:
-                    stamp[y, x] = o
-                    cover[o] += 1
-                iz = b0 * w0 + b1 * w1 + b2 * w2
-                if iz > iz_buf[y, x]:
-                    iz_buf[y, x] = iz
-                    owner[y, x] = o
+        _draw(ax * tris[t, 0] + bx, ay * tris[t, 1] + by, tris[t, 2], ax * tris[t, 3] + bx, ay * tris[t, 4] + by,
+              tris[t, 5], ax * tris[t, 6] + bx, ay * tris[t, 7] + by, tris[t, 8], np.int32(t), 0, height, width,
+              edges, iz_buf, face, tri_object[t], stamp, cover)
     for y in range(height):
         for x in range(width):
-            if owner[y, x] >= 0:
-                seen[owner[y, x]] += 1
+            if face[y, x] >= 0:
+                seen[tri_object[face[y, x]]] += 1
     return seen, cover
 
 

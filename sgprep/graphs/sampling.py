@@ -34,18 +34,28 @@ def farthest_points(points: np.ndarray, k: int, start: int) -> np.ndarray:
     return _fps(np.ascontiguousarray(points, np.float64), k, start)
 
 
+def distinct_positions(points: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """The indices of ``idx`` that hold distinct positions of (N, 3) ``points``: of points at the same
+    position (a mesh's duplicated vertices), the lowest index stands for them all; ascending."""
+    idx = np.unique(idx)
+    _, first = np.unique(points[idx], axis=0, return_index=True)
+    return idx[np.sort(first)]
+
+
 def cascade(points: np.ndarray, resolutions, rng: np.random.Generator) -> dict[int, tuple[np.ndarray, bool]]:
     """Indices into ``points`` for each resolution, largest first, each sampled from the previous one.
 
-    FPS starts at an ``rng``-drawn point. A resolution above the distinct points available keeps
-    them all (in FPS order) and pads with ``rng``-drawn repeats; it is flagged padded.
+    FPS runs over distinct *positions* and starts at an ``rng``-drawn one. A resolution above the
+    distinct positions available keeps them all (in FPS order) and pads with ``rng``-drawn repeats;
+    it is flagged padded. (FPS over indices would re-pick a duplicated vertex at distance 0 once
+    the distinct positions ran out, repeating a point without saying so.)
 
     Returns: resolution → ((resolution,) int64 indices into ``points``, padded).
     """
     out = {}
-    current = np.unique(np.arange(len(points)))
+    current = np.arange(len(points))
     for r in sorted(resolutions, reverse=True):
-        distinct = np.unique(current)  # duplicates (padding) are never picked twice by FPS
+        distinct = distinct_positions(points, current)
         order = distinct[farthest_points(points[distinct], min(r, len(distinct)), int(rng.integers(len(distinct))))]
         pad = order[rng.integers(len(order), size=r - len(order))]
         current = np.concatenate([order, pad])

@@ -36,6 +36,34 @@ def decode_color(data: bytes) -> np.ndarray:
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
+_SOF = set(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}  # start-of-frame markers (not DHT, JPG, DAC)
+
+
+def color_size(data: bytes) -> tuple[int, int]:
+    """(height, width) of JPEG/PNG bytes from their header, without decoding the pixels (as cheap
+    as a stat, where a decode of 960×540 costs milliseconds). Raises ``ValueError`` as
+    :func:`decode_color` does when the bytes are empty, truncated or not a JPEG/PNG."""
+    if not data:
+        raise ValueError("is empty")
+    if _truncated(data):
+        raise ValueError("is truncated")
+    if data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR":
+        return int.from_bytes(data[20:24], "big"), int.from_bytes(data[16:20], "big")
+    if data[:2] == b"\xff\xd8":
+        pos = 2
+        while pos + 9 <= len(data) and data[pos] == 0xFF:
+            marker = data[pos + 1]
+            if marker in _SOF:
+                return int.from_bytes(data[pos + 5:pos + 7], "big"), int.from_bytes(data[pos + 7:pos + 9], "big")
+            if marker == 0xFF:  # fill byte
+                pos += 1
+            elif 0xD0 <= marker <= 0xD8 or marker == 0x01:  # markers without a length
+                pos += 2
+            else:
+                pos += 2 + int.from_bytes(data[pos + 2:pos + 4], "big")
+    raise ValueError("not a decodable colour image")
+
+
 def encode_jpeg(rgb: np.ndarray, quality: int = 90) -> bytes:
     """(H, W, 3) uint8 RGB → JPEG bytes (deterministic for a given OpenCV build)."""
     ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])

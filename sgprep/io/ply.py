@@ -90,6 +90,41 @@ def _check_ranges(path: Path, table: np.ndarray, props: list[tuple[str, str]]) -
                             f"({info.min}…{info.max})", "re-download the scan; sgprep's ids are 16-bit")
 
 
+def _ascii_rows(data: bytes, n_vert: int, n_props: int, n_face: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """(V, props) and (F, 4) float64 rows of an ASCII body written one row per line with single
+    spaces, as every scanner writes it, parsed by pyarrow's CSV reader (4–5× faster than tokenizing
+    in Python); None when the body is laid out any other way, or is short, for the general path."""
+    import pyarrow as pa
+    import pyarrow.csv as pcsv
+
+    newlines = np.flatnonzero(np.frombuffer(data, np.uint8) == 10)
+    if n_vert == 0 or len(newlines) < n_vert or (n_face and len(newlines) < n_vert + n_face - 1):
+        return None
+    cut = int(newlines[n_vert - 1]) + 1
+    read = pcsv.ReadOptions(autogenerate_column_names=True, block_size=1 << 22)
+    parse = pcsv.ParseOptions(delimiter=" ")
+    try:
+        parts = [pcsv.read_csv(pa.py_buffer(chunk), read_options=read, parse_options=parse) if chunk.strip() else None
+                 for chunk in (data[:cut], data[cut:])]
+    except (pa.ArrowInvalid, pa.ArrowTypeError):
+        return None
+    shapes = [(n_vert, n_props), (n_face, 4)]
+    out = []
+    for table, (rows, cols) in zip(parts, shapes):
+        if table is None:
+            if rows:
+                return None
+            out.append(np.zeros((0, cols)))
+            continue
+        if table.num_rows != rows or table.num_columns != cols or table.num_rows and any(
+                not pa.types.is_integer(c.type) and not pa.types.is_floating(c.type) for c in table.columns):
+            return None
+        if any(c.null_count for c in table.columns):
+            return None
+        out.append(np.column_stack([c.to_numpy().astype(np.float64) for c in table.columns]))
+    return out[0], out[1]
+
+
 def read_ply(path: str | Path) -> PlyMesh:
     """Read a triangle PLY. Raises :class:`DataError` when it is truncated or malformed."""
     path = Path(path)
@@ -99,16 +134,17 @@ def read_ply(path: str | Path) -> PlyMesh:
     data = path.read_bytes()[offset:]
     truncated = "is truncated or malformed ({})", "re-download the scan"
     if fmt == "ascii":
-        # One whitespace-separated token stream; vertex rows first, then '3 i j k' face rows.
-        tokens = np.array(data.split(), dtype=np.float64) if data.strip() else np.zeros(0)
-        n_vtok = n_vert * len(props)
-        if tokens.size != n_vtok + 4 * n_face:
-            raise DataError(path, truncated[0].format(
-                f"{tokens.size} numbers after the header, expected {n_vtok + 4 * n_face}"), truncated[1])
-        table = tokens[:n_vtok].reshape(n_vert, len(props))
+        parsed = _ascii_rows(data, n_vert, len(props), n_face)
+        if parsed is None:  # not one row per line: read it as one whitespace-separated token stream
+            tokens = np.array(data.split(), dtype=np.float64) if data.strip() else np.zeros(0)
+            n_vtok = n_vert * len(props)
+            if tokens.size != n_vtok + 4 * n_face:
+                raise DataError(path, truncated[0].format(
+                    f"{tokens.size} numbers after the header, expected {n_vtok + 4 * n_face}"), truncated[1])
+            parsed = tokens[:n_vtok].reshape(n_vert, len(props)), tokens[n_vtok:].reshape(n_face, 4)
+        table, face_rows = parsed
         _check_ranges(path, table, props)
         vertex = {name: table[:, i].astype(_TYPES[t]) for i, (name, t) in enumerate(props)}
-        face_rows = tokens[n_vtok:].reshape(n_face, 4)
         counts, faces = face_rows[:, 0], face_rows[:, 1:].astype(np.int64)
     else:
         vdtype = np.dtype([(name, "<" + _TYPES[t]) for name, t in props])

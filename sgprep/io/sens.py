@@ -26,7 +26,7 @@ from typing import BinaryIO, Iterable
 import numpy as np
 
 from sgprep.errors import DataError
-from sgprep.io.images import decode_color
+from sgprep.io.images import color_size, decode_color
 
 COLOR_COMPRESSION = {-1: "unknown", 0: "raw", 1: "png", 2: "jpeg"}
 DEPTH_COMPRESSION = {-1: "unknown", 0: "raw_ushort", 1: "zlib_ushort", 2: "occi_ushort"}
@@ -134,8 +134,15 @@ class SensFile:
 
     def color(self, index: int) -> np.ndarray:
         """(H, W, 3) uint8 RGB of frame ``index``."""
+        return self._colour(index, decode_color)
+
+    def color_size(self, index: int) -> tuple[int, int]:
+        """(H, W) of frame ``index``'s colour image, from its JPEG header."""
+        return self._colour(index, color_size)
+
+    def _colour(self, index: int, decode):
         try:
-            return decode_color(self.color_bytes(index))
+            return decode(self.color_bytes(index))
         except ValueError as err:
             raise DataError(self.path, f"frame {index}'s colour image is corrupt ({err})") from None
 

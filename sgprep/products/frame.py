@@ -32,9 +32,10 @@ def face_labels(instance: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 
 def colour_fault(frame: Frame, camera: Camera) -> str | None:
-    """Why the frame's colour image is unusable (absent, undecodable, not ``camera``'s size), or None."""
+    """Why the frame's colour image is unusable (absent, not a JPEG/PNG, truncated, not ``camera``'s
+    size), or None; from its header (``sgprep check`` decodes every pixel)."""
     try:
-        shape = frame.color().shape[:2]
+        shape = frame.color_shape()
     except MissingFileError:
         return MISSING_COLOUR
     except DataError:
