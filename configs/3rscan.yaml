@@ -6,6 +6,8 @@ out: out               # shards in out/3rscan/<table>/, manifest out/manifest.js
 split: all             # train | val | test | all
 split_scheme: resplit  # resplit | official | a folder with train/val/test.txt
 jobs: 1                # scans in parallel (each runs its frames on all cores)
+executor: local        # local | dask | ray
+address: null          # cluster to join (dask tcp://host:8786, ray://host:10001); null: start one
 sample:
   rooms: 2
   rescans: 2

@@ -6,29 +6,84 @@ import os
 import sys
 from functools import wraps
 from pathlib import Path
-from typing import Optional
+from typing import Optional, get_args
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
+                           TimeRemainingColumn)
 from rich.table import Table
 
 from sgprep import __version__
-from sgprep.config import load_config
+from sgprep.config import DATASETS, Config, load_config, parse_sets
 from sgprep.errors import DataError
 
 app = typer.Typer(help="Ground truth for cross-modal localization on 3D scene graphs (3RScan + 3DSSG, ScanNet).",
                   no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False)
 console = Console(stderr=True)
 
-DatasetOpt = typer.Option(..., "--dataset", "-d", help="3rscan or scannet")
-ConfigOpt = typer.Option(None, "--config", help="YAML config (default: the bundled configs/<dataset>.yaml)")
-RootOpt = typer.Option(None, "--root", "-r", help="dataset root (default: from the config)")
-OutOpt = typer.Option(None, "--out", "-o", help="output root")
-SplitOpt = typer.Option(None, help="train, val, test or all")
-SchemeOpt = typer.Option(None, help="resplit, official, or a folder of split files")
-JobsOpt = typer.Option(None, "--jobs", "-j", help="scans in parallel")
+def _field(key: str):
+    """The pydantic field of dotted config key ``key``."""
+    model, field = Config, None
+    for part in key.split("."):
+        field = model.model_fields[part]
+        model = field.annotation
+    return field
+
+
+def _cfg_opt(key: str, *names: str, help: str):
+    """An option that overrides config field ``key``: ``--help`` shows the field's choices and its
+    bundled default (per dataset where they differ); None means "as the config says"."""
+    defaults = {d: load_config(d).model_dump(mode="json") for d in DATASETS}
+    values = {}
+    for d, data in defaults.items():
+        for part in key.split("."):
+            data = data[part]
+        values[d] = "null" if data is None else "x".join(map(str, data)) if isinstance(data, list) else str(data)
+    shown = values["3rscan"] if len(set(values.values())) == 1 else ", ".join(f"{d} {v}" for d, v in values.items())
+    choices = [a for a in get_args(_field(key).annotation) if isinstance(a, str)]
+    text = help + (f" (one of {', '.join(choices)})" if choices else "")
+    return typer.Option(None, *names, help=text, show_default=f"config: {shown}")
+
+
+DatasetOpt = typer.Option(..., "--dataset", "-d", help=f"dataset layout (one of {', '.join(DATASETS)})")
+AnyDatasetOpt = typer.Option(None, "--dataset", "-d", help=f"one of {', '.join(DATASETS)}; default: every dataset "
+                             "`project` wrote into OUT (3rscan when there is none)")
+ConfigOpt = typer.Option(None, "--config", help="YAML config, full or partial, merged over the bundled "
+                         "configs/<dataset>.yaml (`sgprep config` prints the result)")
+RootOpt = _cfg_opt("root", "--root", "-r", help="dataset root")
+OutOpt = _cfg_opt("out", "--out", "-o", help="output root")
+SplitOpt = _cfg_opt("split", "--split", help="which split's scans")
+SchemeOpt = _cfg_opt("split_scheme", "--split-scheme", help="resplit, official, or a folder of split files")
+JobsOpt = _cfg_opt("jobs", "--jobs", "-j", help="scans in parallel (dask/ray without --address: local workers)")
+ExecutorOpt = _cfg_opt("executor", "--executor", help="who runs the scans (docs/cluster.md)")
+AddressOpt = _cfg_opt("address", "--address", help="cluster to join: tcp://host:8786 (dask), ray://host:10001 or "
+                      "auto (ray); null starts a local one")
 ForceOpt = typer.Option(False, "--force", help="recompute every scan, and replace outputs of other settings")
+SetOpt = typer.Option(None, "--set", help="set any config field, repeatable: --set project.top_k=5 "
+                      "(`sgprep config` lists them)")
+
+
+def _config(dataset: str, config: Path | None, sets, **overrides) -> Config:
+    """The run's config (:func:`sgprep.config.load_config`), its default root found wherever the
+    command runs: when the root is the bundled sample's relative ``sample_data/<dataset>`` and the
+    working directory has none, the checkout's own (an editable install), else a copy generated once
+    into the user cache from the same sample settings."""
+    cfg = load_config(dataset, config, parse_sets(sets), **overrides)
+    if cfg.root != load_config(dataset).root or cfg.root.is_dir():
+        return cfg
+    import sgprep
+    from sgprep.sample import write_sample
+    from sgprep.sample.cache import ready, training_set, training_set_path
+
+    beside = Path(sgprep.__file__).resolve().parents[1] / cfg.root
+    if beside.is_dir():
+        return cfg.model_copy(update={"root": beside})
+    path = training_set_path(dataset, cfg.sample, "sample")
+    if not ready(path):
+        console.print(f"{cfg.root} is not here: generating the bundled sample into {path} (first use only)")
+        training_set(dataset, lambda folder: write_sample(dataset, folder, cfg.sample), cfg.sample, "sample")
+    return cfg.model_copy(update={"root": path})
 
 
 def _data_errors(fn):
@@ -56,24 +111,53 @@ def _data_errors(fn):
 
 def _progress() -> Progress:
     return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                    TextColumn("eta"), TimeRemainingColumn(),
                     console=console, transient=not sys.stderr.isatty())
 
 
+def _frame_counts(cfg: Config, scan_ids: list[str]) -> dict[str, int]:
+    """Frames ``project`` will label per scan, known up front from each scan's frame listing (the
+    ``sequence.zip`` index, the ``.sens`` header); 0 for a scan that cannot be opened (it fails)."""
+    from sgprep.datasets import open_dataset
+
+    dataset, step, out = open_dataset(cfg.dataset, cfg.root), cfg.project.frame_step, {}
+    for scan_id in scan_ids:
+        try:
+            out[scan_id] = sum(1 for i in dataset.scan(scan_id).frame_indices() if i % step == 0)
+        except (DataError, OSError, ValueError):
+            out[scan_id] = 0
+    return out
+
+
 def _run_stage(label: str, run, frames: bool = False, **kwargs) -> tuple:
-    """Run a stage with a progress bar over scans; print its notes and the scans that failed."""
-    failed, notes = [], []
+    """Run a stage with progress bars over scans (and frames) with totals, rate and ETA; print its
+    notes, the scans that failed, and off a terminal one summary line."""
+    import time
+
+    from sgprep.datasets import select_scans
+
+    failed, notes, start = [], [], time.perf_counter()
     kwargs["on_note"] = notes.append
+    scan_ids = select_scans(kwargs["cfg"])[1]
+    planned = _frame_counts(kwargs["cfg"], scan_ids) if frames else {}
+    count = {"seen": 0, "done": 0}  # frames reported one by one (serial), frames of finished scans
     with _progress() as bar:
-        scans = bar.add_task(label, total=None)
+        scans = bar.add_task(label, total=len(scan_ids))
+        frame_task = bar.add_task("frames", total=sum(planned.values())) if frames else None
+
+        def frames_progress():
+            bar.update(frame_task, completed=max(count["seen"], count["done"]))
 
         def scan_done(result):
             bar.advance(scans)
             if result["report"]["error"]:
                 failed.append(result)
+            if frames:  # workers elsewhere report a scan's frames when it finishes
+                count["done"] += planned.get(result["scan_id"], 0)
+                frames_progress()
 
         if frames:
-            frame_task = bar.add_task("frames", total=None)
-            kwargs["on_frame"] = lambda: bar.advance(frame_task)
+            kwargs["on_frame"] = lambda: (count.__setitem__("seen", count["seen"] + 1), frames_progress())
         manifest, results = run(on_scan=scan_done, **kwargs)
     for note in notes:
         console.print(f"[yellow]note:[/] {note}", highlight=False, soft_wrap=True)
@@ -82,6 +166,11 @@ def _run_stage(label: str, run, frames: bool = False, **kwargs) -> tuple:
     reused = sum(bool(r.get("reused")) for r in results)
     if reused:
         console.print(f"{reused} of {len(results)} scans were complete already and kept (--force recomputes them)",
+                      highlight=False)
+    if not sys.stderr.isatty():  # no live bars off a terminal: one line per stage
+        computed = sum(n for s, n in planned.items() if not any(r["scan_id"] == s and r.get("reused") for r in results))
+        console.print(f"{label}: {len(results)} scans ({reused} kept, {len(failed)} failed)"
+                      + (f", {computed} frames" if frames else "") + f" in {time.perf_counter() - start:.1f} s",
                       highlight=False)
     return manifest, results, failed
 
@@ -107,19 +196,31 @@ def sample(dataset: str = DatasetOpt,
            export: Optional[bool] = typer.Option(None, "--export/--no-export",
                                                  help="ScanNet: also write the SensReader export folders"),
            validation: Optional[int] = typer.Option(None, help="rooms marked validation (default: every third)"),
-           config: Optional[Path] = ConfigOpt) -> None:
+           sets: Optional[list[str]] = SetOpt, config: Optional[Path] = ConfigOpt) -> None:
     """Generate a synthetic dataset in the exact 3RScan(+3DSSG) or ScanNet release layout."""
     from sgprep.sample import write_sample
 
-    cfg = load_config(dataset, config, **{"sample.rooms": rooms, "sample.rescans": rescans, "sample.frames": frames,
-                                         "sample.seed": seed, "sample.detail": detail,
-                                         "sample.invalid_pose": invalid_pose, "sample.export": export,
-                                         "sample.validation": validation}).sample
+    cfg = load_config(dataset, config, parse_sets(sets), **{
+        "sample.rooms": rooms, "sample.rescans": rescans, "sample.frames": frames, "sample.seed": seed,
+        "sample.detail": detail, "sample.invalid_pose": invalid_pose, "sample.export": export,
+        "sample.validation": validation}).sample
     total = cfg.rooms * (1 + cfg.rescans) * cfg.frames
     with _progress() as bar:
         task = bar.add_task(f"rendering {dataset} frames", total=total)
         scans = write_sample(dataset, out, cfg, on_frame=lambda: bar.advance(task))
     console.print(f"wrote {len(scans)} {dataset} scans ({total} frames) to {out}")
+
+
+@app.command("config")
+@_data_errors
+def show_config(dataset: str = DatasetOpt, sets: Optional[list[str]] = SetOpt,
+                config: Optional[Path] = ConfigOpt) -> None:
+    """Print the effective config as YAML: the bundled defaults, then --config FILE (full or partial),
+    then --set pairs. Every field is documented in sgprep/config.py; save it to edit and pass back."""
+    import yaml
+
+    cfg = load_config(dataset, config, parse_sets(sets))
+    print(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False, default_flow_style=None), end="")
 
 
 @app.command()
@@ -128,12 +229,12 @@ def check(dataset: str = DatasetOpt, root: Optional[Path] = RootOpt,
           as_json: bool = typer.Option(False, "--json", help="print the report as JSON on stdout"),
           quick: bool = typer.Option(False, "--quick", help="decode only the first and last frame of each scan"),
           strict: bool = typer.Option(False, "--strict", help="count warnings as errors"),
-          config: Optional[Path] = ConfigOpt) -> None:
+          sets: Optional[list[str]] = SetOpt, config: Optional[Path] = ConfigOpt) -> None:
     """Validate a dataset before any long job, decoding every frame. Exit code 0: clean or warnings only
     (quirks the stages handle); 1: errors (or warnings, with --strict); 2: usage."""
     from sgprep.datasets.check import check_dataset
 
-    cfg = load_config(dataset, config, root=str(root) if root else None)
+    cfg = _config(dataset, config, sets, root=str(root) if root else None)
     with _progress() as bar:
         scans, frames = bar.add_task(f"checking {cfg.root}", total=None), bar.add_task("frames", total=None)
         report = check_dataset(dataset, cfg.root, on_scan=lambda _: bar.advance(scans), quick=quick,
@@ -164,13 +265,15 @@ def check(dataset: str = DatasetOpt, root: Optional[Path] = RootOpt,
 @_data_errors
 def project(dataset: str = DatasetOpt,
             root: Optional[Path] = RootOpt, out: Optional[Path] = OutOpt,
-            engine: Optional[str] = typer.Option(None, help="zbuffer or embree"),
+            engine: Optional[str] = _cfg_opt("project.engine", "--engine", help="projection engine"),
             split: Optional[str] = SplitOpt, split_scheme: Optional[str] = SchemeOpt,
-            patch_rule: Optional[str] = typer.Option(None, help="sgprep or vlsg"),
-            resolution: Optional[str] = typer.Option(None, help="WIDTHxHEIGHT to project at (default: config)"),
-            save_id_maps: Optional[bool] = typer.Option(None, "--save-id-maps/--no-id-maps",
-                                                        help="also store lossless per-pixel id maps"),
-            jobs: Optional[int] = JobsOpt, force: bool = ForceOpt, config: Optional[Path] = ConfigOpt) -> None:
+            patch_rule: Optional[str] = _cfg_opt("project.patch_rule", "--patch-rule", help="patch label rule"),
+            resolution: Optional[str] = _cfg_opt("project.resolution", "--resolution",
+                                                 help="WIDTHxHEIGHT to project at (null: native)"),
+            save_id_maps: Optional[bool] = _cfg_opt("project.save_id_maps", "--save-id-maps/--no-id-maps",
+                                                    help="also store lossless per-pixel id maps"),
+            jobs: Optional[int] = JobsOpt, executor: Optional[str] = ExecutorOpt, address: Optional[str] = AddressOpt,
+            force: bool = ForceOpt, sets: Optional[list[str]] = SetOpt, config: Optional[Path] = ConfigOpt) -> None:
     """Project instance meshes into every frame: patch labels, visibility, top-K views, temporal
     correspondences and pose QA, as Parquet shards with a manifest. A rerun keeps the scans that are
     complete. Exit code 0: every scan done; 1: some scans failed (see the manifest); 2: run-level fault."""
@@ -182,11 +285,11 @@ def project(dataset: str = DatasetOpt,
             size = [int(v) for v in resolution.lower().split("x")]
         except ValueError:
             raise DataError("--resolution", f"'{resolution}' is not WIDTHxHEIGHT", "e.g. --resolution 480x270") from None
-    cfg = load_config(dataset, config, root=str(root) if root else None, **{
+    cfg = _config(dataset, config, sets, root=str(root) if root else None, **{
         "out": str(out) if out else None, "split": split, "split_scheme": split_scheme, "jobs": jobs,
-        "project.engine": engine, "project.patch_rule": patch_rule, "project.resolution": size,
+        "executor": executor, "address": address, "project.engine": engine, "project.patch_rule": patch_rule, "project.resolution": size,
         "project.save_id_maps": save_id_maps})
-    manifest, results, failed = _run_stage("scans", run, frames=True, cfg=cfg, force=force)
+    manifest, results, failed = _run_stage(f"projecting {dataset}", run, frames=True, cfg=cfg, force=force)
     projected = sum(r["report"]["projected"] for r in results)
     skipped = sum(len(v) for r in results for v in r["report"]["skipped"].values())
     console.print(f"{dataset}: {len(results) - len(failed)} scans, {projected} frames projected, {skipped} frames "
@@ -196,40 +299,61 @@ def project(dataset: str = DatasetOpt,
 
 @app.command()
 @_data_errors
-def graphs(dataset: str = DatasetOpt,
+def graphs(dataset: Optional[str] = AnyDatasetOpt,
            root: Optional[Path] = RootOpt, out: Optional[Path] = OutOpt,
            split: Optional[str] = SplitOpt, split_scheme: Optional[str] = SchemeOpt,
            export: Optional[str] = typer.Option(None, help="also write per-scan graphs as 'graphml' or 'json'"),
            rebuild_vocabulary: bool = typer.Option(False, "--rebuild-vocabulary",
                                                    help="rebuild OUT/<dataset>/vocabulary.json from the training split"),
-           jobs: Optional[int] = JobsOpt, force: bool = ForceOpt, config: Optional[Path] = ConfigOpt) -> None:
+           jobs: Optional[int] = JobsOpt, executor: Optional[str] = ExecutorOpt, address: Optional[str] = AddressOpt,
+           force: bool = ForceOpt, sets: Optional[list[str]] = SetOpt, config: Optional[Path] = ConfigOpt) -> None:
     """Build one 3D scene graph per scan (nodes, edges, multi-resolution node point clouds) as Parquet.
-    Resumes and exits like ``project``."""
+    Without --dataset: every dataset `project` wrote into OUT (3RScan when there is none). Resumes
+    and exits like ``project``."""
     from sgprep.graphs.build import run
 
     if export not in (None, "graphml", "json"):
         raise DataError("--export", f"unknown format '{export}'", "use graphml or json")
-    cfg = load_config(dataset, config, root=str(root) if root else None, out=str(out) if out else None,
-                      split=split, split_scheme=split_scheme, jobs=jobs)
-    manifest, results, failed = _run_stage("scene graphs", run, cfg=cfg, rebuild_vocabulary=rebuild_vocabulary,
-                                           export_format=export, force=force)
-    nodes = sum(r["report"]["nodes"] for r in results)
-    edges = sum(r["report"]["edges"] for r in results)
-    console.print(f"{dataset}: {len(results) - len(failed)} graphs, {nodes} nodes, {edges} edges, {len(failed)} scans "
-                  f"failed → {cfg.out / cfg.dataset}; manifest {manifest}")
-    raise typer.Exit(1 if failed else 0)
+    code = 0
+    for name in _datasets(dataset, out, config, sets):
+        cfg = _config(name, config, sets, root=str(root) if root else None,
+                          out=str(out) if out else None, split=split, split_scheme=split_scheme, jobs=jobs,
+                          executor=executor, address=address)
+        manifest, results, failed = _run_stage(f"scene graphs ({name})", run, cfg=cfg,
+                                               rebuild_vocabulary=rebuild_vocabulary, export_format=export, force=force)
+        nodes = sum(r["report"]["nodes"] for r in results)
+        edges = sum(r["report"]["edges"] for r in results)
+        console.print(f"{name}: {len(results) - len(failed)} graphs, {nodes} nodes, {edges} edges, {len(failed)} "
+                      f"scans failed → {cfg.out / cfg.dataset}; manifest {manifest}")
+        code = max(code, 1 if failed else 0)
+    raise typer.Exit(code)
+
+
+def _datasets(dataset: str | None, out: Path | None, config: Path | None, sets) -> list[str]:
+    """``[dataset]`` when given, else every dataset ``project`` wrote into OUT, else ``["3rscan"]``."""
+    if dataset is not None:
+        return [dataset]
+    import json
+
+    folder = out or load_config("3rscan", config, parse_sets(sets)).out
+    manifest = Path(folder) / "manifest.json"
+    try:
+        sections = json.loads(manifest.read_text())["datasets"] if manifest.is_file() else {}
+    except (ValueError, KeyError, TypeError):
+        raise DataError(manifest, "is not an sgprep manifest", "remove it, or pass --dataset") from None
+    return [d for d in DATASETS if "project" in sections.get(d, {})] or ["3rscan"]
 
 
 @app.command("train-minimal")
 @_data_errors
-def train_minimal(dataset: str = typer.Option("3rscan", "--dataset", "-d", help="3rscan or scannet"),
+def train_minimal(dataset: str = typer.Option("3rscan", "--dataset", "-d", help=f"one of {', '.join(DATASETS)}"),
                   root: Optional[Path] = RootOpt, out: Optional[Path] = OutOpt,
                   epochs: int = typer.Option(40, help="training epochs"),
                   modalities: str = typer.Option("PIASR", help="node modalities: any of P, I, A, S, R"),
                   seed: int = typer.Option(0, help="random seed (same seed → same metrics)"),
                   frame: str = typer.Option("reference", help="rescan graphs in their reference's frame, or 'scan'"),
                   report: Optional[Path] = typer.Option(None, help="JSON report path (default OUT/<dataset>/train/report.json)"),
-                  force: bool = ForceOpt, config: Optional[Path] = ConfigOpt) -> None:
+                  force: bool = ForceOpt, sets: Optional[list[str]] = SetOpt, config: Optional[Path] = ConfigOpt) -> None:
     """Train a small SceneGraphLoc-style model on the shards and report room retrieval. Runs the
     project, graphs and feature stages first; they keep what is complete and made from the same
     inputs under the same settings, and refuse outputs of other settings unless --force."""
@@ -248,9 +372,9 @@ def train_minimal(dataset: str = typer.Option("3rscan", "--dataset", "-d", help=
         raise DataError("--frame", f"'{frame}' is not 'reference' or 'scan'", "see --help")
     if not modalities or set(modalities) - set(MODALITIES):
         raise DataError("--modalities", f"'{modalities}' is not a combination of {''.join(MODALITIES)}", "e.g. PASR")
-    if root is None and config is None:
+    if root is None and config is None and "root" not in parse_sets(sets):
         root, out = _training_set(dataset), out or Path(load_config(dataset).out) / "synthetic"
-    cfg = load_config(dataset, config, root=str(root) if root else None, out=str(out) if out else None)
+    cfg = _config(dataset, config, sets, root=str(root) if root else None, out=str(out) if out else None)
     _run_stage("projecting", project_stage.run, frames=True, cfg=cfg, force=force)
     _run_stage("scene graphs", graphs_stage.run, cfg=cfg, force=force)
     _run_stage("features", features_stage.run, cfg=cfg, force=force)
@@ -309,7 +433,7 @@ def evaluate(dataset: str = DatasetOpt, out: Optional[Path] = OutOpt,
              nodes: Path = typer.Option(..., help="Parquet (file or folder): scan_id, node_id, embedding"),
              seed: int = typer.Option(0, help="seed of the candidate draws"),
              report: Optional[Path] = typer.Option(None, help="write the JSON report here"),
-             config: Optional[Path] = ConfigOpt) -> None:
+             sets: Optional[list[str]] = SetOpt, config: Optional[Path] = ConfigOpt) -> None:
     """Room retrieval on any model's embeddings, as SceneGraphLoc defines it: static and temporal
     R@1/3/5 among 10, 50 (or all) scenes of the query's split, pessimistic ties, with chance, the
     semantic oracle and a constant-encoder control. Queries: the val and test frames embedded."""
@@ -317,7 +441,7 @@ def evaluate(dataset: str = DatasetOpt, out: Optional[Path] = OutOpt,
 
     from sgprep.train.benchmark import evaluate_embeddings, read_node_embeddings, read_patch_embeddings
 
-    cfg = load_config(dataset, config, out=str(out) if out else None)
+    cfg = load_config(dataset, config, parse_sets(sets), out=str(out) if out else None)
     result = evaluate_embeddings(cfg.out, dataset, read_patch_embeddings(patches), read_node_embeddings(nodes), seed)
     _retrieval_table(result, f"room retrieval ({dataset})")
     if report:

@@ -1,7 +1,8 @@
 """Typed configuration: per-dataset YAML defaults (``configs/<dataset>.yaml``) validated by pydantic.
 
-Precedence: CLI flag > ``--config FILE`` (or the bundled ``configs/<dataset>.yaml``) > nothing: every
-field must be set by the YAML, so the file a run used is the whole truth about it.
+Precedence: a command's own flag > ``--set KEY=VALUE`` > ``--config FILE`` (full or partial,
+merged over the defaults field by field) > the bundled ``configs/<dataset>.yaml``, which sets every
+field. ``sgprep config`` prints the result; the manifest records it.
 """
 
 from __future__ import annotations
@@ -79,7 +80,12 @@ class Config(_Strict):
     out: Path = Field(description="output root: shards go to OUT/<dataset>/<table>/, the manifest to OUT/manifest.json")
     split: Literal["train", "val", "test", "all"] = Field(description="which split's scans to process")
     split_scheme: str = Field(description="'resplit', 'official', or a folder with train/val/test.txt")
-    jobs: int = Field(ge=1, description="scans processed in parallel (joblib/loky processes)")
+    jobs: int = Field(ge=1, description="scans processed in parallel (loky processes; dask/ray: local workers)")
+    executor: Literal["local", "dask", "ray"] = Field(
+        "local", description="who runs the scans: this machine (loky), a Dask cluster or a Ray cluster")
+    address: Optional[str] = Field(
+        None, description="cluster to join: a Dask scheduler (tcp://host:8786) or Ray (ray://host:10001, auto); "
+        "null starts a local one with `jobs` workers")
     sample: SampleConfig
     project: ProjectConfig
     graphs: GraphsConfig
@@ -90,41 +96,95 @@ def flag_name(key: str) -> str:
     return "--" + key.rpartition(".")[2].replace("_", "-")
 
 
-def load_config(dataset: str, path: str | Path | None = None, **overrides) -> Config:
-    """Validated config of ``dataset`` from ``path`` (default: the bundled YAML), with overrides.
-
-    Overrides use dotted names for nested fields (``{"sample.seed": 3}``); ``None`` values are ignored.
-    """
-    if dataset not in DATASETS:
-        raise DataError(str(path or "--dataset"), f"unknown dataset '{dataset}'", f"use one of {', '.join(DATASETS)}")
-    if path is None:
-        source = resources.files("sgprep.configs") / f"{dataset}.yaml"
-        where = f"configs/{dataset}.yaml"
-    else:
-        source, where = Path(path), str(path)
-        if not source.is_file():
-            raise DataError(source, "is missing", "pass --config an existing YAML file")
+def _read_yaml(source, where: str) -> dict:
     try:
         data = yaml.safe_load(source.read_text()) or {}
     except yaml.YAMLError as err:
         raise DataError(where, f"is not valid YAML ({err})", "fix the file") from None
+    if not isinstance(data, dict):
+        raise DataError(where, "is not a mapping of config fields", "see `sgprep config --dataset D` for the layout")
+    return data
+
+
+def _merge(base: dict, over: dict) -> dict:
+    """``over`` laid over ``base``: nested sections merge field by field."""
+    out = dict(base)
+    for key, value in over.items():
+        out[key] = _merge(base[key], value) if isinstance(value, dict) and isinstance(base.get(key), dict) else value
+    return out
+
+
+def _put(data: dict, key: str, value) -> None:
+    *parents, leaf = key.split(".")
+    node = data
+    for p in parents:
+        node = node.setdefault(p, {})
+        if not isinstance(node, dict):
+            raise DataError(f"config field '{p}'", "is not a section", f"'{key}' names no field")
+    node[leaf] = value
+
+
+def parse_sets(items) -> dict[str, object]:
+    """``--set KEY=VALUE`` items → {dotted key: value}; values are read as YAML (``5``, ``null``,
+    ``[480, 270]``, ``true``)."""
+    out = {}
+    for item in items or ():
+        key, sep, text = item.partition("=")
+        if not sep or not key.strip():
+            raise DataError(f"--set {item}", "is not KEY=VALUE", "e.g. --set project.top_k=5")
+        try:
+            out[key.strip()] = yaml.safe_load(text)
+        except yaml.YAMLError:
+            raise DataError(f"--set {item}", "has a value that is not valid YAML", "quote it") from None
+    return out
+
+
+def load_config(dataset: str, path: str | Path | None = None, sets: dict | None = None, **overrides) -> Config:
+    """Validated config of ``dataset``: the bundled ``configs/<dataset>.yaml``, then ``path`` (a full
+    or partial YAML, merged over it field by field), then ``sets`` (``--set`` pairs, from
+    :func:`parse_sets`), then ``overrides`` (the commands' own flags).
+
+    ``sets`` and ``overrides`` use dotted names for nested fields (``{"sample.seed": 3}``); ``None``
+    override values are ignored. A bad value is reported against where it came from: the flag,
+    the ``--set`` pair, or the file.
+    """
+    if dataset not in DATASETS:
+        raise DataError(str(path or "--dataset"), f"unknown dataset '{dataset}'", f"use one of {', '.join(DATASETS)}")
+    bundled = f"configs/{dataset}.yaml"
+    data = _read_yaml(resources.files("sgprep.configs") / f"{dataset}.yaml", bundled)
+    origin: dict[str, str] = {}  # dotted key → where its value came from, for error messages
+    if path is not None:
+        source = Path(path)
+        if not source.is_file():
+            raise DataError(source, "is missing", "pass --config an existing YAML file")
+        given = _read_yaml(source, str(path))
+        if given.get("dataset", dataset) != dataset:
+            raise DataError(path, f"is a '{given['dataset']}' config, not '{dataset}'", "pass the matching --config")
+        data = _merge(data, given)
+        origin.update({k: str(path) for k in _keys(given)})
+    for key, value in (sets or {}).items():
+        _put(data, key, value)
+        origin[key] = f"--set {key}={value}"
     for key, value in overrides.items():
-        if value is None:
-            continue
-        node = data
-        *parents, leaf = key.split(".")
-        for p in parents:
-            node = node.setdefault(p, {})
-        node[leaf] = value
+        if value is not None:
+            _put(data, key, value)
+            origin[key] = flag_name(key)
     try:
-        cfg = Config.model_validate(data)
+        return Config.model_validate(data)
     except ValidationError as err:
         first = err.errors()[0]
         field = ".".join(str(x) for x in first["loc"])
-        given = next((k for k, v in overrides.items() if v is not None and (field + ".").startswith(k + ".")), None)
-        if given is not None:  # the value came from the command line: name the flag, not the YAML
-            raise DataError(flag_name(given), f"{first['msg']} (config field '{given}')", "see --help") from None
-        raise DataError(where, f"field '{field}': {first['msg']}", "see sgprep/config.py for every field") from None
-    if cfg.dataset != dataset:
-        raise DataError(where, f"is a '{cfg.dataset}' config, not '{dataset}'", "pass the matching --config")
-    return cfg
+        key = next((k for k in sorted(origin, key=len, reverse=True) if (field + ".").startswith(k + ".")), None)
+        where = origin.get(key, bundled)
+        if where.startswith("--"):  # the value came from the command line: name the flag, not a file
+            raise DataError(where, f"{first['msg']} (config field '{field}')", "see --help and `sgprep config`") from None
+        raise DataError(where, f"field '{field}': {first['msg']}", "see `sgprep config` and sgprep/config.py") from None
+
+
+def _keys(data: dict, prefix: str = "") -> list[str]:
+    """The dotted keys of the leaves of a nested mapping."""
+    out = []
+    for key, value in data.items():
+        name = f"{prefix}{key}"
+        out += _keys(value, name + ".") if isinstance(value, dict) and value else [name]
+    return out

@@ -143,6 +143,9 @@ class Scan(Protocol):
     def cameras(self) -> tuple[Camera, Camera]:
         """(colour, depth) cameras of the frames as stored (3RScan: sideways)."""
 
+    def frame_indices(self) -> list[int]:
+        """Indices of the frames :meth:`frames` yields, from the frame listing alone (cheap)."""
+
     def frames(self) -> Iterator[Frame]:
         """The posed RGB-D frames, streamed in index order."""
 

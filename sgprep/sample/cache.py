@@ -1,4 +1,5 @@
-"""The synthetic training set ``sgprep train-minimal`` uses when no dataset is given.
+"""Generated datasets kept in the user cache: the synthetic training set ``sgprep train-minimal``
+uses when no dataset is given, and the bundled sample wherever ``sample_data/`` is not at hand.
 
 The bundled sample (2 rooms) cannot show learning: one training room, and no held-out scene of
 another room to rank against. So a first run without ``--root`` generates 12 rooms × (1 + 2
@@ -30,10 +31,10 @@ def cache_root() -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "sgprep"
 
 
-def training_set_path(dataset: str, cfg: SampleConfig = TRAINING_SET) -> Path:
+def training_set_path(dataset: str, cfg: SampleConfig = TRAINING_SET, kind: str = "train-minimal") -> Path:
     """Where the generated set of these parameters lives (a hash of them names it)."""
     key = hashlib.sha256(json.dumps([dataset, cfg.model_dump()], sort_keys=True).encode()).hexdigest()[:12]
-    return cache_root() / f"train-minimal-{dataset}-{key}"
+    return cache_root() / f"{kind}-{dataset}-{key}"
 
 
 def ready(path: Path) -> bool:
@@ -41,11 +42,12 @@ def ready(path: Path) -> bool:
     return (path / _DONE).is_file()
 
 
-def training_set(dataset: str, write: Callable[[Path], object], cfg: SampleConfig = TRAINING_SET) -> tuple[Path, bool]:
+def training_set(dataset: str, write: Callable[[Path], object], cfg: SampleConfig = TRAINING_SET,
+                 kind: str = "train-minimal") -> tuple[Path, bool]:
     """The generated set's root and whether this call generated it. ``write(folder)`` writes the
     dataset; it runs in a temporary folder renamed into place when complete, so an interrupted or
     concurrent first run never leaves a half-written set behind."""
-    final = training_set_path(dataset, cfg)
+    final = training_set_path(dataset, cfg, kind)
     if ready(final):
         return final, False
     final.parent.mkdir(parents=True, exist_ok=True)

@@ -1,6 +1,7 @@
 """Running a stage over a dataset: executing the stage's pure per-scan function
-``fn(job, threads=…) -> entry`` serially or in joblib/loky processes; frames of one scan run in
-threads through :func:`ordered_map`. Entries go to :mod:`sgprep.store.manifest`.
+``fn(job, threads=…) -> entry`` serially, in loky processes, or as tasks of a Dask or Ray cluster
+(:func:`run_scans`); frames of one scan run in threads through :func:`ordered_map`. Entries go to
+:mod:`sgprep.store.manifest` as they finish.
 """
 
 from __future__ import annotations
@@ -59,17 +60,30 @@ def _in_worker(fn, job, threads: int):
         return fn(job, threads=threads)
 
 
-def run_scans(fn: Callable, jobs: list, processes: int, on_scan: Callable[[dict], None] | None = None,
-              **serial_kwargs) -> list[dict]:
-    """Run ``fn(job, threads=…)`` for every job: in this process with all cores as threads when
-    ``processes == 1``, else in ``processes`` loky workers sharing the cores (results in the order
-    they finish)."""
-    import numba
-    from threadpoolctl import threadpool_limits
+EXECUTORS = ("local", "dask", "ray")
 
+
+def run_scans(fn: Callable, jobs: list, processes: int, on_scan: Callable[[dict], None] | None = None,
+              executor: str = "local", address: str | None = None, **serial_kwargs) -> list[dict]:
+    """Run ``fn(job, threads=…)`` for every job, one task per job, calling ``on_scan`` with each
+    result as it finishes (so the manifest is merged scan by scan, whoever ran it).
+
+    ``executor``: ``local`` — in this process with all cores as threads when ``processes == 1``,
+    else in ``processes`` loky workers sharing the cores; ``dask`` — on the Dask cluster at
+    ``address`` (``tcp://host:8786``), or on a ``LocalCluster`` of ``processes`` single-threaded
+    worker processes started for the run; ``ray`` — on the Ray cluster at ``address``
+    (``ray://host:10001`` or ``auto``), or on a local Ray runtime with ``processes`` CPUs. Every
+    worker caps numba/BLAS threads first; the job's inputs and ``OUT`` must be on a file system
+    all workers share (docs/cluster.md).
+    """
+    if executor not in EXECUTORS:
+        raise ValueError(f"unknown executor '{executor}', use one of {EXECUTORS}")
     cores = os.cpu_count() or 1
-    results = []
-    if processes == 1:
+    if executor == "local" and processes == 1:
+        import numba
+        from threadpoolctl import threadpool_limits
+
+        results = []
         numba.set_num_threads(1)  # parallelism comes from the stage's own threads, not from kernels
         with threadpool_limits(1):
             for job in jobs:
@@ -77,17 +91,63 @@ def run_scans(fn: Callable, jobs: list, processes: int, on_scan: Callable[[dict]
                 if on_scan:
                     on_scan(results[-1])
         return results
+    # a remote worker's cores are its own business: one frame thread per task there
+    threads = 1 if address else max(1, cores // processes)
+    finished = {"local": _loky, "dask": _dask, "ray": _ray}[executor](fn, jobs, processes, threads, address)
+    results = []
+    for result in finished:
+        results.append(result)
+        if on_scan:
+            on_scan(result)
+    return results
+
+
+def _loky(fn: Callable, jobs: list, processes: int, threads: int, address: str | None) -> Iterator[dict]:
     from concurrent.futures import as_completed
 
     from joblib.externals.loky import get_reusable_executor
 
-    threads = max(1, cores // processes)
     executor = get_reusable_executor(max_workers=processes, initializer=follow_parent, initargs=(os.getpid(),))
     for future in as_completed([executor.submit(_in_worker, fn, job, threads) for job in jobs]):
-        results.append(future.result())
-        if on_scan:
-            on_scan(results[-1])
-    return results
+        yield future.result()
+
+
+def _dask(fn: Callable, jobs: list, processes: int, threads: int, address: str | None) -> Iterator[dict]:
+    try:
+        from dask.distributed import Client, LocalCluster, as_completed
+    except ImportError as err:
+        raise DataError("--executor dask", "needs dask.distributed", "pip install 'sgprep[dask]'") from err
+    cluster = None if address else LocalCluster(n_workers=processes, threads_per_worker=1, processes=True,
+                                                dashboard_address=None)
+    client = Client(address or cluster)
+    try:
+        futures = [client.submit(_in_worker, fn, job, threads, pure=False) for job in jobs]
+        for future in as_completed(futures):
+            yield future.result()
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def _ray(fn: Callable, jobs: list, processes: int, threads: int, address: str | None) -> Iterator[dict]:
+    try:
+        import ray
+    except ImportError as err:
+        raise DataError("--executor ray", "needs ray", "pip install 'sgprep[ray]'") from err
+    started = not ray.is_initialized()
+    if started:
+        ray.init(address=address, num_cpus=None if address else processes, include_dashboard=False,
+                 log_to_driver=False)
+    try:
+        task = ray.remote(num_cpus=1)(_in_worker)
+        pending = [task.remote(fn, job, threads) for job in jobs]
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=1)
+            yield ray.get(ready[0])
+    finally:
+        if started:
+            ray.shutdown()
 
 
 def ordered_map(fn: Callable, items, threads: int) -> Iterator:

@@ -94,7 +94,7 @@ def run_stage(cfg: Config, stage: Stage, splits: dict, scans: list[str], on_scan
         if on_scan:
             on_scan(result)
 
-    run_scans(stage.unit, [stage.job(s) for s in todo], cfg.jobs, done, **serial_kwargs)
+    run_scans(stage.unit, [stage.job(s) for s in todo], cfg.jobs, done, cfg.executor, cfg.address, **serial_kwargs)
     stale += _unlisted(Path(cfg.out) / cfg.dataset, stage.tables, manifest.listed())
     removed = _remove(stale, manifest.listed())
     if removed and on_note:
