@@ -129,3 +129,19 @@ def test_other_readers(out, tool):
     else:
         from datasets import load_dataset
         assert load_dataset("parquet", data_files={"train": path})["train"].num_rows == 30
+
+
+def test_the_dataset_card_loads_every_table_with_its_dtypes(out):
+    datasets = pytest.importorskip("datasets")
+    import pyarrow.parquet as pq
+
+    from sgprep.store.card import hf_features
+
+    ds = datasets.load_dataset(str(out), "patches")  # OUT/README.md, written by the stage run
+    assert sorted(ds) == ["train", "val"] and ds["train"].num_rows + ds["val"].num_rows == 30
+    assert ds["train"].features["labels"] == datasets.List(datasets.Value("uint16"), length=144)
+    for table in (out / "3rscan").iterdir():  # the card's features are what datasets reads from each schema
+        shard = next(table.glob("*.parquet"), None)
+        if shard is not None:
+            schema = pq.read_schema(shard).remove_metadata()
+            assert hf_features(schema) == datasets.Features.from_arrow_schema(schema)._to_yaml_list(), table.name

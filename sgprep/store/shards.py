@@ -30,8 +30,13 @@ def write_shard(table: pa.Table, path: Path, metadata: dict) -> dict:
     return {"rows": table.num_rows, "bytes": path.stat().st_size, "sha256": sha256(path)}
 
 
-def write_json_atomic(path: Path, data) -> None:
-    """Write ``data`` as sorted, indented JSON via a temporary file and a rename."""
+def write_text_atomic(path: Path, text: str) -> None:
+    """Write ``text`` via a temporary file and a rename: readers see the old file or the new one."""
     tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=1, sort_keys=True) + "\n")
+    tmp.write_text(text)
     os.replace(tmp, path)
+
+
+def write_json_atomic(path: Path, data) -> None:
+    """Write ``data`` as sorted, indented JSON, atomically."""
+    write_text_atomic(path, json.dumps(data, indent=1, sort_keys=True) + "\n")

@@ -16,6 +16,7 @@ from typing import Callable
 from sgprep.config import Config
 from sgprep.datasets import Dataset, open_dataset
 from sgprep.errors import DataError
+from sgprep.store.card import write_card
 from sgprep.store.manifest import Manifest
 from sgprep.store.runner import run_scans
 
@@ -101,7 +102,9 @@ def run_stage(cfg: Config, stage: Stage, splits: dict, scans: list[str], on_scan
         on_note(f"removed {removed} stale shard(s) of {cfg.dataset} '{stage.name}' (other settings, scans no "
                 "longer in the dataset, or left by an interrupted run)")
     order = {s: n for n, s in enumerate(scans)}
-    return manifest.write(), sorted(results, key=lambda r: order[r["scan_id"]])
+    path = manifest.write()
+    write_card(cfg.out)  # the Hugging Face card follows what is on disk
+    return path, sorted(results, key=lambda r: order[r["scan_id"]])
 
 
 def _inputs(dataset: Dataset, stage: Stage, scan_id: str) -> str | None:
