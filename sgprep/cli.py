@@ -344,6 +344,25 @@ def _datasets(dataset: str | None, out: Path | None, config: Path | None, sets) 
     return [d for d in DATASETS if "project" in sections.get(d, {})] or ["3rscan"]
 
 
+@app.command()
+@_data_errors
+def pack(out: Path = typer.Argument(..., help="output root to pack (holds manifest.json)"),
+         target_mb: float = typer.Option(256.0, min=1, help="about how large each packed file grows")) -> None:
+    """Merge each table's per-scan shards into a few Parquet files (one row group per scan, split by
+    train/val/test) and update the manifest; loaders, evaluate and reruns read both layouts."""
+    from sgprep.store.card import write_card
+    from sgprep.store.layout import pack as pack_out
+    from sgprep.store.manifest import MANIFEST
+    from sgprep.store.output import locked
+
+    if not (out / MANIFEST).is_file():
+        raise DataError(out / MANIFEST, "is missing", "pack the OUT folder a stage wrote")
+    with locked(out):
+        done = pack_out(out, target_mb)
+        write_card(out)
+    console.print(f"packed {done['shards']} shards into {done['files']} files under {out}", highlight=False)
+
+
 @app.command("train-minimal")
 @_data_errors
 def train_minimal(dataset: str = typer.Option("3rscan", "--dataset", "-d", help=f"one of {', '.join(DATASETS)}"),

@@ -11,18 +11,20 @@ from pathlib import Path
 
 import networkx as nx
 import numpy as np
-import pyarrow.parquet as pq
 
 from sgprep.errors import DataError
+from sgprep.store.layout import read_scan
 from sgprep.store.schemas import graph_table_name
 
 
 def read_rows(out: str | Path, dataset: str, table: str, scan_id: str, source: str = "annotations") -> list[dict]:
     """The rows of one scan's graph table (``nodes``, ``edges`` or ``node_points``)."""
-    path = Path(out) / dataset / graph_table_name(table, source) / f"part-{scan_id}.parquet"
-    if not path.is_file():
-        raise DataError(path, "is missing", f"run `sgprep graphs --dataset {dataset}` first")
-    return pq.read_table(path).to_pylist()
+    name = graph_table_name(table, source)
+    rows = read_scan(out, dataset, name, scan_id)
+    if rows is None:
+        raise DataError(Path(out) / dataset / name / f"part-{scan_id}.parquet", "is missing",
+                        f"run `sgprep graphs --dataset {dataset}` first")
+    return rows.to_pylist()
 
 
 def graph_from_rows(scan_id: str, nodes: list[dict], edges: list[dict]) -> nx.MultiDiGraph:

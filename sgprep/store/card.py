@@ -68,7 +68,7 @@ def write_card(out: str | Path) -> Path | None:
     for dataset, section in sorted(datasets.items()):
         for table, files in sorted(_shards(section).items()):
             name = table if len(datasets) == 1 else f"{dataset}-{table}"
-            splits = [{"split": s, "path": sorted(files[s])} for s in SPLITS if files.get(s)]
+            splits = [{"split": s, "path": sorted(set(files[s]))} for s in SPLITS if files.get(s)]  # packed: shared
             if not splits:
                 continue
             configs.append({"config_name": name, "data_files": splits})

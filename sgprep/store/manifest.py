@@ -65,6 +65,7 @@ class Manifest:
         self.section: dict = self.data["datasets"].setdefault(dataset, {}).get(stage, {})
         # shards of another sgprep version may differ in their bytes: recompute them, never reuse
         self.same_version = self.data.get("sgprep_version", __version__) == __version__
+        self._digests: dict[tuple, str] = {}
 
     def begin(self, cfg: Config, settings: str, splits: dict, extra: dict | None, force: bool) -> list[str]:
         """Start a run under settings hash ``settings``. Outputs of other settings are refused, or
@@ -94,9 +95,17 @@ class Manifest:
             return None
         for shard in entry["shards"].values():
             path = self.out / shard["path"]
-            if not path.is_file() or path.stat().st_size != shard["bytes"] or sha256(path) != shard["sha256"]:
+            if not path.is_file() or path.stat().st_size != shard["bytes"] or self._sha256(path) != shard["sha256"]:
                 return None
         return entry
+
+    def _sha256(self, path: Path) -> str:
+        """sha256 of a shard, once per run and file version (a packed file holds many scans)."""
+        stat = path.stat()
+        key = (path, stat.st_size, stat.st_mtime_ns)
+        if key not in self._digests:
+            self._digests[key] = sha256(path)
+        return self._digests[key]
 
     def record(self, result: dict, inputs: str | None) -> None:
         """Merge one scan's entry and write the manifest (atomically)."""

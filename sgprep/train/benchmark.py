@@ -14,7 +14,6 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow.dataset as pds
-import pyarrow.parquet as pq
 
 from sgprep.errors import DataError
 from sgprep.graphs.io import read_rows
@@ -65,7 +64,7 @@ def queries_of(out: Path, dataset: str, index: ShardIndex, patches: dict[tuple[s
     queries = []
     for split in HELD_OUT:
         for scan_id in index.split_scans(split):
-            for row in pq.read_table(index.shard("patches", scan_id), columns=["frame_idx", "labels"]).to_pylist():
+            for row in index.read("patches", scan_id, ["frame_idx", "labels"]).to_pylist():
                 flat = patches.get((scan_id, row["frame_idx"]))
                 if flat is None:
                     continue

@@ -61,7 +61,7 @@ class _Frames:
                             "project that split or choose another")
         self.features = Path(features) if features else None
         self.candidates, self.seed, self.epoch = candidates, seed, 0
-        self.frames = {s: pq.ParquetFile(self.index.shard("patches", s)).metadata.num_rows for s in self.scans}
+        self.frames = {s: self.index.rows("patches", s) for s in self.scans}
         self.rooms: dict[str, list[str]] = {}
         for s in self.scans:
             self.rooms.setdefault(self.index.room_of[s], []).append(s)
@@ -79,7 +79,7 @@ class _Frames:
     def _shard(self, scan_id: str) -> dict[str, np.ndarray]:
         """A scan's frames as arrays: ``frame_idx`` (F,), ``labels`` (F, P) and, where present,
         ``labels_reference`` (F, P) and ``features`` (F, P, D) float32."""
-        table = pq.read_table(self.index.shard("patches", scan_id))
+        table = self.index.read("patches", scan_id)
         arrays = {"frame_idx": table.column("frame_idx").to_numpy()}
         for name in ("labels", "labels_reference"):
             if name in table.column_names:

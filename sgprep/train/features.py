@@ -14,10 +14,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from sgprep.config import Config
 from sgprep.datasets import open_dataset, select_scans
+from sgprep.errors import DataError
+from sgprep.store.layout import read_scan
 from sgprep.store.manifest import Manifest, config_hash, settings_hash
 from sgprep.store.output import locked
 from sgprep.store.runner import scan_errors
@@ -105,9 +106,8 @@ def feature_scan(job: FeatureJob, threads: int = 1) -> dict:
     with scan_errors(scan_id, report) as failed:
         scan = open_dataset(cfg.dataset, cfg.root).scan(scan_id)
         folder = Path(cfg.out) / cfg.dataset
-        kept = set(pq.read_table(folder / "patches" / f"part-{scan_id}.parquet", columns=["frame_idx"])
-                   .column("frame_idx").to_pylist())
-        views = pq.read_table(folder / "object_views" / f"part-{scan_id}.parquet").to_pylist()
+        kept = set(_read(cfg, "patches", scan_id, ["frame_idx"]).column("frame_idx").to_pylist())
+        views = _read(cfg, "object_views", scan_id).to_pylist()
         tables = {"patch_features": (patch_table(cfg, scan, kept), {"descriptor": PATCH_DESCRIPTOR, "dims": DIMS}),
                   "object_view_features": (view_table(cfg, scan, views), {"descriptor": VIEW_DESCRIPTOR})}
         shards = {}
@@ -118,6 +118,15 @@ def feature_scan(job: FeatureJob, threads: int = 1) -> dict:
             tables["object_view_features"][0].num_rows
         return {"scan_id": scan_id, "shards": shards, "report": report}
     return failed
+
+
+def _read(cfg: Config, table: str, scan_id: str, columns=None):
+    """A projected scan's rows of ``table``, per-scan or packed."""
+    rows = read_scan(cfg.out, cfg.dataset, table, scan_id, columns)
+    if rows is None:
+        raise DataError(Path(cfg.out) / cfg.dataset / table / f"part-{scan_id}.parquet", "is missing",
+                        f"rerun `sgprep project --dataset {cfg.dataset}`")
+    return rows
 
 
 def run(cfg: Config, on_scan=None, force: bool = False, on_note=None) -> tuple[Path, list[dict]]:

@@ -12,6 +12,7 @@ import pyarrow.parquet as pq
 
 from sgprep.errors import DataError
 from sgprep.graphs.io import read_rows
+from sgprep.store.layout import read_scan, scan_rows
 
 
 class ShardIndex:
@@ -40,8 +41,17 @@ class ShardIndex:
         wanted = set(self.scans) if split == "all" else set(self.splits[split])
         return [s for s in self.scans if s in wanted]
 
-    def shard(self, table: str, scan_id: str) -> Path:
-        return self.out / self.dataset / table / f"part-{scan_id}.parquet"
+    def read(self, table: str, scan_id: str, columns=None):
+        """One scan's rows of ``table`` (an Arrow table), per-scan or packed (:mod:`sgprep.store.layout`)."""
+        rows = read_scan(self.out, self.dataset, table, scan_id, columns)
+        if rows is None:
+            raise DataError(self.out / self.dataset / table / f"part-{scan_id}.parquet", "is missing",
+                            "rerun the stage that writes it")
+        return rows
+
+    def rows(self, table: str, scan_id: str) -> int:
+        """How many rows one scan has in ``table``, from the Parquet footer."""
+        return scan_rows(self.out, self.dataset, table, scan_id)
 
 
 def load_graphs(out: Path, dataset: str, scan_ids: list[str], resolution: int = 64,
@@ -80,8 +90,8 @@ def _graph(out: Path, dataset: str, scan_id: str, nodes: list[dict], resolution:
         return row[key + "_reference"] if aligned and row.get(key + "_reference") is not None else row[key]
 
     pts = np.stack([np.asarray(chosen(rows[n["node_id"]], column), np.float32).reshape(-1, 3) for n in nodes])
-    views_path = Path(out) / dataset / "object_views" / f"part-{scan_id}.parquet"
-    views = {r["object_id"]: r["views"] for r in pq.read_table(views_path).to_pylist()} if views_path.is_file() else {}
+    table = read_scan(out, dataset, "object_views", scan_id)
+    views = {} if table is None else {r["object_id"]: r["views"] for r in table.to_pylist()}
     return {"ids": np.array([n["node_id"] for n in nodes]), "P": pts - pts.mean(1, keepdims=True),
             "S": np.array([chosen(n, "rel_translation") for n in nodes], np.float32),
             "A": np.array([n.get("attr_bow", [0.0]) for n in nodes], np.float32),

@@ -1,0 +1,145 @@
+"""Where a scan's rows of a table live, in either layout, and ``sgprep pack``.
+
+* **Per scan** (what the stages write): ``OUT/<dataset>/<table>/part-<scan_id>.parquet``.
+* **Packed** (:func:`pack`): each table merged into ``packed-<split>-NNNNN.parquet`` files of about
+  ``target_mb`` each, one row group per scan, in scan order; the manifest entry of each scan names
+  its file and ``row_group``. Fewer files (a full 3RScan has ~9k shards) open faster on shared file
+  systems and upload to the Hugging Face Hub as they are.
+
+Readers go through :func:`read_scan` / :func:`scan_rows`, which take a scan's own shard when there is
+one (a stage rerun after packing writes one) and its packed row group otherwise. Reruns keep packed
+scans (their entries still verify: size and sha256 of the packed file); a scan recomputed later gets
+its own shard again, and its old row group stays, unread, in its packed file until it is rebuilt.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from sgprep.store.manifest import MANIFEST, read_manifest
+from sgprep.store.shards import sha256, write_json_atomic
+
+SPLITS = ("train", "val", "test")
+
+
+@lru_cache(maxsize=8)
+def _index(manifest: Path, size: int, mtime: int) -> dict[tuple[str, str, str], tuple[str, int | None]]:
+    """(dataset, table, scan) → (shard path relative to OUT, row group or None), per manifest version."""
+    out = {}
+    for dataset, section in read_manifest(manifest)["datasets"].items():
+        for stage in section.values():
+            for scan_id, entry in (stage.get("scans", {}) if isinstance(stage, dict) else {}).items():
+                for table, shard in entry.get("shards", {}).items():
+                    out[(dataset, table, scan_id)] = (shard["path"], shard.get("row_group"))
+    return out
+
+
+def locate(out: str | Path, dataset: str, table: str, scan_id: str) -> tuple[Path, int | None] | None:
+    """(file, row group or None) of one scan's rows of ``table``; None when it has none."""
+    out = Path(out)
+    part = out / dataset / table / f"part-{scan_id}.parquet"
+    if part.is_file():
+        return part, None
+    manifest = out / MANIFEST
+    if not manifest.is_file():
+        return None
+    stat = manifest.stat()
+    found = _index(manifest, stat.st_size, stat.st_mtime_ns).get((dataset, table, scan_id))
+    return None if found is None else (out / found[0], found[1])
+
+
+def read_scan(out: str | Path, dataset: str, table: str, scan_id: str, columns=None) -> pa.Table | None:
+    """One scan's rows of ``table`` in either layout; None when it has none."""
+    where = locate(out, dataset, table, scan_id)
+    if where is None:
+        return None
+    path, group = where
+    return pq.read_table(path, columns=columns) if group is None else \
+        pq.ParquetFile(path).read_row_group(group, columns=columns)
+
+
+def scan_rows(out: str | Path, dataset: str, table: str, scan_id: str) -> int:
+    """How many rows one scan has in ``table`` (from the Parquet footer; 0 when it has none)."""
+    where = locate(out, dataset, table, scan_id)
+    if where is None:
+        return 0
+    meta = pq.ParquetFile(where[0]).metadata
+    return meta.num_rows if where[1] is None else meta.row_group(where[1]).num_rows
+
+
+def pack(out: str | Path, target_mb: float = 256.0) -> dict[str, int]:
+    """Merge every table's per-scan shards under ``OUT`` into packed files (module docstring) and
+    update the manifest; returns {"shards": merged, "files": written}. Scans already packed stay."""
+    out = Path(out)
+    data = read_manifest(out / MANIFEST)
+    merged = written = 0
+    for dataset, section in data["datasets"].items():
+        split_of = {s: name for name in SPLITS for s in section.get("splits", {}).get(name, [])}
+        for stage in section.values():
+            if not isinstance(stage, dict) or "scans" not in stage:
+                continue
+            for table, by_split in _unpacked(stage["scans"], split_of).items():
+                for split, scans in sorted(by_split.items()):
+                    files = _write_packed(out, dataset, table, split, scans, stage["scans"], target_mb * 1e6)
+                    merged += len(scans)
+                    written += files
+    write_json_atomic(out / MANIFEST, data)
+    listed = {shard["path"] for shard in _all_shards(data)}
+    for path in sorted(out.glob("*/*/part-*.parquet")):
+        if str(path.relative_to(out)) not in listed:
+            path.unlink()  # merged into a packed file
+    return {"shards": merged, "files": written}
+
+
+def _unpacked(scans: dict, split_of: dict) -> dict[str, dict[str, list[str]]]:
+    """table → split → scans whose shard of that table is still a per-scan file."""
+    out: dict[str, dict[str, list[str]]] = {}
+    for scan_id in sorted(scans):
+        for table, shard in scans[scan_id].get("shards", {}).items():
+            if shard.get("row_group") is None:
+                out.setdefault(table, {}).setdefault(split_of.get(scan_id, "other"), []).append(scan_id)
+    return out
+
+
+def _write_packed(out: Path, dataset: str, table: str, split: str, scans: list[str], entries: dict,
+                  target: float) -> int:
+    """Write ``scans``' shards of one table and split into packed files; point their entries there."""
+    folder = out / dataset / table
+    first = len(list(folder.glob(f"packed-{split}-*.parquet")))
+    files, writer, size, placed = 0, None, 0.0, []
+    for scan_id in scans:
+        shard = entries[scan_id]["shards"][table]
+        part = out / shard["path"]
+        if writer is None or size > target:
+            if writer is not None:
+                writer.close()
+            path = folder / f"packed-{split}-{first + files:05d}.parquet"
+            files, size, group = files + 1, 0.0, 0
+            table_data = pq.read_table(part)
+            writer = pq.ParquetWriter(path, table_data.schema, compression="zstd")
+        else:
+            table_data = pq.read_table(part)
+        writer.write_table(table_data, row_group_size=max(1, table_data.num_rows))
+        placed.append((scan_id, path, group, table_data.num_rows))
+        group += 1
+        size += part.stat().st_size
+    if writer is not None:
+        writer.close()
+    digests = {p: (p.stat().st_size, sha256(p)) for p in {p for _, p, _, _ in placed}}
+    for scan_id, path, group, rows in placed:
+        entries[scan_id]["shards"][table] = {"path": str(path.relative_to(out)), "row_group": group, "rows": rows,
+                                             "bytes": digests[path][0], "sha256": digests[path][1]}
+    return files
+
+
+def _all_shards(data: dict):
+    """Every shard entry of every stage of every dataset in the manifest ``data``."""
+    for section in data["datasets"].values():
+        for stage in section.values():
+            if isinstance(stage, dict):
+                for entry in stage.get("scans", {}).values():
+                    yield from entry.get("shards", {}).values()
