@@ -363,6 +363,66 @@ def pack(out: Path = typer.Argument(..., help="output root to pack (holds manife
     console.print(f"packed {done['shards']} shards into {done['files']} files under {out}", highlight=False)
 
 
+@app.command()
+@_data_errors
+def viz(kind: str = typer.Argument(..., help="frame, object, graph, changes, pose-qa, stats or glb"),
+        dataset: str = DatasetOpt, scan: Optional[str] = typer.Option(None, help="scan id (all kinds but stats)"),
+        frame: int = typer.Option(0, help="frame index (frame)"),
+        object_id: Optional[int] = typer.Option(None, "--object", help="instance id (object; default: most seen)"),
+        out: Optional[Path] = OutOpt, to: Path = typer.Option(Path("viz"), help="folder for the PNG"),
+        sets: Optional[list[str]] = SetOpt, config: Optional[Path] = ConfigOpt) -> None:
+    """Draw one picture of the ground truth as PNG: a frame's label overlay and patch grid, an object's
+    top-K views with crops, a scene-graph floor plan, a rescan's changes, a scan's pose QA, or a
+    dataset's statistics; or a scan's instance-coloured mesh with its camera frustums as .glb
+    (glb). Colours are stable per (room, object)."""
+    from sgprep.datasets import open_dataset
+    from sgprep.store.layout import read_scan
+    from sgprep.viz import pictures, plots
+
+    cfg = _config(dataset, config, sets, out=str(out) if out else None)
+    if kind == "stats":
+        path = pictures.save_png(plots.stats_plot(cfg.out, dataset), to / f"{dataset}-stats.png")
+        console.print(f"wrote {path}")
+        return
+    if kind not in ("frame", "object", "graph", "changes", "pose-qa", "glb"):
+        raise DataError("KIND", f"'{kind}' is not a picture sgprep draws", "use frame, object, graph, changes, "
+                        "pose-qa, stats or glb")
+    data = open_dataset(dataset, cfg.root)
+    if scan is None or scan not in data.scan_ids():
+        raise DataError("--scan", f"'{scan}' is not a scan of {cfg.root}", "pass one of its scan ids")
+    s, p = data.scan(scan), cfg.project
+    if kind == "glb":
+        from sgprep.viz.export import scan_glb
+
+        console.print(f"wrote {scan_glb(s, to / f'{scan}.glb')}")
+        return
+    if kind == "object" and object_id is None:
+        views = read_scan(cfg.out, dataset, "object_views", scan).to_pylist()
+        object_id = max(views, key=lambda r: (len(r["views"]), -r["object_id"]))["object_id"]
+    image = {"frame": lambda: pictures.frame_picture(cfg.out, dataset, s, frame, p.resolution, p.patch_grid),
+             "object": lambda: pictures.object_sheet(cfg.out, dataset, s, object_id, p.resolution),
+             "graph": lambda: pictures.floor_plan(cfg.out, dataset, [(s, None, None)]),
+             "changes": lambda: pictures.changes_picture(cfg.out, dataset, s),
+             "pose-qa": lambda: plots.pose_qa_plot(cfg.out, dataset, scan)}[kind]()
+    if image is None:
+        raise DataError("--scan", f"{scan} has no reference scan to compare with", "pass a rescan")
+    path = pictures.save_png(image, to / f"{scan}-{kind}.png")
+    console.print(f"wrote {path}")
+
+
+@app.command()
+@_data_errors
+def report(out: Path = typer.Argument(..., help="output root a stage wrote (holds manifest.json)")) -> None:
+    """Write a static HTML report into OUT/report/: an index of datasets and scans, and a page per
+    scan with its pictures and manifest report. Opens from the file system (no server)."""
+    from sgprep.store.manifest import MANIFEST
+    from sgprep.viz.report import write_report
+
+    if not (out / MANIFEST).is_file():
+        raise DataError(out / MANIFEST, "is missing", "run `sgprep project` into that folder first")
+    console.print(f"wrote {write_report(out)}")
+
+
 @app.command("train-minimal")
 @_data_errors
 def train_minimal(dataset: str = typer.Option("3rscan", "--dataset", "-d", help=f"one of {', '.join(DATASETS)}"),

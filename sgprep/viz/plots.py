@@ -1,0 +1,69 @@
+"""Plots of ``sgprep viz`` (matplotlib, ``pip install 'sgprep[viz]'``), returned as RGB arrays."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pyarrow.dataset as pds
+
+from sgprep.store.layout import read_scan
+
+
+def _figure(rows: int, cols: int, size):
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        from matplotlib import pyplot as plt
+    except ImportError as err:
+        raise ImportError("sgprep's plots need matplotlib: pip install 'sgprep[viz]'") from err
+    return plt, *plt.subplots(rows, cols, figsize=size, dpi=80, squeeze=False)
+
+
+def _pixels(plt, fig) -> np.ndarray:
+    fig.tight_layout()
+    fig.canvas.draw()
+    image = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+    plt.close(fig)
+    return image
+
+
+def pose_qa_plot(out: Path, dataset: str, scan_id: str, threshold: float = 0.5) -> np.ndarray:
+    """Per-frame depth agreement (rendered vs sensor depth within the tolerance) of one scan, the
+    frames below ``threshold`` marked: a wrong pose shows as a dip."""
+    rows = read_scan(out, dataset, "frames", scan_id).to_pylist()
+    idx = np.array([r["frame_idx"] for r in rows])
+    agree = np.array([np.nan if r["depth_agreement"] is None else r["depth_agreement"] for r in rows], float)
+    plt, fig, ax = _figure(1, 1, (8, 3))
+    ax = ax[0, 0]
+    ax.plot(idx, agree, "-o", ms=3, color="#3070b0", label="depth agreement")
+    low = agree < threshold
+    ax.plot(idx[low], agree[low], "o", ms=7, color="#d03030", label=f"below {threshold}")
+    ax.axhline(threshold, color="#d03030", lw=0.8, ls="--")
+    ax.set(xlabel="frame", ylabel="agreement", ylim=(0, 1.02), title=f"pose QA: {scan_id}")
+    ax.legend(loc="lower left", fontsize=8)
+    return _pixels(plt, fig)
+
+
+def stats_plot(out: Path, dataset: str) -> np.ndarray:
+    """A dataset's histograms: node classes, visible objects per frame, object visibility, frames per scan."""
+    folder = Path(out) / dataset
+    plt, fig, axes = _figure(2, 2, (11, 7))
+    if (folder / "nodes").is_dir():
+        labels = pds.dataset(folder / "nodes", format="parquet").to_table(columns=["label"]).column("label").to_pylist()
+        names, counts = np.unique(labels, return_counts=True)
+        order = np.argsort(-counts)[:25]
+        axes[0, 0].bar(names[order], counts[order], color="#3070b0")
+        axes[0, 0].tick_params(axis="x", rotation=70, labelsize=7)
+    axes[0, 0].set(title="classes (nodes)")
+    frames = pds.dataset(folder / "frames", format="parquet").to_table(columns=["scan_id", "visible_objects"])
+    axes[0, 1].hist(frames.column("visible_objects").to_numpy(), bins=20, color="#3070b0")
+    axes[0, 1].set(title="visible objects per frame")
+    vis = pds.dataset(folder / "frame_objects", format="parquet").to_table(columns=["visibility"]).column("visibility")
+    axes[1, 0].hist(vis.to_numpy(zero_copy_only=False), bins=20, range=(0, 1), color="#3070b0")
+    axes[1, 0].set(title="object visibility")
+    _, per_scan = np.unique(frames.column("scan_id").to_numpy(zero_copy_only=False), return_counts=True)
+    axes[1, 1].hist(per_scan, bins=20, color="#3070b0")
+    axes[1, 1].set(title="frames per scan")
+    return _pixels(plt, fig)
