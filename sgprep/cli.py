@@ -401,7 +401,7 @@ def viz(kind: str = typer.Argument(..., help="frame, object, graph, changes, pos
         object_id = max(views, key=lambda r: (len(r["views"]), -r["object_id"]))["object_id"]
     image = {"frame": lambda: pictures.frame_picture(cfg.out, dataset, s, frame, p.resolution, p.patch_grid),
              "object": lambda: pictures.object_sheet(cfg.out, dataset, s, object_id, p.resolution),
-             "graph": lambda: pictures.floor_plan(cfg.out, dataset, [(s, None, None)]),
+             "graph": lambda: pictures.graph_picture(cfg.out, dataset, s),
              "changes": lambda: pictures.changes_picture(cfg.out, dataset, s),
              "pose-qa": lambda: plots.pose_qa_plot(cfg.out, dataset, scan)}[kind]()
     if image is None:

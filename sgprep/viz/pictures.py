@@ -168,6 +168,14 @@ def floor_plan(out: Path, dataset: str, panels: list[tuple[Scan, np.ndarray | No
     return np.concatenate(images, 1)
 
 
+def graph_picture(out: Path, dataset: str, scan: Scan) -> np.ndarray:
+    """A scan's scene graph from above, beside its reference's (in the reference's frame) for a rescan."""
+    ref = scan.reference()
+    if ref is None or ref.scan_id == scan.scan_id or scan.to_reference is None:
+        return floor_plan(out, dataset, [(scan, None, None)])
+    return floor_plan(out, dataset, [(ref, None, None), (scan, scan.to_reference, None)])
+
+
 def changes_picture(out: Path, dataset: str, scan: Scan) -> np.ndarray | None:
     """A rescan beside its reference, in the reference's frame, objects coloured by change class
     (:data:`CHANGE_COLORS`), rigid moves as arrows from where the object was to where it is; None

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from sgprep.datasets import open_dataset
 from sgprep.store.layout import read_scan
-from sgprep.viz.pictures import changes_picture, floor_plan, frame_picture, object_sheet, save_png
+from sgprep.viz.pictures import changes_picture, frame_picture, graph_picture, object_sheet, save_png
 from sgprep.viz.plots import pose_qa_plot, stats_plot
 
 STYLE = ("body{font:14px system-ui,sans-serif;margin:24px;color:#222}img{max-width:100%;border:1px solid #ccc;"
@@ -66,7 +66,7 @@ def _scan_page(out: Path, folder: Path, dataset: str, scan, entry: dict, cfg: di
         best = max(views, key=lambda r: (len(r["views"]), -r["object_id"]))["object_id"]
         pictures.append((f"object {best}: top views", object_sheet(out, dataset, scan, best, p["resolution"])))
     if "graphs" in section and scan.scan_id in section["graphs"].get("scans", {}):
-        pictures.append(("scene graph (top-down)", floor_plan(out, dataset, [(scan, None, None)])))
+        pictures.append(("scene graph (top-down)", graph_picture(out, dataset, scan)))
         change = changes_picture(out, dataset, scan)
         if change is not None:
             pictures.append(("changes against the reference", change))
