@@ -125,11 +125,20 @@ def test_coplanar_ties_go_to_the_lower_face_whatever_the_order():
         assert set(np.unique(face).tolist()) == {-1, 2}
 
 
-def test_banded_parallel_equals_serial(tmp_path):
+def test_banded_parallel_equals_serial():
     import numba
 
-    if numba.get_num_threads() < 2:
-        pytest.skip("one numba thread")
+    if numba.config.NUMBA_NUM_THREADS < 2:
+        pytest.skip("numba has one thread on this machine")
+    before = numba.get_num_threads()  # the stages cap numba at one thread in-process: lift it here
+    numba.set_num_threads(2)
+    try:
+        _compare_banded_and_serial()
+    finally:
+        numba.set_num_threads(before)
+
+
+def _compare_banded_and_serial():
     from conftest import SAMPLE
     from sgprep.datasets.rscan import RScan
 
