@@ -403,11 +403,26 @@ def viz(kind: str = typer.Argument(..., help="frame, object, graph, changes, pos
              "object": lambda: pictures.object_sheet(cfg.out, dataset, s, object_id, p.resolution),
              "graph": lambda: pictures.graph_picture(cfg.out, dataset, s),
              "changes": lambda: pictures.changes_picture(cfg.out, dataset, s),
-             "pose-qa": lambda: plots.pose_qa_plot(cfg.out, dataset, scan)}[kind]()
+             "pose-qa": lambda: _pose_qa(cfg, s)}[kind]()
     if image is None:
         raise DataError("--scan", f"{scan} has no reference scan to compare with", "pass a rescan")
     path = pictures.save_png(image, to / f"{scan}-{kind}.png")
     console.print(f"wrote {path}")
+
+
+def _pose_qa(cfg: Config, scan):
+    """A scan's worst frame by depth agreement (rendered | sensor | error) above its per-frame plot."""
+    from sgprep.store.layout import read_scan
+    from sgprep.viz import pictures, plots
+
+    frames = [f for f in read_scan(cfg.out, cfg.dataset, "frames", scan.scan_id).to_pylist()
+              if f["depth_agreement"] is not None]
+    plot = plots.pose_qa_plot(cfg.out, cfg.dataset, scan.scan_id)
+    if not frames:
+        return plot
+    worst = min(frames, key=lambda f: (f["depth_agreement"], f["frame_idx"]))["frame_idx"]
+    depth = pictures.depth_picture(scan, worst, cfg.project.resolution, cfg.project.depth_tolerance_m)
+    return pictures.stack([depth, plot])
 
 
 @app.command()

@@ -44,7 +44,7 @@ def test_the_overlay_pixel_is_its_objects_colour(shards):
     cam = pictures.projection_camera(scan, None)
     frame = next(iter(scan.frames()))
     image = pictures.frame_picture(out, "3rscan", scan, frame.index, None, (9, 16))
-    ids = pictures.id_map(scan, frame, cam)
+    ids = pictures.render(scan, frame, cam)[0]
     raw = frame.color()
     for v, u in [(3, 3), (20, 200), (150, 40)]:  # away from the grid lines and the labels
         k = int(ids[v, u])
@@ -127,3 +127,25 @@ def test_the_glb_holds_the_coloured_mesh_and_one_frustum_per_frame(shards, tmp_p
     k = int(source.instance[np.flatnonzero(source.instance)[0]])
     i = int(np.flatnonzero(source.instance == k)[0])
     assert tuple(mesh.visual.vertex_colors[i][:3]) == object_color(scan.room_id, k)
+
+
+def test_saved_id_maps_are_used_and_agree_with_the_reprojection(rscan_root, tmp_path):
+    out = tmp_path / "out"
+    project(load_config("3rscan", root=str(rscan_root), out=str(out), sets={"project.save_id_maps": True}))
+    scan = open_dataset("3rscan", rscan_root).scan(open_dataset("3rscan", rscan_root).scan_ids()[0])
+    cam = pictures.projection_camera(scan, None)
+    frame = next(iter(scan.frames()))
+    saved = pictures.id_map(out, "3rscan", scan, frame, cam)
+    np.testing.assert_array_equal(saved, pictures.render(scan, frame, cam)[0])
+
+
+def test_the_depth_picture_shows_where_rendered_and_sensor_depth_agree(shards):
+    _, _, scan = shards
+    frame = next(iter(scan.frames()))
+    image = pictures.depth_picture(scan, frame.index, None, 0.05)
+    third = image.shape[1] // 3
+    error = image[:, 2 * third:]
+    white, red = (error == 255).all(-1).sum(), (error == (220, 30, 30)).all(-1).sum()
+    assert white > 10 * max(red, 1)  # the sample's poses are right: depth agrees almost everywhere
+    strict = pictures.depth_picture(scan, frame.index, None, 1e-9)[:, 2 * third:]  # the control: no tolerance
+    assert (strict == (220, 30, 30)).all(-1).sum() > (strict == 255).all(-1).sum()

@@ -20,7 +20,7 @@ from sgprep.geometry.camera import Camera, rotate_image_cw
 from sgprep.geometry.engines import make_engine
 from sgprep.geometry.transforms import transform_points
 from sgprep.graphs.io import read_rows
-from sgprep.io.images import encode_png
+from sgprep.io.images import decode_png16, encode_png
 from sgprep.products.frame import face_labels
 from sgprep.products.patches import patch_index
 from sgprep.store.layout import read_scan
@@ -42,12 +42,23 @@ def projection_camera(scan: Scan, resolution) -> Camera:
     return cam if resolution is None else cam.scaled(*resolution)
 
 
-def id_map(scan: Scan, frame, cam: Camera) -> np.ndarray:
-    """(H, W) int64 instance ids of a frame on ``cam``, re-projected from the mesh (stored orientation)."""
+def render(scan: Scan, frame, cam: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W) int64 instance ids and (H, W) float32 depth (m, 0 = none) of a frame on ``cam``,
+    re-projected from the mesh with the z-buffer (stored orientation)."""
     mesh = scan.mesh()
-    face, _ = make_engine("zbuffer", mesh.points, mesh.faces).render(cam, frame.pose)
+    face, depth = make_engine("zbuffer", mesh.points, mesh.faces).render(cam, frame.pose)
     labels = face_labels(mesh.instance.astype(np.int64), mesh.faces)
-    return np.where(face >= 0, labels[np.maximum(face, 0)], 0)
+    return np.where(face >= 0, labels[np.maximum(face, 0)], 0), depth
+
+
+def id_map(out: Path, dataset: str, scan: Scan, frame, cam: Camera) -> np.ndarray:
+    """(H, W) int64 instance ids of a frame: from the saved ``id_maps`` when ``project`` stored them
+    (``--save-id-maps``), else re-projected from the mesh (:func:`render`)."""
+    saved = read_scan(out, dataset, "id_maps", scan.scan_id)
+    rows = [] if saved is None else [r for r in saved.to_pylist() if r["frame_idx"] == frame.index]
+    if rows and (rows[0]["height"], rows[0]["width"]) == (cam.height, cam.width):
+        return decode_png16(rows[0]["png16"]).astype(np.int64)
+    return render(scan, frame, cam)[0]
 
 
 def _text(img: np.ndarray, text: str, xy, scale: float = 0.4, color=(255, 255, 255)) -> None:
@@ -61,7 +72,7 @@ def frame_picture(out: Path, dataset: str, scan: Scan, frame_idx: int, resolutio
     frame = next(f for f in scan.frames() if f.index == frame_idx)
     cam = projection_camera(scan, resolution)
     rgb = cv2.resize(frame.color(), (cam.width, cam.height), interpolation=cv2.INTER_AREA)
-    ids = id_map(scan, frame, cam)
+    ids = id_map(out, dataset, scan, frame, cam)
     room = scan.room_id
     lut = palette(room, np.unique(ids))
     img = np.where(ids[..., None] > 0, (0.45 * rgb + 0.55 * lut[ids]).astype(np.uint8), rgb)
@@ -191,3 +202,39 @@ def changes_picture(out: Path, dataset: str, scan: Scan) -> np.ndarray | None:
     arrows = [(before[r["reference_object_id"]]["xy"], now[r["object_id"]]["xy"]) for r in rows
               if r["change"] == "rigid" and r["object_id"] in now and r["reference_object_id"] in before]
     return floor_plan(out, dataset, [(ref, None, there), (scan, scan.to_reference, here)], arrows=arrows)
+
+
+def _colour_depth(depth: np.ndarray, top: float) -> np.ndarray:
+    """Depth (m) as a TURBO colour map over [0, top] m; no measurement (0) in black."""
+    scaled = np.clip(depth / max(top, 1e-6) * 255, 0, 255).astype(np.uint8)
+    rgb = cv2.cvtColor(cv2.applyColorMap(scaled, cv2.COLORMAP_TURBO), cv2.COLOR_BGR2RGB)
+    rgb[depth <= 0] = 0
+    return rgb
+
+
+def depth_picture(scan: Scan, frame_idx: int, resolution, tolerance: float) -> np.ndarray:
+    """Rendered depth | sensor depth | |difference| (white where within ``tolerance`` m, red where not)
+    of one frame, on the depth image's grid (nearest colour pixel, as pose QA samples it); upright."""
+    frame = next(f for f in scan.frames() if f.index == frame_idx)
+    cam = projection_camera(scan, resolution)
+    _, rendered = render(scan, frame, cam)
+    sensor = frame.depth_m()
+    rendered = cv2.resize(rendered, (sensor.shape[1], sensor.shape[0]), interpolation=cv2.INTER_NEAREST)
+    both = (rendered > 0) & (sensor > 0)
+    top = float(np.percentile(np.concatenate([rendered[rendered > 0], sensor[sensor > 0]]), 98)) if both.any() else 1
+    error = np.zeros(sensor.shape + (3,), np.uint8)
+    error[both] = np.where((np.abs(rendered - sensor)[both] < tolerance)[:, None], 255, [[220, 30, 30]])
+    panels = [_colour_depth(rendered, top), _colour_depth(sensor, top), error]
+    if scan.dataset.sideways:
+        panels = [rotate_image_cw(p) for p in panels]
+    scale = 240 / panels[0].shape[0]
+    panels = [cv2.resize(p, (int(p.shape[1] * scale), 240), interpolation=cv2.INTER_NEAREST) for p in panels]
+    for p, title in zip(panels, ("rendered", "sensor", f"|error| < {tolerance} m")):
+        _text(p, title, (6, 16))
+    return np.concatenate(panels, 1)
+
+
+def stack(images: list[np.ndarray]) -> np.ndarray:
+    """Pictures one above the other, padded white to the widest."""
+    width = max(i.shape[1] for i in images)
+    return np.concatenate([np.pad(i, ((0, 0), (0, width - i.shape[1]), (0, 0)), constant_values=255) for i in images])

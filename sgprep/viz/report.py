@@ -14,7 +14,8 @@ from pathlib import Path
 
 from sgprep.datasets import open_dataset
 from sgprep.store.layout import read_scan
-from sgprep.viz.pictures import changes_picture, frame_picture, graph_picture, object_sheet, save_png
+from sgprep.viz.pictures import (changes_picture, depth_picture, frame_picture, graph_picture, object_sheet,
+                                 save_png, stack)
 from sgprep.viz.plots import pose_qa_plot, stats_plot
 
 STYLE = ("body{font:14px system-ui,sans-serif;margin:24px;color:#222}img{max-width:100%;border:1px solid #ccc;"
@@ -70,7 +71,12 @@ def _scan_page(out: Path, folder: Path, dataset: str, scan, entry: dict, cfg: di
         change = changes_picture(out, dataset, scan)
         if change is not None:
             pictures.append(("changes against the reference", change))
-    pictures.append(("pose QA", pose_qa_plot(out, dataset, scan.scan_id, threshold)))
+    plot = pose_qa_plot(out, dataset, scan.scan_id, threshold)
+    rated = [f for f in frames if f["depth_agreement"] is not None]
+    if rated:
+        worst = min(rated, key=lambda f: (f["depth_agreement"], f["frame_idx"]))["frame_idx"]
+        plot = stack([depth_picture(scan, worst, p["resolution"], p["depth_tolerance_m"]), plot])
+    pictures.append(("pose QA (worst frame: rendered | sensor | error)", plot))
     body = []
     for n, (title, image) in enumerate(pictures):
         save_png(image, here / f"{n}.png")
