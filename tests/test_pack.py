@@ -72,3 +72,21 @@ def test_reruns_keep_packed_scans_and_a_changed_scan_gets_its_own_shard(packed):
     assert (out / "3rscan" / "patches" / f"part-{scan}.parquet").is_file()
     assert read_scan(out, "3rscan", "patches", scan).to_pylist() == before[("patches", scan)]
     assert _rows(out, ("patches",)) == {k: v for k, v in before.items() if k[0] == "patches"}
+
+
+def test_packing_again_drops_the_row_groups_of_recomputed_scans(packed):
+    import os
+
+    cfg, out, before, _ = packed
+    scan = ShardIndex(out, "3rscan").scans[0]
+    seq = cfg.root / scan / "sequence.zip"
+    os.utime(seq, ns=(seq.stat().st_atime_ns, seq.stat().st_mtime_ns + 10**9))
+    project(cfg)  # the scan gets its own shard; its old rows are still inside a packed file
+    assert CliRunner().invoke(app, ["pack", str(out)]).exit_code == 0
+    import pyarrow.dataset as pds
+
+    rows = pds.dataset(out / "3rscan" / "patches", format="parquet").to_table(columns=["scan_id"]).column(0).to_pylist()
+    assert rows.count(scan) == len(before[("patches", scan)])  # not twice
+    assert _rows(out) == before
+    _, results = project(cfg)
+    assert all(r.get("reused") for r in results)  # the rewritten files still verify

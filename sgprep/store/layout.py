@@ -9,7 +9,7 @@
 Readers go through :func:`read_scan` / :func:`scan_rows`, which take a scan's own shard when there is
 one (a stage rerun after packing writes one) and its packed row group otherwise. Reruns keep packed
 scans (their entries still verify: size and sha256 of the packed file); a scan recomputed later gets
-its own shard again, and its old row group stays, unread, in its packed file until it is rebuilt.
+its own shard again, and the next ``sgprep pack`` drops its old row group from the packed file.
 """
 
 from __future__ import annotations
@@ -87,6 +87,7 @@ def pack(out: str | Path, target_mb: float = 256.0) -> dict[str, int]:
                     files = _write_packed(out, dataset, table, split, scans, stage["scans"], target_mb * 1e6)
                     merged += len(scans)
                     written += files
+    _compact(out, data)
     write_json_atomic(out / MANIFEST, data)
     listed = {shard["path"] for shard in _all_shards(data)}
     for path in sorted(out.glob("*/*/part-*.parquet")):
@@ -134,6 +135,31 @@ def _write_packed(out: Path, dataset: str, table: str, split: str, scans: list[s
         entries[scan_id]["shards"][table] = {"path": str(path.relative_to(out)), "row_group": group, "rows": rows,
                                              "bytes": digests[path][0], "sha256": digests[path][1]}
     return files
+
+
+def _compact(out: Path, data: dict) -> None:
+    """Rewrite packed files that hold row groups no entry points to any more (scans recomputed after
+    an earlier pack got their own shards), so no reader ever sees a scan's rows twice."""
+    users: dict[str, list[dict]] = {}
+    for shard in _all_shards(data):
+        if shard.get("row_group") is not None:
+            users.setdefault(shard["path"], []).append(shard)
+    for rel, shards in users.items():
+        path = out / rel
+        source = pq.ParquetFile(path)
+        if source.metadata.num_row_groups == len(shards):
+            continue
+        shards.sort(key=lambda sh: sh["row_group"])
+        tmp = path.with_name(f".{path.name}.tmp")
+        with pq.ParquetWriter(tmp, source.schema_arrow, compression="zstd") as writer:
+            for new, shard in enumerate(shards):
+                group = source.read_row_group(shard["row_group"])
+                writer.write_table(group, row_group_size=max(1, group.num_rows))
+                shard["row_group"] = new
+        tmp.replace(path)
+        size, digest = path.stat().st_size, sha256(path)
+        for shard in shards:
+            shard["bytes"], shard["sha256"] = size, digest
 
 
 def _all_shards(data: dict):
