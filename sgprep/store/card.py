@@ -14,11 +14,11 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import yaml
 
-from sgprep.store.manifest import MANIFEST, read_manifest
+from sgprep.datasets.splits import SPLITS
+from sgprep.store.manifest import MANIFEST, read_manifest, scan_splits, shard_entries
 from sgprep.store.shards import write_text_atomic
 
 CARD = "README.md"
-SPLITS = ("train", "val", "test")
 
 
 def hf_features(schema: pa.Schema) -> list[dict]:
@@ -63,17 +63,17 @@ def write_card(out: str | Path) -> Path | None:
     out = Path(out)
     if not (out / MANIFEST).is_file():
         return None
-    datasets = read_manifest(out / MANIFEST)["datasets"]
+    data = read_manifest(out / MANIFEST)
+    datasets = data["datasets"]
     configs, infos = [], []
-    for dataset, section in sorted(datasets.items()):
-        for table, files in sorted(_shards(section).items()):
-            name = table if len(datasets) == 1 else f"{dataset}-{table}"
-            splits = [{"split": s, "path": sorted(set(files[s]))} for s in SPLITS if files.get(s)]  # packed: shared
-            if not splits:
-                continue
-            configs.append({"config_name": name, "data_files": splits})
-            first = out / splits[0]["path"][0]
-            infos.append({"config_name": name, "features": hf_features(pq.read_schema(first).remove_metadata())})
+    for (dataset, table), files in sorted(_shards(data).items()):
+        name = table if len(datasets) == 1 else f"{dataset}-{table}"
+        splits = [{"split": s, "path": sorted(files[s])} for s in SPLITS if files.get(s)]
+        if not splits:
+            continue
+        configs.append({"config_name": name, "data_files": splits})
+        first = out / splits[0]["path"][0]
+        infos.append({"config_name": name, "features": hf_features(pq.read_schema(first).remove_metadata())})
     head = yaml.safe_dump({"configs": configs, "dataset_info": infos}, sort_keys=False, width=120)
     body = ("# sgprep shards\n\nGround truth for cross-modal localization on 3D scene graphs, written by sgprep: "
             "one Parquet shard per scan and table. Configs: " + ", ".join(c["config_name"] for c in configs) +
@@ -85,16 +85,13 @@ def write_card(out: str | Path) -> Path | None:
     return path
 
 
-def _shards(section: dict) -> dict[str, dict[str, list[str]]]:
-    """table → split → shard paths (relative to OUT) of every stage of one dataset's section."""
-    split_of = {s: name for name in SPLITS for s in section.get("splits", {}).get(name, [])}
-    out: dict[str, dict[str, list[str]]] = {}
-    for stage in section.values():
-        if not isinstance(stage, dict) or "scans" not in stage:
-            continue
-        for scan_id, entry in stage["scans"].items():
-            if scan_id not in split_of:
-                continue
-            for table, shard in entry.get("shards", {}).items():
-                out.setdefault(table, {}).setdefault(split_of[scan_id], []).append(shard["path"])
+def _shards(data: dict) -> dict[tuple[str, str], dict[str, set[str]]]:
+    """(dataset, table) → split → the shard files (relative to OUT) holding its scans; a packed file
+    holds many scans and is named once."""
+    split_of = scan_splits(data)
+    out: dict[tuple[str, str], dict[str, set[str]]] = {}
+    for dataset, scan_id, table, shard in shard_entries(data):
+        split = split_of.get((dataset, scan_id))
+        if split is not None:
+            out.setdefault((dataset, table), {}).setdefault(split, set()).add(shard["path"])
     return out

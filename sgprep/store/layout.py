@@ -20,22 +20,16 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from sgprep.store.manifest import MANIFEST, read_manifest
+from sgprep.store.manifest import MANIFEST, read_manifest, scan_splits, shard_entries
 from sgprep.store.shards import sha256, write_json_atomic
 
-SPLITS = ("train", "val", "test")
 
 
 @lru_cache(maxsize=8)
 def _index(manifest: Path, size: int, mtime: int) -> dict[tuple[str, str, str], tuple[str, int | None]]:
     """(dataset, table, scan) → (shard path relative to OUT, row group or None), per manifest version."""
-    out = {}
-    for dataset, section in read_manifest(manifest)["datasets"].items():
-        for stage in section.values():
-            for scan_id, entry in (stage.get("scans", {}) if isinstance(stage, dict) else {}).items():
-                for table, shard in entry.get("shards", {}).items():
-                    out[(dataset, table, scan_id)] = (shard["path"], shard.get("row_group"))
-    return out
+    return {(dataset, table, scan_id): (shard["path"], shard.get("row_group"))
+            for dataset, scan_id, table, shard in shard_entries(read_manifest(manifest))}
 
 
 def locate(out: str | Path, dataset: str, table: str, scan_id: str) -> tuple[Path, int | None] | None:
@@ -76,64 +70,49 @@ def pack(out: str | Path, target_mb: float = 256.0) -> dict[str, int]:
     update the manifest; returns {"shards": merged, "files": written}. Scans already packed stay."""
     out = Path(out)
     data = read_manifest(out / MANIFEST)
-    merged = written = 0
-    for dataset, section in data["datasets"].items():
-        split_of = {s: name for name in SPLITS for s in section.get("splits", {}).get(name, [])}
-        for stage in section.values():
-            if not isinstance(stage, dict) or "scans" not in stage:
-                continue
-            for table, by_split in _unpacked(stage["scans"], split_of).items():
-                for split, scans in sorted(by_split.items()):
-                    files = _write_packed(out, dataset, table, split, scans, stage["scans"], target_mb * 1e6)
-                    merged += len(scans)
-                    written += files
+    split_of = scan_splits(data)
+    unpacked: dict[tuple[str, str, str], list[tuple[str, dict]]] = {}  # (dataset, table, split) → scans
+    for dataset, scan_id, table, shard in shard_entries(data):
+        if shard.get("row_group") is None:
+            unpacked.setdefault((dataset, table, split_of.get((dataset, scan_id), "other")), []).append((scan_id, shard))
+    written = sum(_write_packed(out, dataset, table, split, sorted(shards, key=lambda item: item[0]), target_mb * 1e6)
+                  for (dataset, table, split), shards in sorted(unpacked.items()))
     _compact(out, data)
     write_json_atomic(out / MANIFEST, data)
-    listed = {shard["path"] for shard in _all_shards(data)}
+    listed = {shard["path"] for *_, shard in shard_entries(data)}
     for path in sorted(out.glob("*/*/part-*.parquet")):
         if str(path.relative_to(out)) not in listed:
             path.unlink()  # merged into a packed file
-    return {"shards": merged, "files": written}
+    return {"shards": sum(len(v) for v in unpacked.values()), "files": written}
 
 
-def _unpacked(scans: dict, split_of: dict) -> dict[str, dict[str, list[str]]]:
-    """table → split → scans whose shard of that table is still a per-scan file."""
-    out: dict[str, dict[str, list[str]]] = {}
-    for scan_id in sorted(scans):
-        for table, shard in scans[scan_id].get("shards", {}).items():
-            if shard.get("row_group") is None:
-                out.setdefault(table, {}).setdefault(split_of.get(scan_id, "other"), []).append(scan_id)
-    return out
-
-
-def _write_packed(out: Path, dataset: str, table: str, split: str, scans: list[str], entries: dict,
+def _write_packed(out: Path, dataset: str, table: str, split: str, shards: list[tuple[str, dict]],
                   target: float) -> int:
-    """Write ``scans``' shards of one table and split into packed files; point their entries there."""
+    """Write the (scan id, shard entry) pairs of one table and split into packed files, in that order,
+    and point the entries there; returns the files written."""
     folder = out / dataset / table
     first = len(list(folder.glob(f"packed-{split}-*.parquet")))
     files, writer, size, placed = 0, None, 0.0, []
-    for scan_id in scans:
-        shard = entries[scan_id]["shards"][table]
+    for _, shard in shards:
         part = out / shard["path"]
+        rows = pq.read_table(part)
         if writer is None or size > target:
             if writer is not None:
                 writer.close()
             path = folder / f"packed-{split}-{first + files:05d}.parquet"
             files, size, group = files + 1, 0.0, 0
-            table_data = pq.read_table(part)
-            writer = pq.ParquetWriter(path, table_data.schema, compression="zstd")
-        else:
-            table_data = pq.read_table(part)
-        writer.write_table(table_data, row_group_size=max(1, table_data.num_rows))
-        placed.append((scan_id, path, group, table_data.num_rows))
+            writer = pq.ParquetWriter(path, rows.schema, compression="zstd")
+        writer.write_table(rows, row_group_size=max(1, rows.num_rows))
+        placed.append((shard, path, group, rows.num_rows))
         group += 1
         size += part.stat().st_size
     if writer is not None:
         writer.close()
     digests = {p: (p.stat().st_size, sha256(p)) for p in {p for _, p, _, _ in placed}}
-    for scan_id, path, group, rows in placed:
-        entries[scan_id]["shards"][table] = {"path": str(path.relative_to(out)), "row_group": group, "rows": rows,
-                                             "bytes": digests[path][0], "sha256": digests[path][1]}
+    for shard, path, group, rows in placed:
+        shard.clear()
+        shard.update({"path": str(path.relative_to(out)), "row_group": group, "rows": rows,
+                      "bytes": digests[path][0], "sha256": digests[path][1]})
     return files
 
 
@@ -141,7 +120,7 @@ def _compact(out: Path, data: dict) -> None:
     """Rewrite packed files that hold row groups no entry points to any more (scans recomputed after
     an earlier pack got their own shards), so no reader ever sees a scan's rows twice."""
     users: dict[str, list[dict]] = {}
-    for shard in _all_shards(data):
+    for *_, shard in shard_entries(data):
         if shard.get("row_group") is not None:
             users.setdefault(shard["path"], []).append(shard)
     for rel, shards in users.items():
@@ -160,12 +139,3 @@ def _compact(out: Path, data: dict) -> None:
         size, digest = path.stat().st_size, sha256(path)
         for shard in shards:
             shard["bytes"], shard["sha256"] = size, digest
-
-
-def _all_shards(data: dict):
-    """Every shard entry of every stage of every dataset in the manifest ``data``."""
-    for section in data["datasets"].values():
-        for stage in section.values():
-            if isinstance(stage, dict):
-                for entry in stage.get("scans", {}).values():
-                    yield from entry.get("shards", {}).values()

@@ -16,9 +16,11 @@ import hashlib
 import json
 from collections import defaultdict
 from pathlib import Path
+from typing import Iterator
 
 from sgprep import __version__
 from sgprep.config import Config
+from sgprep.datasets.splits import SPLITS
 from sgprep.errors import DataError
 from sgprep.store.shards import sha256, write_json_atomic
 
@@ -53,6 +55,23 @@ def totals(entries: list[dict]) -> dict[str, int]:
             elif isinstance(value, str):
                 out[f"{key}_scans"] += 1
     return dict(sorted(out.items()))
+
+
+def shard_entries(data: dict) -> Iterator[tuple[str, str, str, dict]]:
+    """(dataset, scan id, table, shard entry) of every shard that any stage of the manifest ``data``
+    lists; the entries are the manifest's own dicts (updating one updates the manifest)."""
+    for dataset, section in data["datasets"].items():
+        for stage in section.values():
+            if isinstance(stage, dict):
+                for scan_id, entry in stage.get("scans", {}).items():
+                    for table, shard in entry.get("shards", {}).items():
+                        yield dataset, scan_id, table, shard
+
+
+def scan_splits(data: dict) -> dict[tuple[str, str], str]:
+    """(dataset, scan id) → its split (train, val or test), from the splits the manifest ``data`` records."""
+    return {(dataset, scan_id): split for dataset, section in data["datasets"].items() for split in SPLITS
+            for scan_id in section.get("splits", {}).get(split, [])}
 
 
 class Manifest:
