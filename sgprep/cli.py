@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 import sys
-from functools import wraps
+from functools import lru_cache, wraps
 from pathlib import Path
 from typing import Optional, get_args
 
@@ -31,12 +31,17 @@ def _field(key: str):
     return field
 
 
+@lru_cache(maxsize=1)
+def _bundled() -> dict[str, dict]:
+    """Each dataset's bundled config as plain data, read once per process."""
+    return {d: load_config(d).model_dump(mode="json") for d in DATASETS}
+
+
 def _cfg_opt(key: str, *names: str, help: str):
     """An option that overrides config field ``key``: ``--help`` shows the field's choices and its
     bundled default (per dataset where they differ); None means "as the config says"."""
-    defaults = {d: load_config(d).model_dump(mode="json") for d in DATASETS}
     values = {}
-    for d, data in defaults.items():
+    for d, data in _bundled().items():
         for part in key.split("."):
             data = data[part]
         values[d] = "null" if data is None else "x".join(map(str, data)) if isinstance(data, list) else str(data)
@@ -70,7 +75,7 @@ def _config(dataset: str, config: Path | None, sets, **overrides) -> Config:
     working directory has none, the checkout's own (an editable install), else a copy generated once
     into the user cache from the same sample settings."""
     cfg = load_config(dataset, config, parse_sets(sets), **overrides)
-    if cfg.root != load_config(dataset).root or cfg.root.is_dir():
+    if cfg.root != Path(_bundled()[dataset]["root"]) or cfg.root.is_dir():
         return cfg
     import sgprep
     from sgprep.sample import write_sample
@@ -168,7 +173,8 @@ def _run_stage(label: str, run, frames: bool = False, **kwargs) -> tuple:
         console.print(f"{reused} of {len(results)} scans were complete already and kept (--force recomputes them)",
                       highlight=False)
     if not sys.stderr.isatty():  # no live bars off a terminal: one line per stage
-        computed = sum(n for s, n in planned.items() if not any(r["scan_id"] == s and r.get("reused") for r in results))
+        kept = {r["scan_id"] for r in results if r.get("reused")}
+        computed = sum(n for s, n in planned.items() if s not in kept)
         console.print(f"{label}: {len(results)} scans ({reused} kept, {len(failed)} failed)"
                       + (f", {computed} frames" if frames else "") + f" in {time.perf_counter() - start:.1f} s",
                       highlight=False)
@@ -287,8 +293,8 @@ def project(dataset: str = DatasetOpt,
             raise DataError("--resolution", f"'{resolution}' is not WIDTHxHEIGHT", "e.g. --resolution 480x270") from None
     cfg = _config(dataset, config, sets, root=str(root) if root else None, **{
         "out": str(out) if out else None, "split": split, "split_scheme": split_scheme, "jobs": jobs,
-        "executor": executor, "address": address, "project.engine": engine, "project.patch_rule": patch_rule, "project.resolution": size,
-        "project.save_id_maps": save_id_maps})
+        "executor": executor, "address": address, "project.engine": engine, "project.patch_rule": patch_rule,
+        "project.resolution": size, "project.save_id_maps": save_id_maps})
     manifest, results, failed = _run_stage(f"projecting {dataset}", run, frames=True, cfg=cfg, force=force)
     projected = sum(r["report"]["projected"] for r in results)
     skipped = sum(len(v) for r in results for v in r["report"]["skipped"].values())
@@ -316,9 +322,8 @@ def graphs(dataset: Optional[str] = AnyDatasetOpt,
         raise DataError("--export", f"unknown format '{export}'", "use graphml or json")
     code = 0
     for name in _datasets(dataset, out, config, sets):
-        cfg = _config(name, config, sets, root=str(root) if root else None,
-                          out=str(out) if out else None, split=split, split_scheme=split_scheme, jobs=jobs,
-                          executor=executor, address=address)
+        cfg = _config(name, config, sets, root=str(root) if root else None, out=str(out) if out else None,
+                      split=split, split_scheme=split_scheme, jobs=jobs, executor=executor, address=address)
         manifest, results, failed = _run_stage(f"scene graphs ({name})", run, cfg=cfg,
                                                rebuild_vocabulary=rebuild_vocabulary, export_format=export, force=force)
         nodes = sum(r["report"]["nodes"] for r in results)
@@ -376,7 +381,6 @@ def viz(kind: str = typer.Argument(..., help="frame, object, graph, changes, pos
     dataset's statistics; or a scan's instance-coloured mesh with its camera frustums as .glb
     (glb). Colours are stable per (room, object)."""
     from sgprep.datasets import open_dataset
-    from sgprep.store.layout import read_scan
     from sgprep.viz import pictures, plots
 
     cfg = _config(dataset, config, sets, out=str(out) if out else None)
@@ -397,32 +401,18 @@ def viz(kind: str = typer.Argument(..., help="frame, object, graph, changes, pos
         console.print(f"wrote {scan_glb(s, to / f'{scan}.glb')}")
         return
     if kind == "object" and object_id is None:
-        views = read_scan(cfg.out, dataset, "object_views", scan).to_pylist()
-        object_id = max(views, key=lambda r: (len(r["views"]), -r["object_id"]))["object_id"]
+        object_id = pictures.most_seen(cfg.out, dataset, scan)
+        if object_id is None:
+            raise DataError("--scan", f"{scan} has no object with a view", "project it first, or pass --object")
     image = {"frame": lambda: pictures.frame_picture(cfg.out, dataset, s, frame, p.resolution, p.patch_grid),
              "object": lambda: pictures.object_sheet(cfg.out, dataset, s, object_id, p.resolution),
              "graph": lambda: pictures.graph_picture(cfg.out, dataset, s),
              "changes": lambda: pictures.changes_picture(cfg.out, dataset, s),
-             "pose-qa": lambda: _pose_qa(cfg, s)}[kind]()
+             "pose-qa": lambda: plots.pose_qa_picture(cfg.out, dataset, s, p.resolution, p.depth_tolerance_m)}[kind]()
     if image is None:
         raise DataError("--scan", f"{scan} has no reference scan to compare with", "pass a rescan")
     path = pictures.save_png(image, to / f"{scan}-{kind}.png")
     console.print(f"wrote {path}")
-
-
-def _pose_qa(cfg: Config, scan):
-    """A scan's worst frame by depth agreement (rendered | sensor | error) above its per-frame plot."""
-    from sgprep.store.layout import read_scan
-    from sgprep.viz import pictures, plots
-
-    frames = [f for f in read_scan(cfg.out, cfg.dataset, "frames", scan.scan_id).to_pylist()
-              if f["depth_agreement"] is not None]
-    plot = plots.pose_qa_plot(cfg.out, cfg.dataset, scan.scan_id)
-    if not frames:
-        return plot
-    worst = min(frames, key=lambda f: (f["depth_agreement"], f["frame_idx"]))["frame_idx"]
-    depth = pictures.depth_picture(scan, worst, cfg.project.resolution, cfg.project.depth_tolerance_m)
-    return pictures.stack([depth, plot])
 
 
 @app.command()

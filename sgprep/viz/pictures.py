@@ -105,6 +105,13 @@ def _legend(img: np.ndarray, room: str, ids: list[int], objects: dict) -> np.nda
     return np.concatenate([img, panel], 1)
 
 
+def most_seen(out: Path, dataset: str, scan_id: str) -> int | None:
+    """The object with the most top-K views in a scan (ties: the lowest id); None when none is seen."""
+    rows = read_scan(out, dataset, "object_views", scan_id)
+    rows = [] if rows is None else rows.to_pylist()
+    return max(rows, key=lambda r: (len(r["views"]), -r["object_id"]))["object_id"] if rows else None
+
+
 def object_sheet(out: Path, dataset: str, scan: Scan, object_id: int, resolution, tile: int = 320) -> np.ndarray:
     """An object's top-K views as a contact sheet: each tile the frame with the object's crop levels
     (thin to thick = tight to wide), its frame index, visible pixels and visibility."""

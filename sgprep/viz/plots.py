@@ -8,6 +8,7 @@ import numpy as np
 import pyarrow.dataset as pds
 
 from sgprep.store.layout import read_scan
+from sgprep.viz.pictures import depth_picture, stack
 
 
 def _figure(rows: int, cols: int, size):
@@ -67,3 +68,14 @@ def stats_plot(out: Path, dataset: str) -> np.ndarray:
     axes[1, 1].hist(per_scan, bins=20, color="#3070b0")
     axes[1, 1].set(title="frames per scan")
     return _pixels(plt, fig)
+
+
+def pose_qa_picture(out: Path, dataset: str, scan, resolution, tolerance: float, threshold: float = 0.5) -> np.ndarray:
+    """A scan's worst frame by depth agreement (rendered | sensor | error, :func:`depth_picture`) above
+    its per-frame plot (:func:`pose_qa_plot`); the plot alone when no frame has pose QA."""
+    plot = pose_qa_plot(out, dataset, scan.scan_id, threshold)
+    rated = [f for f in read_scan(out, dataset, "frames", scan.scan_id).to_pylist() if f["depth_agreement"] is not None]
+    if not rated:
+        return plot
+    worst = min(rated, key=lambda f: (f["depth_agreement"], f["frame_idx"]))["frame_idx"]
+    return stack([depth_picture(scan, worst, resolution, tolerance), plot])

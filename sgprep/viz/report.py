@@ -14,9 +14,8 @@ from pathlib import Path
 
 from sgprep.datasets import open_dataset
 from sgprep.store.layout import read_scan
-from sgprep.viz.pictures import (changes_picture, depth_picture, frame_picture, graph_picture, object_sheet,
-                                 save_png, stack)
-from sgprep.viz.plots import pose_qa_plot, stats_plot
+from sgprep.viz.pictures import changes_picture, frame_picture, graph_picture, most_seen, object_sheet, save_png
+from sgprep.viz.plots import pose_qa_picture, stats_plot
 
 STYLE = ("body{font:14px system-ui,sans-serif;margin:24px;color:#222}img{max-width:100%;border:1px solid #ccc;"
          "margin:6px 0}td,th{padding:2px 10px;text-align:left}.bad{background:#c00;color:#fff;padding:8px}")
@@ -62,21 +61,16 @@ def _scan_page(out: Path, folder: Path, dataset: str, scan, entry: dict, cfg: di
     p = cfg["project"]
     frames = read_scan(out, dataset, "frames", scan.scan_id).to_pylist()
     pictures = [("frame", frame_picture(out, dataset, scan, frames[0]["frame_idx"], p["resolution"], p["patch_grid"]))]
-    views = read_scan(out, dataset, "object_views", scan.scan_id).to_pylist()
-    if views:
-        best = max(views, key=lambda r: (len(r["views"]), -r["object_id"]))["object_id"]
+    best = most_seen(out, dataset, scan.scan_id)
+    if best is not None:
         pictures.append((f"object {best}: top views", object_sheet(out, dataset, scan, best, p["resolution"])))
     if "graphs" in section and scan.scan_id in section["graphs"].get("scans", {}):
         pictures.append(("scene graph (top-down)", graph_picture(out, dataset, scan)))
         change = changes_picture(out, dataset, scan)
         if change is not None:
             pictures.append(("changes against the reference", change))
-    plot = pose_qa_plot(out, dataset, scan.scan_id, threshold)
-    rated = [f for f in frames if f["depth_agreement"] is not None]
-    if rated:
-        worst = min(rated, key=lambda f: (f["depth_agreement"], f["frame_idx"]))["frame_idx"]
-        plot = stack([depth_picture(scan, worst, p["resolution"], p["depth_tolerance_m"]), plot])
-    pictures.append(("pose QA (worst frame: rendered | sensor | error)", plot))
+    pictures.append(("pose QA (worst frame: rendered | sensor | error)",
+                     pose_qa_picture(out, dataset, scan, p["resolution"], p["depth_tolerance_m"], threshold)))
     body = []
     for n, (title, image) in enumerate(pictures):
         save_png(image, here / f"{n}.png")
