@@ -79,15 +79,15 @@ def _config(dataset: str, config: Path | None, sets, **overrides) -> Config:
         return cfg
     import sgprep
     from sgprep.sample import write_sample
-    from sgprep.sample.cache import ready, training_set, training_set_path
+    from sgprep.sample.cache import cached, cached_path, ready
 
     beside = Path(sgprep.__file__).resolve().parents[1] / cfg.root
     if beside.is_dir():
         return cfg.model_copy(update={"root": beside})
-    path = training_set_path(dataset, cfg.sample, "sample")
+    path = cached_path(dataset, cfg.sample, "sample")
     if not ready(path):
         console.print(f"{cfg.root} is not here: generating the bundled sample into {path} (first use only)")
-        training_set(dataset, lambda folder: write_sample(dataset, folder, cfg.sample), cfg.sample, "sample")
+        cached(dataset, lambda folder: write_sample(dataset, folder, cfg.sample), cfg.sample, "sample")
     return cfg.model_copy(update={"root": path})
 
 
@@ -471,9 +471,9 @@ def train_minimal(dataset: str = typer.Option("3rscan", "--dataset", "-d", help=
 def _training_set(dataset: str) -> Path:
     """The generated 12-room set train-minimal uses without --root (:mod:`sgprep.sample.cache`)."""
     from sgprep.sample import write_sample
-    from sgprep.sample.cache import TRAINING_SET as c, ready, training_set, training_set_path
+    from sgprep.sample.cache import TRAINING_SET as c, cached, cached_path, ready
 
-    path = training_set_path(dataset)
+    path = cached_path(dataset)
     console.print(f"no --root given: training on a synthetic {dataset} set of {c.rooms} rooms × {1 + c.rescans} scans "
                   f"× {c.frames} frames ({c.validation} rooms held out) in {path} (pass --root DIR for real data)",
                   highlight=False)
@@ -483,7 +483,7 @@ def _training_set(dataset: str) -> Path:
     total = c.rooms * (1 + c.rescans) * c.frames
     with _progress() as bar:
         task = bar.add_task("first use: generating it", total=total)
-        path, _ = training_set(dataset, lambda folder: write_sample(dataset, folder, c, lambda: bar.advance(task)))
+        path, _ = cached(dataset, lambda folder: write_sample(dataset, folder, c, lambda: bar.advance(task)))
     return path
 
 

@@ -31,7 +31,7 @@ def cache_root() -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "sgprep"
 
 
-def training_set_path(dataset: str, cfg: SampleConfig = TRAINING_SET, kind: str = "train-minimal") -> Path:
+def cached_path(dataset: str, cfg: SampleConfig = TRAINING_SET, kind: str = "train-minimal") -> Path:
     """Where the generated set of these parameters lives (a hash of them names it)."""
     key = hashlib.sha256(json.dumps([dataset, cfg.model_dump()], sort_keys=True).encode()).hexdigest()[:12]
     return cache_root() / f"{kind}-{dataset}-{key}"
@@ -42,12 +42,12 @@ def ready(path: Path) -> bool:
     return (path / _DONE).is_file()
 
 
-def training_set(dataset: str, write: Callable[[Path], object], cfg: SampleConfig = TRAINING_SET,
-                 kind: str = "train-minimal") -> tuple[Path, bool]:
+def cached(dataset: str, write: Callable[[Path], object], cfg: SampleConfig = TRAINING_SET,
+           kind: str = "train-minimal") -> tuple[Path, bool]:
     """The generated set's root and whether this call generated it. ``write(folder)`` writes the
     dataset; it runs in a temporary folder renamed into place when complete, so an interrupted or
     concurrent first run never leaves a half-written set behind."""
-    final = training_set_path(dataset, cfg, kind)
+    final = cached_path(dataset, cfg, kind)
     if ready(final):
         return final, False
     final.parent.mkdir(parents=True, exist_ok=True)
