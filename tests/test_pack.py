@@ -90,3 +90,29 @@ def test_packing_again_drops_the_row_groups_of_recomputed_scans(packed):
     assert _rows(out) == before
     _, results = project(cfg)
     assert all(r.get("reused") for r in results)  # the rewritten files still verify
+
+
+def test_feature_folders_of_a_packed_out_still_load(rscan_root, tmp_path):
+    torch = pytest.importorskip("torch")
+    from sgprep.train import features
+    from sgprep.train.data import FrameMapDataset
+
+    cfg = load_config("3rscan", root=str(rscan_root), out=str(tmp_path / "out"))
+    project(cfg)
+    build_graphs(cfg)
+    features.run(cfg)
+    out = tmp_path / "out"
+    folders = out / "3rscan" / "patch_features", out / "3rscan" / "object_view_features"
+
+    def load():
+        items = list(FrameMapDataset(out, "3rscan", "all", folders[0], candidates=3))
+        graphs = load_graphs(out, "3rscan", ShardIndex(out, "3rscan").scans, view_features=folders[1])
+        return items, graphs
+
+    items, graphs = load()
+    assert CliRunner().invoke(app, ["pack", str(out)]).exit_code == 0
+    assert not list(folders[0].glob("part-*.parquet"))  # the user-facing feature folders are packed too
+    packed_items, packed_graphs = load()
+    for a, b in zip(items, packed_items):
+        assert torch.equal(a["patch_features"], b["patch_features"])
+    assert all((graphs[s]["I"] == packed_graphs[s]["I"]).all() for s in graphs)

@@ -56,6 +56,19 @@ def read_scan(out: str | Path, dataset: str, table: str, scan_id: str, columns=N
         pq.ParquetFile(path).read_row_group(group, columns=columns)
 
 
+def read_folder_scan(folder: str | Path, scan_id: str, columns=None) -> pa.Table | None:
+    """One scan's rows from a table folder given by path (e.g. features a user passes): its
+    ``part-<scan>.parquet``, or, when the folder is ``OUT/<dataset>/<table>`` of a packed OUT, its
+    row group there; None when it has neither."""
+    folder = Path(folder)
+    part = folder / f"part-{scan_id}.parquet"
+    if part.is_file():
+        return pq.read_table(part, columns=columns)
+    if not (folder.parent.parent / MANIFEST).is_file():
+        return None
+    return read_scan(folder.parent.parent, folder.parent.name, folder.name, scan_id, columns)
+
+
 def scan_rows(out: str | Path, dataset: str, table: str, scan_id: str) -> int:
     """How many rows one scan has in ``table`` (from the Parquet footer; 0 when it has none)."""
     where = locate(out, dataset, table, scan_id)

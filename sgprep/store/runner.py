@@ -78,6 +78,8 @@ def run_scans(fn: Callable, jobs: list, processes: int, on_scan: Callable[[dict]
     """
     if executor not in EXECUTORS:
         raise ValueError(f"unknown executor '{executor}', use one of {EXECUTORS}")
+    if not jobs:  # a resumed run with every scan kept: start no workers, join no cluster
+        return []
     cores = os.cpu_count() or 1
     if executor == "local" and processes == 1:
         import numba

@@ -27,9 +27,9 @@ from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 
 from sgprep.errors import DataError
+from sgprep.store.layout import read_folder_scan
 from sgprep.train.candidates import negatives, stable_seed
 from sgprep.train.index import ShardIndex
 
@@ -90,10 +90,10 @@ class _Frames:
 
     def _features(self, scan_id: str, frame_idx: np.ndarray, cells: int) -> np.ndarray:
         path = self.features / f"part-{scan_id}.parquet"
-        if not path.is_file():
+        table = read_folder_scan(self.features, scan_id, ["frame_idx", "features"])  # per-scan or packed
+        if table is None:
             raise DataError(path, "is missing", "supply features for every scan: columns scan_id, frame_idx, "
                             "features (list<float32>, patches × dims)")
-        table = pq.read_table(path, columns=["frame_idx", "features"])
         row_of = {int(f): k for k, f in enumerate(table.column("frame_idx").to_numpy())}
         missing = [int(f) for f in frame_idx if int(f) not in row_of]
         if missing:

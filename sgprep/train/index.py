@@ -12,7 +12,7 @@ import pyarrow.parquet as pq
 
 from sgprep.errors import DataError
 from sgprep.graphs.io import read_rows
-from sgprep.store.layout import read_scan, scan_rows
+from sgprep.store.layout import read_folder_scan, read_scan, scan_rows
 
 
 class ShardIndex:
@@ -78,7 +78,7 @@ def load_graphs(out: Path, dataset: str, scan_ids: list[str], resolution: int = 
         nodes = read_rows(out, dataset, "nodes", scan_id)
         graphs[scan_id] = _graph(out, dataset, scan_id, nodes, resolution, frame == "reference")
         if view_features is not None:
-            graphs[scan_id]["I"] = _view_features(Path(view_features) / f"part-{scan_id}.parquet", nodes)
+            graphs[scan_id]["I"] = _view_features(Path(view_features), scan_id, nodes)
     return graphs
 
 
@@ -99,9 +99,11 @@ def _graph(out: Path, dataset: str, scan_id: str, nodes: list[dict], resolution:
             "views": {int(n["node_id"]): views.get(n["node_id"], []) for n in nodes}}
 
 
-def _view_features(path: Path, nodes: list[dict]) -> np.ndarray:
-    if not path.is_file():
-        raise DataError(path, "is missing", "supply view features for every scan (scan_id, object_id, features)")
-    rows = {r["object_id"]: r["features"] for r in pq.read_table(path).to_pylist()}
+def _view_features(folder: Path, scan_id: str, nodes: list[dict]) -> np.ndarray:
+    table = read_folder_scan(folder, scan_id)  # per-scan or packed
+    if table is None:
+        raise DataError(folder / f"part-{scan_id}.parquet", "is missing",
+                        "supply view features for every scan (scan_id, object_id, features)")
+    rows = {r["object_id"]: r["features"] for r in table.to_pylist()}
     dims = len(next(iter(rows.values()))) if rows else 1
     return np.array([rows.get(n["node_id"], [0.0] * dims) for n in nodes], np.float32)
