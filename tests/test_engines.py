@@ -69,10 +69,9 @@ def test_visibility_counts_occluded_pixels():
     pts = np.vstack([quad(0.5, 2.0), quad(2.0, 4.0)])
     faces = np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]], np.int32)
     cam = Camera(np.array([[40, 0, 99.5], [0, 40, 99.5], [0, 0, 1.0]]), 200, 200)
-    tris = raster.screen_triangles(pts, faces, cam.K, np.eye(4), 200, 200)
-    obj = np.array([0, 0, 1, 1])[tris[:, 9].astype(int)]
     for dst in (cam, cam.scaled(100, 100)):
-        seen, cover = raster.visibility(tris, obj, 2, cam, dst)
+        _, _, seen, cover = raster.render(pts, faces, np.array([0, 0, 1, 1], np.int32), cam, np.eye(4),
+                                          visibility=dst, full=False)
         side = dst.fx * 0.5 / 2.0 * 2  # A spans ±0.5 m at 2 m: fx/2 pixels
         assert cover[0] == seen[0] == pytest.approx(side ** 2, rel=0.05)
         assert cover[1] == pytest.approx(4 * cover[0], rel=0.05)

@@ -38,7 +38,7 @@ def test_rules_match_brute_force_with_ties_and_large_ids(rule, seed):
         ids[: h // 2, :] = palette[1]
         ids[h // 2:, :] = palette[-1]
     ids = ids.astype(np.uint16)
-    st = frame_stats(ids, patch_index(h, w, rows, cols), rows * cols, rule)
+    st = frame_stats(ids, rows, cols, rule)
     want, cov = brute(ids, rows, cols, rule)
     np.testing.assert_array_equal(st.labels.reshape(rows, cols), want)
     np.testing.assert_allclose(st.coverage.reshape(rows, cols), cov, rtol=1e-6)
@@ -47,18 +47,18 @@ def test_rules_match_brute_force_with_ties_and_large_ids(rule, seed):
 def test_tie_goes_to_the_smallest_id_and_background_wins_in_vlsg():
     ids = np.zeros((10, 10), np.uint16)
     ids[:, 5:] = 9  # 50 % background, 50 % object 9
-    assert frame_stats(ids, patch_index(10, 10, 1, 1), 1, "vlsg").labels.tolist() == [0]
-    assert frame_stats(ids, patch_index(10, 10, 1, 1), 1, "sgprep").labels.tolist() == [9]
+    assert frame_stats(ids, 1, 1, "vlsg").labels.tolist() == [0]
+    assert frame_stats(ids, 1, 1, "sgprep").labels.tolist() == [9]
     ids[:, :5] = 4  # 4 vs 9 tie → 4
-    assert frame_stats(ids, patch_index(10, 10, 1, 1), 1, "vlsg").labels.tolist() == [4]
+    assert frame_stats(ids, 1, 1, "vlsg").labels.tolist() == [4]
 
 
 def test_threshold_is_strict():
     ids = np.zeros((10, 10), np.uint16)
     ids[:2, :] = 5  # exactly 20 %
-    assert frame_stats(ids, patch_index(10, 10, 1, 1), 1, "sgprep").labels.tolist() == [0]
+    assert frame_stats(ids, 1, 1, "sgprep").labels.tolist() == [0]
     ids[2, 0] = 5
-    assert frame_stats(ids, patch_index(10, 10, 1, 1), 1, "sgprep").labels.tolist() == [5]
+    assert frame_stats(ids, 1, 1, "sgprep").labels.tolist() == [5]
 
 
 def test_patch_index_makes_60px_patches_on_960x540():
@@ -71,7 +71,7 @@ def test_object_stats():
     ids = np.zeros((20, 30), np.uint16)
     ids[2:5, 3:9] = 7
     ids[10, 29] = 300
-    st = frame_stats(ids, patch_index(20, 30, 2, 3), 6)
+    st = frame_stats(ids, 2, 3)
     assert st.object_ids.tolist() == [7, 300]
     assert st.pixels.tolist() == [18, 1]
     assert st.boxes.tolist() == [[3, 2, 9, 5], [29, 10, 30, 11]]

@@ -108,7 +108,7 @@ def test_spans_equal_the_per_pixel_test():
             u, v = np.round(u), np.round(v)  # vertices on pixel centres: edges through centres
         tris = _screen(u, v, [(0, 1, 2)])
         face, _ = raster.zbuffer(tris, 36, 36, parallel=False)
-        area, _ = raster._setup(u[0], v[0], u[1], v[1], u[2], v[2], edges)
+        area, _ = raster._setup(*[raster._snap(c) for c in (u[0], v[0], u[1], v[1], u[2], v[2])], edges)
         y, x = np.mgrid[0:36, 0:36]
         direct = np.ones((36, 36), bool) if area else np.zeros((36, 36), bool)
         for a, b, c, bias in edges:
@@ -166,3 +166,35 @@ def test_guard_band_clipping_keeps_huge_triangles_exact():
     hit = face >= 0
     # 1/z is exact up to its gradient (0.04 per px here) times the snap (1/512 px)
     np.testing.assert_allclose(1 / depth[hit], (v[hit] - 23.5) / (500 * 0.05), atol=1e-4)
+
+
+def test_one_pass_render_equals_the_zbuffer_with_labels():
+    """``render`` (one pass, labels written, visibility alongside) equals ``zbuffer(screen_triangles)``
+    mapped through the labels, also for cameras inside the geometry (near-plane and guard-band clips)."""
+    from conftest import SAMPLE
+    from sgprep.datasets.rscan import RScan
+    from sgprep.products.frame import face_labels
+
+    scan = next(iter(RScan(SAMPLE / "3rscan")))
+    mesh, cam = scan.mesh(), scan.info().color_camera
+    label = face_labels(mesh.instance.astype(np.int64), mesh.faces)
+    order = np.argsort(label, kind="stable")
+    faces, label = np.ascontiguousarray(mesh.faces[order]), label[order].astype(np.int32)
+    rng = np.random.default_rng(3)
+    clipped = 0
+    for frame in list(scan.frames())[::3]:
+        for shift in (0.0, 1.2):  # the shifted camera sits among the objects
+            pose = frame.pose.copy()
+            pose[:3, 3] += rng.normal(0, shift, 3)
+            tris = raster.screen_triangles(mesh.points, faces, cam.K, pose, cam.width, cam.height)
+            clipped += len(tris) - len(np.unique(tris[:, 9]))
+            face, depth = raster.zbuffer(tris, cam.width, cam.height, parallel=False)
+            by_face, iz, _, _ = raster.render(mesh.points, faces, np.arange(len(faces), dtype=np.int32), cam, pose)
+            np.testing.assert_array_equal(by_face, face)
+            np.testing.assert_array_equal(np.divide(1, iz, out=np.zeros(iz.shape), where=iz > 0).astype(np.float32),
+                                          depth)
+            by_label, _, seen, cover = raster.render(mesh.points, faces, label, cam, pose, miss=0,
+                                                     visibility=cam.scaled(cam.width // 4, cam.height // 4))
+            np.testing.assert_array_equal(by_label, np.append(label, 0)[face])  # ties: lower label = lower face
+            assert (seen <= cover).all() and seen.sum() <= (cam.width // 4) * (cam.height // 4)
+    assert clipped > 0  # the clipping path ran

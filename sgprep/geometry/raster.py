@@ -72,14 +72,10 @@ def _clip(poly, m, planes, scratch):
     return m
 
 
-@njit(cache=True, nogil=True)
-def _emit(out, n, f, x0, y0, z0, x1, y1, z1, x2, y2, z2, fx, fy, cx, cy):
-    """Project one clipped camera-space triangle (all z ≥ near) and append it."""
-    out[n, 0], out[n, 1], out[n, 2] = fx * x0 / z0 + cx, fy * y0 / z0 + cy, 1.0 / z0
-    out[n, 3], out[n, 4], out[n, 5] = fx * x1 / z1 + cx, fy * y1 / z1 + cy, 1.0 / z1
-    out[n, 6], out[n, 7], out[n, 8] = fx * x2 / z2 + cx, fy * y2 / z2 + cy, 1.0 / z2
-    out[n, 9] = f
-    return n + 1
+@njit(cache=True, inline="always")
+def _screen(p, fx, fy, cx, cy):
+    """Screen (u, v, 1/z) of camera point ``p`` (z ≥ near)."""
+    return fx * p[0] / p[2] + cx, fy * p[1] / p[2] + cy, 1.0 / p[2]
 
 
 #: Outcode bits of a camera-space vertex: behind the near plane, outside the guard band (must clip),
@@ -119,13 +115,18 @@ def _vertices(points, rot, trans, fx, fy, cx, cy, width, height, near):
 
 
 @njit(cache=True, nogil=True)
+def _clip_planes(fx, fy, cx, cy, width, height, near):
+    """The near plane, then the guard band u ∈ [−G, W + G], v ∈ [−G, H + G], as planes in camera space."""
+    return np.array([[0.0, 0.0, 1.0, -near],
+                     [fx, 0.0, cx + GUARD, 0.0], [-fx, 0.0, width + GUARD - cx, 0.0],
+                     [0.0, fy, cy + GUARD, 0.0], [0.0, -fy, height + GUARD - cy, 0.0]])
+
+
+@njit(cache=True, nogil=True)
 def _project(points, faces, rot, trans, fx, fy, cx, cy, width, height, near):
     """Screen-space triangles: (N, 10) rows ``u0 v0 1/z0 u1 v1 1/z1 u2 v2 1/z2 face``."""
     cam, screen, code = _vertices(points, rot, trans, fx, fy, cx, cy, width, height, near)
-    # near, then the guard band u ∈ [−G, W + G], v ∈ [−G, H + G] written as planes in camera space
-    planes = np.array([[0.0, 0.0, 1.0, -near],
-                       [fx, 0.0, cx + GUARD, 0.0], [-fx, 0.0, width + GUARD - cx, 0.0],
-                       [0.0, fy, cy + GUARD, 0.0], [0.0, -fy, height + GUARD - cy, 0.0]])
+    planes = _clip_planes(fx, fy, cx, cy, width, height, near)
     kind = np.zeros(faces.shape[0], np.int8)  # 0: culled, 1: in the guard band as it is, 2: to clip
     rows = 0
     for f in range(faces.shape[0]):
@@ -151,9 +152,12 @@ def _project(points, faces, rot, trans, fx, fy, cx, cy, width, height, near):
         for j in range(3):
             poly[j, :] = cam[faces[f, j]]
         m = _clip(poly, 3, planes, scratch)
-        for k in range(1, m - 1):
-            n = _emit(out, n, f, poly[0, 0], poly[0, 1], poly[0, 2], poly[k, 0], poly[k, 1], poly[k, 2],
-                      poly[k + 1, 0], poly[k + 1, 1], poly[k + 1, 2], fx, fy, cx, cy)
+        for k in range(1, m - 1):  # a fan over the clipped polygon
+            for j in range(3):
+                out[n, 3 * j], out[n, 3 * j + 1], out[n, 3 * j + 2] = _screen(poly[0 if j == 0 else k + j - 1],
+                                                                                fx, fy, cx, cy)
+            out[n, 9] = f
+            n += 1
     return out[:n]
 
 
@@ -163,16 +167,15 @@ def _snap(u):
     return np.int64(np.floor(u * SUBPIXEL + 0.5))
 
 
-@njit(cache=True, nogil=True)
-def _setup(u0, v0, u1, v1, u2, v2, edges):
-    """Fixed-point edge functions of a triangle, oriented so its inside is positive.
+@njit(cache=True, inline="always")
+def _setup(X0, Y0, X1, Y1, X2, Y2, edges):
+    """Fixed-point edge functions of a triangle with vertices snapped by :func:`_snap`, its inside positive.
 
     Fills ``edges`` (3, 4) int64 rows ``A B C bias`` of E(x, y) = A·x + B·y + C at pixel centre (x, y)
     (integers), each row the edge opposite vertex 0, 1, 2; a pixel is covered when E + bias ≥ 0 for all
     three (bias −1 off the top-left edges). Returns (area, swapped) in 1/SUBPIXEL² px² (area 0: skip);
     ``swapped`` tells the vertex order was reversed (vertices 1 and 2 exchanged).
     """
-    X0, Y0, X1, Y1, X2, Y2 = _snap(u0), _snap(v0), _snap(u1), _snap(v1), _snap(u2), _snap(v2)
     area = (X1 - X0) * (Y2 - Y0) - (Y1 - Y0) * (X2 - X0)
     swapped = area < 0
     if swapped:
@@ -195,27 +198,62 @@ def _setup(u0, v0, u1, v1, u2, v2, edges):
 @njit(cache=True, inline="always")
 def _range(a, b, c, lo, hi):
     """Pixel centres [first, last] between fixed-point coordinates min(a, b, c) and max(a, b, c), within [lo, hi]."""
-    small, big = min(_snap(a), _snap(b), _snap(c)), max(_snap(a), _snap(b), _snap(c))
-    return max(lo, -((-small) >> SHIFT)), min(hi, big >> SHIFT)  # arithmetic shifts: floor division
+    return max(lo, -((-min(a, b, c)) >> SHIFT)), min(hi, max(a, b, c) >> SHIFT)  # arithmetic shifts: floor division
 
 
-@njit(cache=True, nogil=True)
-def _draw(u0, v0, w0, u1, v1, w1, u2, v2, w2, face, row0, row1, width, edges, iz_buf, face_buf,
-          obj, stamp, cover):
-    """Z-buffer one triangle into rows [row0, row1): nearest 1/z wins, coplanar ties the lower face.
+@njit(cache=True, inline="always")
+def _edge_walk(a, b, c, y):
+    """Exact integer walk of one edge's bound on x down the rows, from row ``y``.
 
-    The pixel centres of its bounding box are tested with the edge values stepped along each row by
-    exact integer additions, so every test is the direct per-pixel one: speed never changes a label.
-    1/z comes from its plane through vertex 0's pixel, a function of (triangle, x, y) only, so row
-    bands and the order of drawing cannot change it either.
-    With a non-empty ``stamp`` it also counts, in ``cover[obj]``, the pixels the triangle covers that
-    ``obj`` had not covered yet (the no-occlusion count of :func:`_visibility`).
+    Pixel (x, y) is inside edge E = a·x + b·y + c ≥ 0 (a ≠ 0) iff x ≥ ⌈N/a⌉ (a > 0) or x ≤ −⌈N/|a|⌉
+    (a < 0), with N(y) = −(b·y + c). Returns (q, r, d, qb, rb): q = ⌈N/d⌉ and r = q·d − N ∈ [0, d) for
+    d = |a|, and b = qb·d + rb, so the next row's q follows by additions alone (:func:`_edge_step`).
     """
-    ys, ye = _range(v0, v1, v2, row0, row1 - 1)
-    xs, xe = _range(u0, u1, u2, 0, width - 1)
+    d = abs(a)
+    n = -(b * y + c)
+    q = -((-n) // d)
+    qb = b // d
+    return q, q * d - n, d, qb, b - qb * d
+
+
+@njit(cache=True, inline="always")
+def _edge_step(q, r, d, qb, rb):
+    """The next row's (q, r) of :func:`_edge_walk`: N decreases by b = qb·d + rb."""
+    q -= qb
+    r += rb
+    if r >= d:
+        r -= d
+        q -= 1
+    return q, r
+
+
+@njit(cache=True, inline="always")
+def _rows_of(b, c, ys, ye):
+    """Rows [ys, ye] on the inside b·y + c ≥ 0 of a horizontal edge (b ≠ 0)."""
+    if b > 0:
+        return max(ys, -(c // b)), ye  # y ≥ ⌈−c/b⌉
+    return ys, min(ye, c // -b)  # y ≤ ⌊c/−b⌋
+
+
+@njit(cache=True, inline="always")
+def _fill(X0, Y0, w0, X1, Y1, w1, X2, Y2, w2, value, row0, row1, width, edges, iz_buf, value_buf,
+          obj, stamp, cover):
+    """Z-buffer one triangle, vertices in fixed point (:func:`_snap`) with their 1/z, into rows [row0, row1).
+
+    The nearest 1/z wins, coplanar ties the lower ``value`` (a face index, or a label of faces sorted by
+    label: both pick the same label). Each row's span of covered pixel centres comes from walking the
+    three edges' bounds with exact integer arithmetic (:func:`_edge_walk`), so it holds exactly the
+    pixels the direct per-pixel edge test accepts: speed never changes a label. 1/z comes from its plane
+    through vertex 0's pixel, a function of (triangle, x, y) only, so row bands and the order of drawing
+    cannot change it either.
+    With a non-empty ``stamp`` it also counts, in ``cover[obj]``, the pixels the triangle covers that
+    ``obj`` had not covered yet (the no-occlusion count of the visibility pass).
+    """
+    ys, ye = _range(Y0, Y1, Y2, row0, row1 - 1)
+    xs, xe = _range(X0, X1, X2, 0, width - 1)
     if ys > ye or xs > xe:  # no pixel centre in its box (most triangles of a reduced-size pass)
         return
-    area, swapped = _setup(u0, v0, u1, v1, u2, v2, edges)
+    area, swapped = _setup(X0, Y0, X1, Y1, X2, Y2, edges)
     if area == 0:
         return
     if swapped:
@@ -223,40 +261,59 @@ def _draw(u0, v0, w0, u1, v1, w1, u2, v2, w2, face, row0, row1, width, edges, iz
     inv = 1.0 / area
     a0, a1, a2 = edges[0, 0], edges[1, 0], edges[2, 0]
     b0, b1, b2 = edges[0, 1], edges[1, 1], edges[2, 1]
-    k0, k1, k2 = edges[0, 3], edges[1, 3], edges[2, 3]
     # 1/z is affine in screen space: its plane from the exact edge values at a pixel of the triangle's own
     # (vertex 0's), so it does not depend on where a band clips the triangle
-    xo, yo = _snap(u0) >> SHIFT, _snap(v0) >> SHIFT
+    xo, yo = X0 >> SHIFT, Y0 >> SHIFT
     iz0 = ((a0 * xo + b0 * yo + edges[0, 2]) * w0 + (a1 * xo + b1 * yo + edges[1, 2]) * w1
            + (a2 * xo + b2 * yo + edges[2, 2]) * w2) * inv
     dzx = (a0 * w0 + a1 * w1 + a2 * w2) * inv
     dzy = (b0 * w0 + b1 * w1 + b2 * w2) * inv
-    r0 = a0 * xs + b0 * ys + edges[0, 2] + k0
-    r1 = a1 * xs + b1 * ys + edges[1, 2] + k1
-    r2 = a2 * xs + b2 * ys + edges[2, 2] + k2
+    c0, c1, c2 = edges[0, 2] + edges[0, 3], edges[1, 2] + edges[1, 3], edges[2, 2] + edges[2, 3]
+    # a horizontal edge (a = 0) bounds the rows, the others each row's span
+    if a0 == 0:
+        ys, ye = _rows_of(b0, c0, ys, ye)
+    if a1 == 0:
+        ys, ye = _rows_of(b1, c1, ys, ye)
+    if a2 == 0:
+        ys, ye = _rows_of(b2, c2, ys, ye)
+    q0, s0, d0, qb0, rb0 = _edge_walk(a0 if a0 != 0 else 1, b0, c0, ys)
+    q1, s1, d1, qb1, rb1 = _edge_walk(a1 if a1 != 0 else 1, b1, c1, ys)
+    q2, s2, d2, qb2, rb2 = _edge_walk(a2 if a2 != 0 else 1, b2, c2, ys)
     counting = stamp.shape[0] > 0
     for y in range(ys, ye + 1):
-        e0, e1, e2 = r0, r1, r2
+        lo, hi = xs, xe
+        if a0 > 0:
+            lo = max(lo, q0)
+        elif a0 < 0:
+            hi = min(hi, -q0)
+        if a1 > 0:
+            lo = max(lo, q1)
+        elif a1 < 0:
+            hi = min(hi, -q1)
+        if a2 > 0:
+            lo = max(lo, q2)
+        elif a2 < 0:
+            hi = min(hi, -q2)
         izrow = iz0 + dzy * (y - yo)
-        entered = False
-        for x in range(xs, xe + 1):
-            if (e0 | e1 | e2) >= 0:
-                entered = True
-                if counting and stamp[y, x] != obj:
-                    stamp[y, x] = obj
-                    cover[obj] += 1
-                iz = izrow + dzx * (x - xo)
-                if iz > iz_buf[y, x] or (iz == iz_buf[y, x] and face < face_buf[y, x]):
-                    iz_buf[y, x] = iz
-                    face_buf[y, x] = face
-            elif entered:  # a triangle's pixels in a row are contiguous: past them, the row is done
-                break
-            e0 += a0
-            e1 += a1
-            e2 += a2
-        r0 += b0
-        r1 += b1
-        r2 += b2
+        for x in range(lo, hi + 1):
+            if counting and stamp[y, x] != obj:
+                stamp[y, x] = obj
+                cover[obj] += 1
+            iz = izrow + dzx * (x - xo)
+            if iz > iz_buf[y, x] or (iz == iz_buf[y, x] and value < value_buf[y, x]):
+                iz_buf[y, x] = iz
+                value_buf[y, x] = value
+        q0, s0 = _edge_step(q0, s0, d0, qb0, rb0)
+        q1, s1 = _edge_step(q1, s1, d1, qb1, rb1)
+        q2, s2 = _edge_step(q2, s2, d2, qb2, rb2)
+
+
+@njit(cache=True, nogil=True)
+def _draw(u0, v0, w0, u1, v1, w1, u2, v2, w2, value, row0, row1, width, edges, iz_buf, value_buf,
+          obj, stamp, cover):
+    """:func:`_fill` of a triangle in screen coordinates (px)."""
+    _fill(_snap(u0), _snap(v0), w0, _snap(u1), _snap(v1), w1, _snap(u2), _snap(v2), w2, value, row0, row1,
+          width, edges, iz_buf, value_buf, obj, stamp, cover)
 
 
 @njit(cache=True, nogil=True)
@@ -275,7 +332,7 @@ def _bin_rows(tris, height, bands):
     last = np.empty(tris.shape[0], np.int64)
     counts = np.zeros(bands + 1, np.int64)
     for t in range(tris.shape[0]):
-        ys, ye = _range(tris[t, 1], tris[t, 4], tris[t, 7], 0, height - 1)
+        ys, ye = _range(_snap(tris[t, 1]), _snap(tris[t, 4]), _snap(tris[t, 7]), 0, height - 1)
         # band b holds rows [b·H//B, (b+1)·H//B); the band of row y is ((y+1)·B − 1)//H
         first[t], last[t] = ((ys + 1) * bands - 1) // height, ((ye + 1) * bands - 1) // height
         if ys > ye:  # covers no pixel-centre row
@@ -315,27 +372,62 @@ def _zbuffer(tris, width, height, threads):
 
 
 @njit(cache=True, nogil=True)
-def _visibility(tris, tri_object, n_objects, ax, bx, ay, by, width, height):
-    """Per object: pixels visible (z-buffered) and pixels covered with nothing in front, on a camera
-    whose pixels are an affine map of the triangles' (``u' = ax·u + bx``, ``v' = ay·v + by``).
+def _render(points, faces, values, miss, n_objects, rot, trans, fx, fy, cx, cy, width, height, near, full,
+            ax, bx, ay, by, vis_width, vis_height):
+    """One camera in one pass over the triangles: the full-resolution z-buffer (when ``full``) and the
+    visibility pass on a camera whose pixels are an affine map of the full one's (``u' = ax·u + bx``,
+    ``v' = ay·v + by``; none when ``vis_width`` is 0), sharing the vertex transform, culling and clipping.
 
-    Triangles must come grouped by object, so the no-occlusion count sees each object's pixel once.
+    Triangles are drawn in face order; for visibility, ``values`` must be the faces' labels, sorted, so
+    the no-occlusion count sees each label's pixels once.
     """
-    stamp = np.full((height, width), -1, np.int64)
-    face = np.full((height, width), -1, np.int32)
-    iz_buf = np.zeros((height, width))
-    cover = np.zeros(n_objects, np.int64)
-    seen = np.zeros(n_objects, np.int64)
-    edges = np.empty((3, 4), np.int64)
-    for t in range(tris.shape[0]):
-        _draw(ax * tris[t, 0] + bx, ay * tris[t, 1] + by, tris[t, 2], ax * tris[t, 3] + bx, ay * tris[t, 4] + by,
-              tris[t, 5], ax * tris[t, 6] + bx, ay * tris[t, 7] + by, tris[t, 8], np.int32(t), 0, height, width,
-              edges, iz_buf, face, tri_object[t], stamp, cover)
-    for y in range(height):
-        for x in range(width):
-            if face[y, x] >= 0:
-                seen[tri_object[face[y, x]]] += 1
-    return seen, cover
+    cam, screen, code = _vertices(points, rot, trans, fx, fy, cx, cy, width, height, near)
+    nv = points.shape[0]
+    X, Y, XV, YV = (np.zeros(nv, np.int64), np.zeros(nv, np.int64), np.zeros(nv, np.int64),
+                    np.zeros(nv, np.int64))
+    for i in range(nv):  # fixed point once per vertex, for both cameras
+        if (code[i] & (_NEAR | _GUARD)) == 0:
+            X[i], Y[i] = _snap(screen[i, 0]), _snap(screen[i, 1])
+            XV[i], YV[i] = _snap(ax * screen[i, 0] + bx), _snap(ay * screen[i, 1] + by)
+    planes = _clip_planes(fx, fy, cx, cy, width, height, near)
+    h, w = (height, width) if full else (0, 0)
+    value_buf, iz_buf = np.full((h, w), miss, np.int32), np.zeros((h, w))
+    stamp = np.full((vis_height, vis_width), -1, np.int64)
+    vis_value, vis_iz = np.full((vis_height, vis_width), -1, np.int32), np.zeros((vis_height, vis_width))
+    cover, seen = np.zeros(n_objects, np.int64), np.zeros(n_objects, np.int64)
+    edges, poly, scratch = np.empty((3, 4), np.int64), np.empty((8, 3)), np.empty((8, 3))
+    for f in range(faces.shape[0]):
+        a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
+        ca, cb, cc = code[a], code[b], code[c]
+        if ca & cb & cc:  # all behind the near plane, or all beyond one image border
+            continue
+        value = values[f]
+        if ((ca | cb | cc) & (_NEAR | _GUARD)) == 0:
+            if full:
+                _fill(X[a], Y[a], screen[a, 2], X[b], Y[b], screen[b, 2], X[c], Y[c], screen[c, 2], value,
+                      0, height, width, edges, iz_buf, value_buf, 0, stamp[:0], cover)
+            if vis_width:
+                _fill(XV[a], YV[a], screen[a, 2], XV[b], YV[b], screen[b, 2], XV[c], YV[c], screen[c, 2], value,
+                      0, vis_height, vis_width, edges, vis_iz, vis_value, value, stamp, cover)
+            continue
+        for j in range(3):
+            poly[j, :] = cam[faces[f, j]]
+        m = _clip(poly, 3, planes, scratch)
+        for k in range(1, m - 1):  # a fan over the clipped polygon, as in _project
+            u0, v0, w0 = _screen(poly[0], fx, fy, cx, cy)
+            u1, v1, w1 = _screen(poly[k], fx, fy, cx, cy)
+            u2, v2, w2 = _screen(poly[k + 1], fx, fy, cx, cy)
+            if full:
+                _draw(u0, v0, w0, u1, v1, w1, u2, v2, w2, value, 0, height, width, edges, iz_buf, value_buf,
+                      0, stamp[:0], cover)
+            if vis_width:
+                _draw(ax * u0 + bx, ay * v0 + by, w0, ax * u1 + bx, ay * v1 + by, w1, ax * u2 + bx, ay * v2 + by,
+                      w2, value, 0, vis_height, vis_width, edges, vis_iz, vis_value, value, stamp, cover)
+    for y in range(vis_height):
+        for x in range(vis_width):
+            if vis_value[y, x] >= 0:
+                seen[vis_value[y, x]] += 1
+    return value_buf, iz_buf, seen, cover
 
 
 def screen_triangles(points: np.ndarray, faces: np.ndarray, K: np.ndarray, pose: np.ndarray, width: int,
@@ -366,18 +458,32 @@ def zbuffer(tris: np.ndarray, width: int, height: int, parallel: bool = True) ->
     return face, depth
 
 
-def visibility(tris: np.ndarray, tri_object: np.ndarray, n_objects: int, src, dst) -> tuple[np.ndarray, np.ndarray]:
-    """Occlusion-aware visibility counts on camera ``dst`` from :func:`screen_triangles` made for ``src``.
+def render(points: np.ndarray, faces: np.ndarray, values: np.ndarray, camera, pose: np.ndarray, visibility=None,
+           miss: int = -1, full: bool = True, near: float = NEAR):
+    """Rasterize one camera, and optionally count visibility on a second, in one pass over the triangles.
 
-    ``dst`` is another pinhole at the same pose (e.g. ``src.scaled(...)``): pixels map affinely,
-    ``u_dst = fx_dst (u_src − cx_src)/fx_src + cx_dst``, which is exact. ``dst``'s view must lie
-    within ``src``'s (triangles culled for ``src`` are gone).
+    The full-resolution map equals ``zbuffer(screen_triangles(...))`` with each face index replaced by
+    its value (tested); ``visibility`` is another pinhole at the same pose whose view lies within
+    ``camera``'s (e.g. ``camera.scaled(...)``): its pixels map affinely,
+    ``u_vis = fx_vis (u − cx)/fx + cx_vis``, which is exact.
 
     Args:
-        tri_object: (N,) int64 object of each triangle row; rows must be grouped by object.
+        points: (V, 3) float64 world vertices.  faces: (F, 3) int32.  pose: (4, 4) camera-to-world.
+        values: (F,) int32 ≥ 0 written for each face; ties between coplanar faces go to the lower value.
+            With ``visibility``, they are the faces' labels in ascending order (faces grouped by label).
+        miss: the value of pixels no triangle covers.  full: False skips the full-resolution map.
     Returns:
-        (seen, cover): (n_objects,) pixels visible, and pixels covered if nothing were in front.
+        values (H, W) int32, inverse depth 1/z (H, W) float64 in 1/m (0 = miss), and per label
+        ``(seen, cover)``: (L,) int64 pixels visible, and pixels covered were nothing in front, on
+        ``visibility`` (L = max value + 1; empty without ``visibility``).
     """
-    ax, ay = dst.fx / src.fx, dst.fy / src.fy
-    return _visibility(tris, tri_object, n_objects, ax, dst.cx - ax * src.cx, ay, dst.cy - ay * src.cy,
-                       dst.width, dst.height)
+    if visibility is None:
+        n, ax, bx, ay, by, vw, vh = 0, 1.0, 0.0, 1.0, 0.0, 0, 0
+    else:
+        n = int(values.max(initial=-1)) + 1
+        ax, ay = visibility.fx / camera.fx, visibility.fy / camera.fy
+        bx, by, vw, vh = visibility.cx - ax * camera.cx, visibility.cy - ay * camera.cy, visibility.width, \
+            visibility.height
+    return _render(points, faces, values, miss, n, np.ascontiguousarray(pose[:3, :3]),
+                   np.ascontiguousarray(pose[:3, 3]), camera.fx, camera.fy, camera.cx, camera.cy, camera.width,
+                   camera.height, near, full, ax, bx, ay, by, vw, vh)

@@ -9,16 +9,24 @@ from sgprep.errors import DataError
 from sgprep.geometry.camera import Camera
 
 
-def depth_qa(frame: Frame, rendered: np.ndarray, color_cam: Camera, depth_cam: Camera,
-             tolerance: float) -> tuple | None:
+def depth_pixels(color_cam: Camera, depth_cam: Camera) -> np.ndarray:
+    """(Hd, Wd) int64: the flat index of the colour pixel centre nearest each depth pixel's (−1 outside
+    the colour image). The cameras share the pose, so the map is fixed per scan and exact on surfaces,
+    approximate only on depth edges (≤ 0.5 colour px away)."""
+    v, u = np.mgrid[0:depth_cam.height, 0:depth_cam.width]
+    uc = np.rint(color_cam.fx * (u - depth_cam.cx) / depth_cam.fx + color_cam.cx).astype(np.int64)
+    vc = np.rint(color_cam.fy * (v - depth_cam.cy) / depth_cam.fy + color_cam.cy).astype(np.int64)
+    inside = (uc >= 0) & (uc < color_cam.width) & (vc >= 0) & (vc < color_cam.height)
+    return np.where(inside, vc * color_cam.width + uc, -1)
+
+
+def depth_qa(frame: Frame, rendered: np.ndarray, depth_cam: Camera, tolerance: float) -> tuple | None:
     """(valid fraction, agreement within ``tolerance`` metres, median |error| in metres) of rendered
     vs sensor depth; None when the depth image cannot be read or is not ``depth_cam``'s size.
 
     Args:
-        rendered: (H, W) float32 camera-z depth in metres on ``color_cam`` (0 = no surface).
-
-    The rendered depth at each depth pixel is the full-resolution render's at the nearest colour
-    pixel centre (≤ 0.5 colour px away: exact on surfaces, approximate only on depth edges).
+        rendered: (Hd, Wd) float32 rendered camera-z depth in metres at the depth pixels
+            (:func:`depth_pixels`; 0 = no surface or outside the colour image).
     """
     try:
         sensor = frame.depth_m()
@@ -26,14 +34,8 @@ def depth_qa(frame: Frame, rendered: np.ndarray, color_cam: Camera, depth_cam: C
         return None
     if sensor.shape != (depth_cam.height, depth_cam.width):
         return None
-    v, u = np.mgrid[0:depth_cam.height, 0:depth_cam.width]
-    uc = np.rint(color_cam.fx * (u - depth_cam.cx) / depth_cam.fx + color_cam.cx).astype(np.int64)
-    vc = np.rint(color_cam.fy * (v - depth_cam.cy) / depth_cam.fy + color_cam.cy).astype(np.int64)
-    inside = (uc >= 0) & (uc < color_cam.width) & (vc >= 0) & (vc < color_cam.height)
-    at = np.zeros(sensor.shape, np.float32)
-    at[inside] = rendered[vc[inside], uc[inside]]
-    valid = (sensor > 0) & (at > 0)
+    valid = (sensor > 0) & (rendered > 0)
     if not valid.any():
         return 0.0, None, None
-    err = np.abs(at[valid] - sensor[valid])
+    err = np.abs(rendered[valid] - sensor[valid])
     return float(valid.mean()), float((err < tolerance).mean()), float(np.median(err))

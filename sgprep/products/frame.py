@@ -16,8 +16,8 @@ from sgprep.geometry.camera import Camera
 from sgprep.geometry import raster
 from sgprep.geometry.engines import make_engine
 from sgprep.io.images import encode_png
-from sgprep.products.depth_qa import depth_qa
-from sgprep.products.patches import FrameStats, frame_stats, patch_index
+from sgprep.products.depth_qa import depth_pixels, depth_qa
+from sgprep.products.patches import FrameStats, frame_stats
 
 MAX_ID = 65535  # ids are uint16 in the shards, as in the 3RScan PLY
 
@@ -65,32 +65,35 @@ class FrameProducts:
 class FrameProjector:
     """One scan's mesh and cameras, ready to turn a frame into its :class:`FrameProducts`; thread-safe.
 
-    Each frame is projected once by the z-buffer's projection step, which also feeds the visibility
-    pass; ``engine: embree`` only changes who renders the full-resolution id and depth maps.
+    Each frame is rasterized in one pass over the triangles that writes labels, not face ids (a face's
+    label is all any product needs) and counts the occlusion-aware visibility on the reduced camera;
+    ``engine: embree`` only changes who renders the full-resolution map and depth.
     """
 
-    def __init__(self, scan: Scan, p: ProjectConfig, threads: int):
+    def __init__(self, scan: Scan, p: ProjectConfig):
         self.p = p
         mesh = scan.mesh()
         instance = mesh.instance.astype(np.int64)
         if instance.max(initial=0) > MAX_ID:
             raise DataError(scan.folder, f"has instance ids above {MAX_ID}", "such ids do not fit the uint16 shards")
-        # Triangles grouped by object (stable), so the visibility pass counts each object's pixels once.
-        labels = face_labels(instance, mesh.faces)
-        order = np.argsort(labels, kind="stable")
-        self.points, self.faces, self.tri_label = mesh.points, np.ascontiguousarray(mesh.faces[order]), labels[order]
-        self.lut = np.append(self.tri_label, 0).astype(np.uint16)  # face −1 (a miss) reads 0
-        self.n_ids = int(instance.max(initial=0)) + 1
+        # Triangles grouped by label (stable), so the visibility pass counts each object's pixels once.
+        # Labels are compact: label k is instance id ids[k], and ids[0] = 0 (unannotated, or no surface).
+        self.ids, label = np.unique(np.append(0, face_labels(instance, mesh.faces)), return_inverse=True)
+        label = label[1:].astype(np.int32)
+        order = np.argsort(label, kind="stable")
+        self.points, self.faces, self.labels = mesh.points, np.ascontiguousarray(mesh.faces[order]), label[order]
+        self.ids = self.ids.astype(np.uint16)
         self.mesh_ids = set(np.unique(mesh.instance).tolist()) - {0}
         self.stored_cam, self.depth_cam = scan.cameras()
         self.color_cam = self.stored_cam if p.resolution is None else self.stored_cam.scaled(*p.resolution)
         self.vis_cam = self.color_cam.scaled(max(1, round(self.color_cam.width * p.visibility_scale)),
                                              max(1, round(self.color_cam.height * p.visibility_scale)))
-        self.embree = make_engine("embree", self.points, self.faces) if p.engine == "embree" else None
-        rows, cols = p.patch_grid
-        self.patch = patch_index(self.color_cam.height, self.color_cam.width, rows, cols)
-        self.area = np.bincount(self.patch.ravel(), minlength=rows * cols)
-        self.parallel_kernels = threads == 1  # frames in threads: each frame single-threaded
+        self.depth_at = depth_pixels(self.color_cam, self.depth_cam)
+        if p.engine == "embree":
+            self.embree = make_engine("embree", self.points, self.faces)
+            self.face_label = np.append(self.labels, 0)  # face −1 (a miss) reads label 0
+        else:
+            self.embree = None
 
     def __call__(self, frame: Frame) -> FrameProducts | str:
         """The frame's products, or the reason it is skipped (:mod:`sgprep.datasets.frames`): a frame
@@ -99,15 +102,22 @@ class FrameProjector:
         fault = frame.pose_problem or colour_fault(frame, self.stored_cam)
         if fault:
             return fault
-        tris = raster.screen_triangles(self.points, self.faces, cam.K, frame.pose, cam.width, cam.height)
-        face, depth = self.embree.render(cam, frame.pose) if self.embree else \
-            raster.zbuffer(tris, cam.width, cam.height, parallel=self.parallel_kernels)
-        ids = self.lut[face]
-        stats = frame_stats(ids, self.patch, len(self.area), p.patch_rule, p.patch_threshold, self.area)
-        seen, cover = raster.visibility(tris, self.tri_label[tris[:, 9].astype(np.int64)], self.n_ids, cam,
-                                        self.vis_cam)
-        oid = stats.object_ids.astype(np.int64)
+        label, iz, seen, cover = raster.render(self.points, self.faces, self.labels, cam, frame.pose,
+                                               visibility=self.vis_cam, miss=0, full=self.embree is None)
+        inside = self.depth_at >= 0
+        at = self.depth_at.clip(0)
+        if self.embree:
+            face, depth = self.embree.render(cam, frame.pose)
+            label = self.face_label[face]
+            rendered = np.where(inside, depth.ravel()[at], 0).astype(np.float32)
+        else:
+            iz_at = np.where(inside, iz.ravel()[at], 0.0)
+            rendered = np.divide(1.0, iz_at, out=np.zeros(iz_at.shape, np.float32), where=iz_at > 0,
+                                 casting="unsafe")
+        stats = frame_stats(label, *p.patch_grid, p.patch_rule, p.patch_threshold, values=self.ids)
+        oid = np.searchsorted(self.ids, stats.object_ids)
         with np.errstate(invalid="ignore", divide="ignore"):
             visibility = np.where(cover[oid] > 0, seen[oid] / cover[oid], np.nan).astype(np.float32)
-        return FrameProducts(stats, visibility, depth_qa(frame, depth, cam, self.depth_cam, p.depth_tolerance_m),
-                             float(np.count_nonzero(ids)) / ids.size, encode_png(ids) if p.save_id_maps else None)
+        labelled = float(stats.pixels.sum()) / label.size
+        return FrameProducts(stats, visibility, depth_qa(frame, rendered, self.depth_cam, p.depth_tolerance_m),
+                             labelled, encode_png(self.ids[label]) if p.save_id_maps else None)

@@ -54,7 +54,7 @@ def project_scan(job: ScanJob, on_frame: Callable[[], None] | None = None, threa
 def _project(job: ScanJob, report: dict, on_frame, threads: int) -> dict:
     cfg = job.cfg
     scan = open_dataset(cfg.dataset, cfg.root).scan(job.scan_id)
-    projector = FrameProjector(scan, cfg.project, threads)
+    projector = FrameProjector(scan, cfg.project)
     rows = FrameRows()
     skipped: dict[str, list] = defaultdict(list)
     todo = [frame for frame in scan.frames() if frame.index % cfg.project.frame_step == 0]
