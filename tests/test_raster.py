@@ -101,14 +101,13 @@ def test_random_convex_closed_meshes_cover_each_pixel_once_per_surface(seed):
 
 def test_spans_equal_the_per_pixel_test():
     rng = np.random.default_rng(7)
-    edges = np.empty((3, 4), np.int64)
     for _ in range(200):
         u, v = rng.uniform(-5, 40, 3), rng.uniform(-5, 40, 3)
         if rng.random() < 0.3:
             u, v = np.round(u), np.round(v)  # vertices on pixel centres: edges through centres
         tris = _screen(u, v, [(0, 1, 2)])
         face, _ = raster.zbuffer(tris, 36, 36, parallel=False)
-        area, _ = raster._setup(*[raster._snap(c) for c in (u[0], v[0], u[1], v[1], u[2], v[2])], edges)
+        area, _, edges = raster._setup(*[raster._snap(c) for c in (u[0], v[0], u[1], v[1], u[2], v[2])])
         y, x = np.mgrid[0:36, 0:36]
         direct = np.ones((36, 36), bool) if area else np.zeros((36, 36), bool)
         for a, b, c, bias in edges:

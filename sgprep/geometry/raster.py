@@ -29,6 +29,7 @@ NEAR = 0.01  # metres; geometry closer to the camera than this is clipped
 SHIFT = 8
 SUBPIXEL = 1 << SHIFT  # vertices snap to 1/SUBPIXEL px
 GUARD = float(2 ** 20)  # px beyond the image edges a screen vertex may lie; farther, triangles are clipped
+NARROW = 8  # px: narrower bounding boxes test every centre; wider ones walk their edges (both exact)
 
 
 @njit(cache=True, inline="always")
@@ -168,31 +169,28 @@ def _snap(u):
 
 
 @njit(cache=True, inline="always")
-def _setup(X0, Y0, X1, Y1, X2, Y2, edges):
+def _edge(ax, ay, bx, by):
+    """(A, B, C, bias) of the edge a → b: E(x, y) = A·x + B·y + C at pixel centre (x, y) (integers) is
+    positive on its left; ``bias`` is −1 off top-left edges, whose centres belong to the neighbour."""
+    dx, dy = bx - ax, by - ay
+    # E(p) = dx·(py − ay) − dy·(px − ax) with p = SUBPIXEL·(x, y)
+    return -dy * SUBPIXEL, dx * SUBPIXEL, dy * ax - dx * ay, 0 if (dy < 0 or (dy == 0 and dx > 0)) else -1
+
+
+@njit(cache=True, inline="always")
+def _setup(X0, Y0, X1, Y1, X2, Y2):
     """Fixed-point edge functions of a triangle with vertices snapped by :func:`_snap`, its inside positive.
 
-    Fills ``edges`` (3, 4) int64 rows ``A B C bias`` of E(x, y) = A·x + B·y + C at pixel centre (x, y)
-    (integers), each row the edge opposite vertex 0, 1, 2; a pixel is covered when E + bias ≥ 0 for all
-    three (bias −1 off the top-left edges). Returns (area, swapped) in 1/SUBPIXEL² px² (area 0: skip);
-    ``swapped`` tells the vertex order was reversed (vertices 1 and 2 exchanged).
+    Returns (area, swapped, edges): area in 1/SUBPIXEL² px² (0: skip); ``swapped`` tells vertices 1 and 2
+    were exchanged to make the order positive; ``edges`` the :func:`_edge` of the edges opposite vertex
+    0, 1, 2. A pixel is covered when E + bias ≥ 0 for all three.
     """
     area = (X1 - X0) * (Y2 - Y0) - (Y1 - Y0) * (X2 - X0)
     swapped = area < 0
     if swapped:
         X1, Y1, X2, Y2 = X2, Y2, X1, Y1
         area = -area
-    for i in range(3):  # edge i runs between the two vertices other than i, in positive order
-        if i == 0:
-            ax, ay, bx, by = X1, Y1, X2, Y2
-        elif i == 1:
-            ax, ay, bx, by = X2, Y2, X0, Y0
-        else:
-            ax, ay, bx, by = X0, Y0, X1, Y1
-        dx, dy = bx - ax, by - ay
-        # E(p) = dx·(py − ay) − dy·(px − ax) with p = SUBPIXEL·(x, y)
-        edges[i, 0], edges[i, 1], edges[i, 2] = -dy * SUBPIXEL, dx * SUBPIXEL, dy * ax - dx * ay
-        edges[i, 3] = 0 if (dy < 0 or (dy == 0 and dx > 0)) else -1  # top-left edges keep their pixels
-    return area, swapped
+    return area, swapped, (_edge(X1, Y1, X2, Y2), _edge(X2, Y2, X0, Y0), _edge(X0, Y0, X1, Y1))
 
 
 @njit(cache=True, inline="always")
@@ -235,104 +233,126 @@ def _rows_of(b, c, ys, ye):
     return ys, min(ye, c // -b)  # y ≤ ⌊c/−b⌋
 
 
-@njit(cache=True, inline="always")
-def _fill(X0, Y0, w0, X1, Y1, w1, X2, Y2, w2, value, row0, row1, width, edges, iz_buf, value_buf,
-          obj, stamp, cover):
-    """Z-buffer one triangle, vertices in fixed point (:func:`_snap`) with their 1/z, into rows [row0, row1).
+@njit(cache=True, nogil=True)
+def _fixed(tris, ax, bx, ay, by):
+    """:func:`_project` rows → vertices in fixed point on the camera ``u' = ax·u + bx``, ``v' = ay·v + by``:
+    (N, 6) int64 ``X0 Y0 X1 Y1 X2 Y2`` and (N, 3) float64 1/z."""
+    n = tris.shape[0]
+    xy, iz = np.empty((n, 6), np.int64), np.empty((n, 3))
+    for t in range(n):
+        for j in range(3):
+            xy[t, 2 * j] = _snap(ax * tris[t, 3 * j] + bx)
+            xy[t, 2 * j + 1] = _snap(ay * tris[t, 3 * j + 1] + by)
+            iz[t, j] = tris[t, 3 * j + 2]
+    return xy, iz
 
-    The nearest 1/z wins, coplanar ties the lower ``value`` (a face index, or a label of faces sorted by
-    label: both pick the same label). Each row's span of covered pixel centres comes from walking the
-    three edges' bounds with exact integer arithmetic (:func:`_edge_walk`), so it holds exactly the
-    pixels the direct per-pixel edge test accepts: speed never changes a label. 1/z comes from its plane
-    through vertex 0's pixel, a function of (triangle, x, y) only, so row bands and the order of drawing
-    cannot change it either.
-    With a non-empty ``stamp`` it also counts, in ``cover[obj]``, the pixels the triangle covers that
-    ``obj`` had not covered yet (the no-occlusion count of the visibility pass).
+
+@njit(cache=True, nogil=True)
+def _pass(xy, iz, values, order, row0, row1, width, iz_buf, value_buf, stamp, cover):
+    """Z-buffer triangles ``order`` of (:func:`_fixed`) ``xy``, ``iz`` into rows [row0, row1), in that order.
+
+    The nearest 1/z wins, coplanar ties the lower ``values[t]`` (a face index, or a label of faces sorted
+    by label: both pick the same label). Narrow triangles test each pixel centre of their box, stepping
+    the edge values by exact integer additions; wider ones take each row's span from walking the edges'
+    bounds exactly (:func:`_edge_walk`): both hold exactly the centres the direct per-pixel edge test
+    accepts, so speed never changes a label. 1/z comes from the triangle's plane through vertex 0's
+    pixel, a function of (triangle, x, y) only, so row bands and the order of drawing cannot change it.
+    With a non-empty ``stamp`` it also counts, in ``cover[value]``, the pixels each triangle covers that
+    its value had not covered yet (the no-occlusion count of the visibility pass).
+
+    One call per pass, the pixel loops written out here: a helper taking the buffers, called per
+    triangle, spent a third of the time counting array references.
     """
-    ys, ye = _range(Y0, Y1, Y2, row0, row1 - 1)
-    xs, xe = _range(X0, X1, X2, 0, width - 1)
-    if ys > ye or xs > xe:  # no pixel centre in its box (most triangles of a reduced-size pass)
-        return
-    area, swapped = _setup(X0, Y0, X1, Y1, X2, Y2, edges)
-    if area == 0:
-        return
-    if swapped:
-        w1, w2 = w2, w1
-    inv = 1.0 / area
-    a0, a1, a2 = edges[0, 0], edges[1, 0], edges[2, 0]
-    b0, b1, b2 = edges[0, 1], edges[1, 1], edges[2, 1]
-    # 1/z is affine in screen space: its plane from the exact edge values at a pixel of the triangle's own
-    # (vertex 0's), so it does not depend on where a band clips the triangle
-    xo, yo = X0 >> SHIFT, Y0 >> SHIFT
-    iz0 = ((a0 * xo + b0 * yo + edges[0, 2]) * w0 + (a1 * xo + b1 * yo + edges[1, 2]) * w1
-           + (a2 * xo + b2 * yo + edges[2, 2]) * w2) * inv
-    dzx = (a0 * w0 + a1 * w1 + a2 * w2) * inv
-    dzy = (b0 * w0 + b1 * w1 + b2 * w2) * inv
-    c0, c1, c2 = edges[0, 2] + edges[0, 3], edges[1, 2] + edges[1, 3], edges[2, 2] + edges[2, 3]
-    # a horizontal edge (a = 0) bounds the rows, the others each row's span
-    if a0 == 0:
-        ys, ye = _rows_of(b0, c0, ys, ye)
-    if a1 == 0:
-        ys, ye = _rows_of(b1, c1, ys, ye)
-    if a2 == 0:
-        ys, ye = _rows_of(b2, c2, ys, ye)
-    q0, s0, d0, qb0, rb0 = _edge_walk(a0 if a0 != 0 else 1, b0, c0, ys)
-    q1, s1, d1, qb1, rb1 = _edge_walk(a1 if a1 != 0 else 1, b1, c1, ys)
-    q2, s2, d2, qb2, rb2 = _edge_walk(a2 if a2 != 0 else 1, b2, c2, ys)
     counting = stamp.shape[0] > 0
-    for y in range(ys, ye + 1):
-        lo, hi = xs, xe
-        if a0 > 0:
-            lo = max(lo, q0)
-        elif a0 < 0:
-            hi = min(hi, -q0)
-        if a1 > 0:
-            lo = max(lo, q1)
-        elif a1 < 0:
-            hi = min(hi, -q1)
-        if a2 > 0:
-            lo = max(lo, q2)
-        elif a2 < 0:
-            hi = min(hi, -q2)
-        izrow = iz0 + dzy * (y - yo)
-        for x in range(lo, hi + 1):
-            if counting and stamp[y, x] != obj:
-                stamp[y, x] = obj
-                cover[obj] += 1
-            iz = izrow + dzx * (x - xo)
-            if iz > iz_buf[y, x] or (iz == iz_buf[y, x] and value < value_buf[y, x]):
-                iz_buf[y, x] = iz
-                value_buf[y, x] = value
-        q0, s0 = _edge_step(q0, s0, d0, qb0, rb0)
-        q1, s1 = _edge_step(q1, s1, d1, qb1, rb1)
-        q2, s2 = _edge_step(q2, s2, d2, qb2, rb2)
-
-
-@njit(cache=True, nogil=True)
-def _draw(u0, v0, w0, u1, v1, w1, u2, v2, w2, value, row0, row1, width, edges, iz_buf, value_buf,
-          obj, stamp, cover):
-    """:func:`_fill` of a triangle in screen coordinates (px)."""
-    _fill(_snap(u0), _snap(v0), w0, _snap(u1), _snap(v1), w1, _snap(u2), _snap(v2), w2, value, row0, row1,
-          width, edges, iz_buf, value_buf, obj, stamp, cover)
-
-
-@njit(cache=True, nogil=True)
-def _raster_band(tris, order, row0, row1, width, face_out, iz_out):
-    edges = np.empty((3, 4), np.int64)
-    none, nothing = np.empty((0, 0), np.int64), np.empty(0, np.int64)
     for t in order:
-        _draw(tris[t, 0], tris[t, 1], tris[t, 2], tris[t, 3], tris[t, 4], tris[t, 5], tris[t, 6], tris[t, 7],
-              tris[t, 8], np.int32(tris[t, 9]), row0, row1, width, edges, iz_out, face_out, 0, none, nothing)
+        X0, Y0, X1, Y1, X2, Y2 = xy[t, 0], xy[t, 1], xy[t, 2], xy[t, 3], xy[t, 4], xy[t, 5]
+        ys, ye = _range(Y0, Y1, Y2, row0, row1 - 1)
+        xs, xe = _range(X0, X1, X2, 0, width - 1)
+        if ys > ye or xs > xe:  # no pixel centre in its box (most triangles of a reduced-size pass)
+            continue
+        area, swapped, edges = _setup(X0, Y0, X1, Y1, X2, Y2)
+        if area == 0:
+            continue
+        (a0, b0, c0, k0), (a1, b1, c1, k1), (a2, b2, c2, k2) = edges
+        w0, w1, w2 = iz[t, 0], iz[t, 1], iz[t, 2]
+        if swapped:
+            w1, w2 = w2, w1
+        value = values[t]
+        inv = 1.0 / area
+        # 1/z is affine in screen space: its plane from the exact edge values at a pixel of the triangle's
+        # own (vertex 0's), so it does not depend on where a band clips the triangle
+        xo, yo = X0 >> SHIFT, Y0 >> SHIFT
+        iz0 = ((a0 * xo + b0 * yo + c0) * w0 + (a1 * xo + b1 * yo + c1) * w1 + (a2 * xo + b2 * yo + c2) * w2) * inv
+        dzx = (a0 * w0 + a1 * w1 + a2 * w2) * inv
+        dzy = (b0 * w0 + b1 * w1 + b2 * w2) * inv
+        c0, c1, c2 = c0 + k0, c1 + k1, c2 + k2
+        if xe - xs < NARROW:  # a few columns: test each centre, stepping the edge values (no divisions)
+            r0, r1, r2 = a0 * xs + b0 * ys + c0, a1 * xs + b1 * ys + c1, a2 * xs + b2 * ys + c2
+            for y in range(ys, ye + 1):
+                e0, e1, e2 = r0, r1, r2
+                izrow = iz0 + dzy * (y - yo)
+                for x in range(xs, xe + 1):
+                    if (e0 | e1 | e2) >= 0:
+                        if counting and stamp[y, x] != value:
+                            stamp[y, x] = value
+                            cover[value] += 1
+                        z = izrow + dzx * (x - xo)
+                        if z > iz_buf[y, x] or (z == iz_buf[y, x] and value < value_buf[y, x]):
+                            iz_buf[y, x] = z
+                            value_buf[y, x] = value
+                    e0 += a0
+                    e1 += a1
+                    e2 += a2
+                r0 += b0
+                r1 += b1
+                r2 += b2
+            continue
+        # a horizontal edge (a = 0) bounds the rows, the others each row's span
+        if a0 == 0:
+            ys, ye = _rows_of(b0, c0, ys, ye)
+        if a1 == 0:
+            ys, ye = _rows_of(b1, c1, ys, ye)
+        if a2 == 0:
+            ys, ye = _rows_of(b2, c2, ys, ye)
+        q0, s0, d0, qb0, rb0 = _edge_walk(a0 if a0 != 0 else 1, b0, c0, ys)
+        q1, s1, d1, qb1, rb1 = _edge_walk(a1 if a1 != 0 else 1, b1, c1, ys)
+        q2, s2, d2, qb2, rb2 = _edge_walk(a2 if a2 != 0 else 1, b2, c2, ys)
+        for y in range(ys, ye + 1):
+            lo, hi = xs, xe
+            if a0 > 0:
+                lo = max(lo, q0)
+            elif a0 < 0:
+                hi = min(hi, -q0)
+            if a1 > 0:
+                lo = max(lo, q1)
+            elif a1 < 0:
+                hi = min(hi, -q1)
+            if a2 > 0:
+                lo = max(lo, q2)
+            elif a2 < 0:
+                hi = min(hi, -q2)
+            izrow = iz0 + dzy * (y - yo)
+            for x in range(lo, hi + 1):
+                if counting and stamp[y, x] != value:
+                    stamp[y, x] = value
+                    cover[value] += 1
+                z = izrow + dzx * (x - xo)
+                if z > iz_buf[y, x] or (z == iz_buf[y, x] and value < value_buf[y, x]):
+                    iz_buf[y, x] = z
+                    value_buf[y, x] = value
+            q0, s0 = _edge_step(q0, s0, d0, qb0, rb0)
+            q1, s1 = _edge_step(q1, s1, d1, qb1, rb1)
+            q2, s2 = _edge_step(q2, s2, d2, qb2, rb2)
 
 
 @njit(cache=True, nogil=True)
-def _bin_rows(tris, height, bands):
+def _bin_rows(xy, height, bands):
     """CSR lists of the triangles overlapping each band of rows (triangle order kept)."""
-    first = np.empty(tris.shape[0], np.int64)
-    last = np.empty(tris.shape[0], np.int64)
+    first = np.empty(xy.shape[0], np.int64)
+    last = np.empty(xy.shape[0], np.int64)
     counts = np.zeros(bands + 1, np.int64)
-    for t in range(tris.shape[0]):
-        ys, ye = _range(_snap(tris[t, 1]), _snap(tris[t, 4]), _snap(tris[t, 7]), 0, height - 1)
+    for t in range(xy.shape[0]):
+        ys, ye = _range(xy[t, 1], xy[t, 3], xy[t, 5], 0, height - 1)
         # band b holds rows [b·H//B, (b+1)·H//B); the band of row y is ((y+1)·B − 1)//H
         first[t], last[t] = ((ys + 1) * bands - 1) // height, ((ye + 1) * bands - 1) // height
         if ys > ye:  # covers no pixel-centre row
@@ -342,7 +362,7 @@ def _bin_rows(tris, height, bands):
     offsets = np.cumsum(counts)
     items = np.empty(offsets[-1], np.int64)
     fill = offsets[:-1].copy()
-    for t in range(tris.shape[0]):
+    for t in range(xy.shape[0]):
         for b in range(first[t], last[t] + 1):
             items[fill[b]] = t
             fill[b] += 1
@@ -351,82 +371,56 @@ def _bin_rows(tris, height, bands):
 
 @njit(cache=True, nogil=True)
 def _zbuffer_serial(tris, width, height):
-    face = np.full((height, width), -1, np.int32)
-    iz = np.zeros((height, width))
-    _raster_band(tris, np.arange(tris.shape[0]), 0, height, width, face, iz)
-    return face, iz
+    xy, iz = _fixed(tris, 1.0, 0.0, 1.0, 0.0)
+    face, iz_buf = np.full((height, width), -1, np.int32), np.zeros((height, width))
+    _pass(xy, iz, tris[:, 9].astype(np.int32), np.arange(tris.shape[0]), 0, height, width, iz_buf, face,
+          np.empty((0, 0), np.int32), np.empty(0, np.int64))
+    return face, iz_buf
 
 
 @njit(cache=True, parallel=True)
 def _zbuffer(tris, width, height, threads):
-    face = np.full((height, width), -1, np.int32)
-    iz = np.zeros((height, width))
+    xy, iz = _fixed(tris, 1.0, 0.0, 1.0, 0.0)
+    values = tris[:, 9].astype(np.int32)
+    face, iz_buf = np.full((height, width), -1, np.int32), np.zeros((height, width))
     # Thin bands dealt round-robin: floors and ceilings cost differently, so contiguous halves would not balance.
     bands = 8 * threads
-    offsets, items = _bin_rows(tris, height, bands)
+    offsets, items = _bin_rows(xy, height, bands)
     for t in prange(threads):
         for b in range(t, bands, threads):
-            _raster_band(tris, items[offsets[b]:offsets[b + 1]], b * height // bands, (b + 1) * height // bands,
-                         width, face, iz)
-    return face, iz
+            _pass(xy, iz, values, items[offsets[b]:offsets[b + 1]], b * height // bands, (b + 1) * height // bands,
+                  width, iz_buf, face, np.empty((0, 0), np.int32), np.empty(0, np.int64))
+    return face, iz_buf
 
 
 @njit(cache=True, nogil=True)
 def _render(points, faces, values, miss, n_objects, rot, trans, fx, fy, cx, cy, width, height, near, full,
             ax, bx, ay, by, vis_width, vis_height):
-    """One camera in one pass over the triangles: the full-resolution z-buffer (when ``full``) and the
-    visibility pass on a camera whose pixels are an affine map of the full one's (``u' = ax·u + bx``,
-    ``v' = ay·v + by``; none when ``vis_width`` is 0), sharing the vertex transform, culling and clipping.
+    """One camera: the full-resolution z-buffer (when ``full``) and the visibility pass on a camera whose
+    pixels are an affine map of the full one's (``u' = ax·u + bx``, ``v' = ay·v + by``; none when
+    ``vis_width`` is 0), from one projection, culling and clipping of the triangles.
 
     Triangles are drawn in face order; for visibility, ``values`` must be the faces' labels, sorted, so
     the no-occlusion count sees each label's pixels once.
     """
-    cam, screen, code = _vertices(points, rot, trans, fx, fy, cx, cy, width, height, near)
-    nv = points.shape[0]
-    X, Y, XV, YV = (np.zeros(nv, np.int64), np.zeros(nv, np.int64), np.zeros(nv, np.int64),
-                    np.zeros(nv, np.int64))
-    for i in range(nv):  # fixed point once per vertex, for both cameras
-        if (code[i] & (_NEAR | _GUARD)) == 0:
-            X[i], Y[i] = _snap(screen[i, 0]), _snap(screen[i, 1])
-            XV[i], YV[i] = _snap(ax * screen[i, 0] + bx), _snap(ay * screen[i, 1] + by)
-    planes = _clip_planes(fx, fy, cx, cy, width, height, near)
+    tris = _project(points, faces, rot, trans, fx, fy, cx, cy, width, height, near)
+    tri_values = values[tris[:, 9].astype(np.int64)]
+    order = np.arange(tris.shape[0])
     h, w = (height, width) if full else (0, 0)
     value_buf, iz_buf = np.full((h, w), miss, np.int32), np.zeros((h, w))
-    stamp = np.full((vis_height, vis_width), -1, np.int64)
-    vis_value, vis_iz = np.full((vis_height, vis_width), -1, np.int32), np.zeros((vis_height, vis_width))
     cover, seen = np.zeros(n_objects, np.int64), np.zeros(n_objects, np.int64)
-    edges, poly, scratch = np.empty((3, 4), np.int64), np.empty((8, 3)), np.empty((8, 3))
-    for f in range(faces.shape[0]):
-        a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
-        ca, cb, cc = code[a], code[b], code[c]
-        if ca & cb & cc:  # all behind the near plane, or all beyond one image border
-            continue
-        value = values[f]
-        if ((ca | cb | cc) & (_NEAR | _GUARD)) == 0:
-            if full:
-                _fill(X[a], Y[a], screen[a, 2], X[b], Y[b], screen[b, 2], X[c], Y[c], screen[c, 2], value,
-                      0, height, width, edges, iz_buf, value_buf, 0, stamp[:0], cover)
-            if vis_width:
-                _fill(XV[a], YV[a], screen[a, 2], XV[b], YV[b], screen[b, 2], XV[c], YV[c], screen[c, 2], value,
-                      0, vis_height, vis_width, edges, vis_iz, vis_value, value, stamp, cover)
-            continue
-        for j in range(3):
-            poly[j, :] = cam[faces[f, j]]
-        m = _clip(poly, 3, planes, scratch)
-        for k in range(1, m - 1):  # a fan over the clipped polygon, as in _project
-            u0, v0, w0 = _screen(poly[0], fx, fy, cx, cy)
-            u1, v1, w1 = _screen(poly[k], fx, fy, cx, cy)
-            u2, v2, w2 = _screen(poly[k + 1], fx, fy, cx, cy)
-            if full:
-                _draw(u0, v0, w0, u1, v1, w1, u2, v2, w2, value, 0, height, width, edges, iz_buf, value_buf,
-                      0, stamp[:0], cover)
-            if vis_width:
-                _draw(ax * u0 + bx, ay * v0 + by, w0, ax * u1 + bx, ay * v1 + by, w1, ax * u2 + bx, ay * v2 + by,
-                      w2, value, 0, vis_height, vis_width, edges, vis_iz, vis_value, value, stamp, cover)
-    for y in range(vis_height):
-        for x in range(vis_width):
-            if vis_value[y, x] >= 0:
-                seen[vis_value[y, x]] += 1
+    if full:
+        xy, iz = _fixed(tris, 1.0, 0.0, 1.0, 0.0)
+        _pass(xy, iz, tri_values, order, 0, height, width, iz_buf, value_buf, np.empty((0, 0), np.int32), cover)
+    if vis_width:
+        xy, iz = _fixed(tris, ax, bx, ay, by)
+        stamp = np.full((vis_height, vis_width), -1, np.int32)
+        vis_value, vis_iz = np.full((vis_height, vis_width), -1, np.int32), np.zeros((vis_height, vis_width))
+        _pass(xy, iz, tri_values, order, 0, vis_height, vis_width, vis_iz, vis_value, stamp, cover)
+        for y in range(vis_height):
+            for x in range(vis_width):
+                if vis_value[y, x] >= 0:
+                    seen[vis_value[y, x]] += 1
     return value_buf, iz_buf, seen, cover
 
 
