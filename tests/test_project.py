@@ -228,3 +228,14 @@ def test_a_rigid_move_may_give_the_object_another_id(rscan_copy, tmp_path):
     patches = [r for r in _table(tmp_path / "o", "3rscan", "patches").to_pylist() if r["scan_id"] == rescan_id]
     seen = [(a, b) for r in patches for a, b in zip(r["labels"], r["labels_reference"]) if a == new]
     assert seen and all(b == old for _, b in seen)
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 4, 101, 1000, 30001])
+def test_pose_qa_median_equals_numpys(n):
+    from sgprep.products.depth_qa import _median
+
+    rng = np.random.default_rng(n)
+    for x in (np.abs(rng.normal(0, 0.05, n)), np.round(rng.uniform(0, 0.1, n), 2)):  # ties in the second
+        x = x.astype(np.float32)
+        assert _median(x) == float(np.median(x))
+    assert _median(np.arange(n, dtype=np.float32)[::-1]) == float(np.median(np.arange(n)))

@@ -16,7 +16,7 @@ from sgprep.geometry.camera import Camera
 from sgprep.geometry import raster
 from sgprep.geometry.engines import make_engine
 from sgprep.io.images import encode_png
-from sgprep.products.depth_qa import depth_pixels, depth_qa
+from sgprep.products.depth_qa import depth_at, depth_pixels, depth_qa
 from sgprep.products.patches import FrameStats, frame_stats
 
 MAX_ID = 65535  # ids are uint16 in the shards, as in the 3RScan PLY
@@ -88,7 +88,7 @@ class FrameProjector:
         self.color_cam = self.stored_cam if p.resolution is None else self.stored_cam.scaled(*p.resolution)
         self.vis_cam = self.color_cam.scaled(max(1, round(self.color_cam.width * p.visibility_scale)),
                                              max(1, round(self.color_cam.height * p.visibility_scale)))
-        self.depth_at = depth_pixels(self.color_cam, self.depth_cam)
+        self.depth_pixels = depth_pixels(self.color_cam, self.depth_cam)
         if p.engine == "embree":
             self.embree = make_engine("embree", self.points, self.faces)
             self.face_label = np.append(self.labels, 0)  # face −1 (a miss) reads label 0
@@ -104,16 +104,11 @@ class FrameProjector:
             return fault
         label, iz, seen, cover = raster.render(self.points, self.faces, self.labels, cam, frame.pose,
                                                visibility=self.vis_cam, miss=0, full=self.embree is None)
-        inside = self.depth_at >= 0
-        at = self.depth_at.clip(0)
         if self.embree:
             face, depth = self.embree.render(cam, frame.pose)
-            label = self.face_label[face]
-            rendered = np.where(inside, depth.ravel()[at], 0).astype(np.float32)
+            label, rendered = self.face_label[face], depth_at(self.depth_pixels, depth=depth)
         else:
-            iz_at = np.where(inside, iz.ravel()[at], 0.0)
-            rendered = np.divide(1.0, iz_at, out=np.zeros(iz_at.shape, np.float32), where=iz_at > 0,
-                                 casting="unsafe")
+            rendered = depth_at(self.depth_pixels, iz=iz)
         stats = frame_stats(label, *p.patch_grid, p.patch_rule, p.patch_threshold, values=self.ids)
         oid = np.searchsorted(self.ids, stats.object_ids)
         with np.errstate(invalid="ignore", divide="ignore"):
