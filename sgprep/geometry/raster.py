@@ -257,13 +257,13 @@ def _pass(xy, iz, values, order, row0, row1, width, iz_buf, value_buf, stamp, co
     bounds exactly (:func:`_edge_walk`): both hold exactly the centres the direct per-pixel edge test
     accepts, so speed never changes a label. 1/z comes from the triangle's plane through vertex 0's
     pixel, a function of (triangle, x, y) only, so row bands and the order of drawing cannot change it.
-    With a non-empty ``stamp`` it also counts, in ``cover[value]``, the pixels each triangle covers that
-    its value had not covered yet (the no-occlusion count of the visibility pass).
+    With a ``stamp`` (None: none, and the counting compiles away) it also counts, in ``cover[value]``, the
+    pixels each triangle covers that its value had not covered yet (the no-occlusion count of the
+    visibility pass).
 
     One call per pass, the pixel loops written out here: a helper taking the buffers, called per
     triangle, spent a third of the time counting array references.
     """
-    counting = stamp.shape[0] > 0
     for t in order:
         X0, Y0, X1, Y1, X2, Y2 = xy[t, 0], xy[t, 1], xy[t, 2], xy[t, 3], xy[t, 4], xy[t, 5]
         ys, ye = _range(Y0, Y1, Y2, row0, row1 - 1)
@@ -293,9 +293,10 @@ def _pass(xy, iz, values, order, row0, row1, width, iz_buf, value_buf, stamp, co
                 izrow = iz0 + dzy * (y - yo)
                 for x in range(xs, xe + 1):
                     if (e0 | e1 | e2) >= 0:
-                        if counting and stamp[y, x] != value:
-                            stamp[y, x] = value
-                            cover[value] += 1
+                        if stamp is not None:
+                            if stamp[y, x] != value:
+                                stamp[y, x] = value
+                                cover[value] += 1
                         z = izrow + dzx * (x - xo)
                         if z > iz_buf[y, x] or (z == iz_buf[y, x] and value < value_buf[y, x]):
                             iz_buf[y, x] = z
@@ -333,9 +334,10 @@ def _pass(xy, iz, values, order, row0, row1, width, iz_buf, value_buf, stamp, co
                 hi = min(hi, -q2)
             izrow = iz0 + dzy * (y - yo)
             for x in range(lo, hi + 1):
-                if counting and stamp[y, x] != value:
-                    stamp[y, x] = value
-                    cover[value] += 1
+                if stamp is not None:
+                    if stamp[y, x] != value:
+                        stamp[y, x] = value
+                        cover[value] += 1
                 z = izrow + dzx * (x - xo)
                 if z > iz_buf[y, x] or (z == iz_buf[y, x] and value < value_buf[y, x]):
                     iz_buf[y, x] = z
@@ -374,7 +376,7 @@ def _zbuffer_serial(tris, width, height):
     xy, iz = _fixed(tris, 1.0, 0.0, 1.0, 0.0)
     face, iz_buf = np.full((height, width), -1, np.int32), np.zeros((height, width))
     _pass(xy, iz, tris[:, 9].astype(np.int32), np.arange(tris.shape[0]), 0, height, width, iz_buf, face,
-          np.empty((0, 0), np.int32), np.empty(0, np.int64))
+          None, None)
     return face, iz_buf
 
 
@@ -389,7 +391,7 @@ def _zbuffer(tris, width, height, threads):
     for t in prange(threads):
         for b in range(t, bands, threads):
             _pass(xy, iz, values, items[offsets[b]:offsets[b + 1]], b * height // bands, (b + 1) * height // bands,
-                  width, iz_buf, face, np.empty((0, 0), np.int32), np.empty(0, np.int64))
+                  width, iz_buf, face, None, None)
     return face, iz_buf
 
 
@@ -411,7 +413,7 @@ def _render(points, faces, values, miss, n_objects, rot, trans, fx, fy, cx, cy, 
     cover, seen = np.zeros(n_objects, np.int64), np.zeros(n_objects, np.int64)
     if full:
         xy, iz = _fixed(tris, 1.0, 0.0, 1.0, 0.0)
-        _pass(xy, iz, tri_values, order, 0, height, width, iz_buf, value_buf, np.empty((0, 0), np.int32), cover)
+        _pass(xy, iz, tri_values, order, 0, height, width, iz_buf, value_buf, None, None)
     if vis_width:
         xy, iz = _fixed(tris, ax, bx, ay, by)
         stamp = np.full((vis_height, vis_width), -1, np.int32)
