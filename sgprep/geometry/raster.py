@@ -9,14 +9,18 @@ see :mod:`sgprep.geometry.camera`). Coverage is decided as GPUs decide it:
 * **Top-left fill rule.** A pixel centre exactly on an edge belongs to the triangle for which that
   edge is a top or left edge, so a pixel on an edge shared by two triangles belongs to exactly one of
   them: no holes, no double cover (tests/test_raster.py).
-* **Incremental.** Edge values are stepped across the bounding box by exact integer additions,
-  so every test is the direct per-pixel one: speed never changes a label.
-* **Depth ties.** Coplanar ties go to the lower face index, whatever the order triangles are drawn in.
+* **Incremental.** Narrow triangles step their edge values across the box by exact integer additions;
+  wider ones walk each edge's bound down the rows exactly (quotient and remainder), so every pixel
+  taken is one the direct per-pixel test accepts: speed never changes a label.
+* **Depth ties.** Coplanar ties go to the lower value written (a face index, or a label when faces are
+  sorted by label), whatever the order triangles are drawn in.
 
 Triangles crossing the near plane are clipped (at canonically ordered edges, so two triangles sharing
-an edge clip it to the same point), triangles outside the image culled. Rows are split into bands
-that run in parallel; banded and serial output are identical. Against Embree (float32, its own tie
-rules) ids agree everywhere except pixel centres on or within rounding of an edge.
+an edge clip it to the same point), triangles outside the image culled. :func:`render` draws a
+frame's labels and its reduced-size visibility pass from one projection (what ``project`` uses);
+:func:`zbuffer` draws face ids, its rows split into bands that run in parallel (banded and serial
+output are identical). Against Embree (float32, its own tie rules) ids agree everywhere except pixel
+centres on or within rounding of an edge.
 """
 
 from __future__ import annotations
@@ -261,8 +265,9 @@ def _pass(xy, iz, values, order, row0, row1, width, iz_buf, value_buf, stamp, co
     pixels each triangle covers that its value had not covered yet (the no-occlusion count of the
     visibility pass).
 
-    One call per pass, the pixel loops written out here: a helper taking the buffers, called per
-    triangle, spent a third of the time counting array references.
+    One call per pass, the pixel loops written out here (twice: one loop for both kinds of span measured
+    slower): a helper taking the buffers, called per triangle, spent a third of the time counting
+    array references.
     """
     for t in order:
         X0, Y0, X1, Y1, X2, Y2 = xy[t, 0], xy[t, 1], xy[t, 2], xy[t, 3], xy[t, 4], xy[t, 5]
