@@ -238,22 +238,9 @@ def _rows_of(b, c, ys, ye):
 
 
 @njit(cache=True, nogil=True)
-def _fixed(tris, ax, bx, ay, by):
-    """:func:`_project` rows → vertices in fixed point on the camera ``u' = ax·u + bx``, ``v' = ay·v + by``:
-    (N, 6) int64 ``X0 Y0 X1 Y1 X2 Y2`` and (N, 3) float64 1/z."""
-    n = tris.shape[0]
-    xy, iz = np.empty((n, 6), np.int64), np.empty((n, 3))
-    for t in range(n):
-        for j in range(3):
-            xy[t, 2 * j] = _snap(ax * tris[t, 3 * j] + bx)
-            xy[t, 2 * j + 1] = _snap(ay * tris[t, 3 * j + 1] + by)
-            iz[t, j] = tris[t, 3 * j + 2]
-    return xy, iz
-
-
-@njit(cache=True, nogil=True)
-def _pass(xy, iz, values, order, row0, row1, width, iz_buf, value_buf, stamp, cover):
-    """Z-buffer triangles ``order`` of (:func:`_fixed`) ``xy``, ``iz`` into rows [row0, row1), in that order.
+def _pass(tris, ax, bx, ay, by, values, order, row0, row1, width, iz_buf, value_buf, stamp, cover):
+    """Z-buffer rows ``order`` of :func:`_project` ``tris`` into rows [row0, row1), in that order, on the
+    camera ``u' = ax·u + bx``, ``v' = ay·v + by`` (vertices snapped to it by :func:`_snap`).
 
     The nearest 1/z wins, coplanar ties the lower ``values[t]`` (a face index, or a label of faces sorted
     by label: both pick the same label). Narrow triangles test each pixel centre of their box, stepping
@@ -270,7 +257,9 @@ def _pass(xy, iz, values, order, row0, row1, width, iz_buf, value_buf, stamp, co
     array references.
     """
     for t in order:
-        X0, Y0, X1, Y1, X2, Y2 = xy[t, 0], xy[t, 1], xy[t, 2], xy[t, 3], xy[t, 4], xy[t, 5]
+        X0, Y0 = _snap(ax * tris[t, 0] + bx), _snap(ay * tris[t, 1] + by)
+        X1, Y1 = _snap(ax * tris[t, 3] + bx), _snap(ay * tris[t, 4] + by)
+        X2, Y2 = _snap(ax * tris[t, 6] + bx), _snap(ay * tris[t, 7] + by)
         ys, ye = _range(Y0, Y1, Y2, row0, row1 - 1)
         xs, xe = _range(X0, X1, X2, 0, width - 1)
         if ys > ye or xs > xe:  # no pixel centre in its box (most triangles of a reduced-size pass)
@@ -279,7 +268,7 @@ def _pass(xy, iz, values, order, row0, row1, width, iz_buf, value_buf, stamp, co
         if area == 0:
             continue
         (a0, b0, c0, k0), (a1, b1, c1, k1), (a2, b2, c2, k2) = edges
-        w0, w1, w2 = iz[t, 0], iz[t, 1], iz[t, 2]
+        w0, w1, w2 = tris[t, 2], tris[t, 5], tris[t, 8]
         if swapped:
             w1, w2 = w2, w1
         value = values[t]
@@ -353,13 +342,13 @@ def _pass(xy, iz, values, order, row0, row1, width, iz_buf, value_buf, stamp, co
 
 
 @njit(cache=True, nogil=True)
-def _bin_rows(xy, height, bands):
+def _bin_rows(tris, height, bands):
     """CSR lists of the triangles overlapping each band of rows (triangle order kept)."""
-    first = np.empty(xy.shape[0], np.int64)
-    last = np.empty(xy.shape[0], np.int64)
+    first = np.empty(tris.shape[0], np.int64)
+    last = np.empty(tris.shape[0], np.int64)
     counts = np.zeros(bands + 1, np.int64)
-    for t in range(xy.shape[0]):
-        ys, ye = _range(xy[t, 1], xy[t, 3], xy[t, 5], 0, height - 1)
+    for t in range(tris.shape[0]):
+        ys, ye = _range(_snap(tris[t, 1]), _snap(tris[t, 4]), _snap(tris[t, 7]), 0, height - 1)
         # band b holds rows [b·H//B, (b+1)·H//B); the band of row y is ((y+1)·B − 1)//H
         first[t], last[t] = ((ys + 1) * bands - 1) // height, ((ye + 1) * bands - 1) // height
         if ys > ye:  # covers no pixel-centre row
@@ -369,7 +358,7 @@ def _bin_rows(xy, height, bands):
     offsets = np.cumsum(counts)
     items = np.empty(offsets[-1], np.int64)
     fill = offsets[:-1].copy()
-    for t in range(xy.shape[0]):
+    for t in range(tris.shape[0]):
         for b in range(first[t], last[t] + 1):
             items[fill[b]] = t
             fill[b] += 1
@@ -378,25 +367,23 @@ def _bin_rows(xy, height, bands):
 
 @njit(cache=True, nogil=True)
 def _zbuffer_serial(tris, width, height):
-    xy, iz = _fixed(tris, 1.0, 0.0, 1.0, 0.0)
     face, iz_buf = np.full((height, width), -1, np.int32), np.zeros((height, width))
-    _pass(xy, iz, tris[:, 9].astype(np.int32), np.arange(tris.shape[0]), 0, height, width, iz_buf, face,
-          None, None)
+    _pass(tris, 1.0, 0.0, 1.0, 0.0, tris[:, 9].astype(np.int32), np.arange(tris.shape[0]), 0, height, width,
+          iz_buf, face, None, None)
     return face, iz_buf
 
 
 @njit(cache=True, parallel=True)
 def _zbuffer(tris, width, height, threads):
-    xy, iz = _fixed(tris, 1.0, 0.0, 1.0, 0.0)
     values = tris[:, 9].astype(np.int32)
     face, iz_buf = np.full((height, width), -1, np.int32), np.zeros((height, width))
     # Thin bands dealt round-robin: floors and ceilings cost differently, so contiguous halves would not balance.
     bands = 8 * threads
-    offsets, items = _bin_rows(xy, height, bands)
+    offsets, items = _bin_rows(tris, height, bands)
     for t in prange(threads):
         for b in range(t, bands, threads):
-            _pass(xy, iz, values, items[offsets[b]:offsets[b + 1]], b * height // bands, (b + 1) * height // bands,
-                  width, iz_buf, face, None, None)
+            _pass(tris, 1.0, 0.0, 1.0, 0.0, values, items[offsets[b]:offsets[b + 1]], b * height // bands,
+                  (b + 1) * height // bands, width, iz_buf, face, None, None)
     return face, iz_buf
 
 
@@ -417,13 +404,11 @@ def _render(points, faces, values, miss, n_objects, rot, trans, fx, fy, cx, cy, 
     value_buf, iz_buf = np.full((h, w), miss, np.int32), np.zeros((h, w))
     cover, seen = np.zeros(n_objects, np.int64), np.zeros(n_objects, np.int64)
     if full:
-        xy, iz = _fixed(tris, 1.0, 0.0, 1.0, 0.0)
-        _pass(xy, iz, tri_values, order, 0, height, width, iz_buf, value_buf, None, None)
+        _pass(tris, 1.0, 0.0, 1.0, 0.0, tri_values, order, 0, height, width, iz_buf, value_buf, None, None)
     if vis_width:
-        xy, iz = _fixed(tris, ax, bx, ay, by)
         stamp = np.full((vis_height, vis_width), -1, np.int32)
         vis_value, vis_iz = np.full((vis_height, vis_width), -1, np.int32), np.zeros((vis_height, vis_width))
-        _pass(xy, iz, tri_values, order, 0, vis_height, vis_width, vis_iz, vis_value, stamp, cover)
+        _pass(tris, ax, bx, ay, by, tri_values, order, 0, vis_height, vis_width, vis_iz, vis_value, stamp, cover)
         for y in range(vis_height):
             for x in range(vis_width):
                 if vis_value[y, x] >= 0:
