@@ -167,9 +167,26 @@ def test_guard_band_clipping_keeps_huge_triangles_exact():
     np.testing.assert_allclose(1 / depth[hit], (v[hit] - 23.5) / (500 * 0.05), atol=1e-4)
 
 
+def _floor_scene(n=7):
+    """A floor grid 5 cm below a camera at the origin looking along +z (faces crossing its near plane
+    in view), and a box standing on it; (points, faces, labels) with faces grouped by label."""
+    xs, zs = np.linspace(-3, 3, n), np.linspace(-1, 6, n)
+    gx, gz = np.meshgrid(xs, zs)
+    floor = np.stack([gx.ravel(), np.full(gx.size, 0.05), gz.ravel()], 1)
+    quads = [(i * n + j, i * n + j + 1, (i + 1) * n + j + 1, (i + 1) * n + j) for i in range(n - 1) for j in range(n - 1)]
+    faces = [f for a, b, c, d in quads for f in ((a, b, c), (a, c, d))]
+    box = np.array([[x, y, z] for x in (-0.3, 0.3) for y in (-0.4, 0.05) for z in (1.5, 2.1)])
+    k = len(floor)
+    box_faces = [(k + a, k + b, k + c) for a, b, c in [(0, 1, 3), (0, 3, 2), (4, 6, 7), (4, 7, 5), (0, 4, 5), (0, 5, 1),
+                                                      (2, 3, 7), (2, 7, 6), (0, 2, 6), (0, 6, 4), (1, 5, 7), (1, 7, 3)]]
+    labels = np.array([1] * len(faces) + [2] * len(box_faces), np.int32)
+    return np.vstack([floor, box]), np.array(faces + box_faces, np.int32), labels
+
+
 def test_one_pass_render_equals_the_zbuffer_with_labels():
     """``render`` (one pass, labels written, visibility alongside) equals ``zbuffer(screen_triangles)``
-    mapped through the labels, also for cameras inside the geometry (near-plane and guard-band clips)."""
+    mapped through the labels: on the sample's frames, cameras moved among its objects, and a camera
+    just above a floor whose triangles cross its near plane in view (the clipping path)."""
     from conftest import SAMPLE
     from sgprep.datasets.rscan import RScan
     from sgprep.products.frame import face_labels
@@ -178,22 +195,37 @@ def test_one_pass_render_equals_the_zbuffer_with_labels():
     mesh, cam = scan.mesh(), scan.info().color_camera
     label = face_labels(mesh.instance.astype(np.int64), mesh.faces)
     order = np.argsort(label, kind="stable")
-    faces, label = np.ascontiguousarray(mesh.faces[order]), label[order].astype(np.int32)
     rng = np.random.default_rng(3)
-    clipped = 0
+    scenes = []
     for frame in list(scan.frames())[::3]:
         for shift in (0.0, 1.2):  # the shifted camera sits among the objects
             pose = frame.pose.copy()
             pose[:3, 3] += rng.normal(0, shift, 3)
-            tris = raster.screen_triangles(mesh.points, faces, cam.K, pose, cam.width, cam.height)
-            clipped += len(tris) - len(np.unique(tris[:, 9]))
-            face, depth = raster.zbuffer(tris, cam.width, cam.height, parallel=False)
-            by_face, iz, _, _ = raster.render(mesh.points, faces, np.arange(len(faces), dtype=np.int32), cam, pose)
-            np.testing.assert_array_equal(by_face, face)
-            np.testing.assert_array_equal(np.divide(1, iz, out=np.zeros(iz.shape), where=iz > 0).astype(np.float32),
-                                          depth)
-            by_label, _, seen, cover = raster.render(mesh.points, faces, label, cam, pose, miss=0,
-                                                     visibility=cam.scaled(cam.width // 4, cam.height // 4))
-            np.testing.assert_array_equal(by_label, np.append(label, 0)[face])  # ties: lower label = lower face
-            assert (seen <= cover).all() and seen.sum() <= (cam.width // 4) * (cam.height // 4)
+            scenes.append((mesh.points, np.ascontiguousarray(mesh.faces[order]), label[order].astype(np.int32), pose))
+    scenes.append((*_floor_scene(), np.eye(4)))
+    clipped = 0
+    for points, faces, labels, pose in scenes:
+        tris = raster.screen_triangles(points, faces, cam.K, pose, cam.width, cam.height)
+        clipped += len(tris) - len(np.unique(tris[:, 9]))
+        face, depth = raster.zbuffer(tris, cam.width, cam.height, parallel=False)
+        by_face, iz, _, _ = raster.render(points, faces, np.arange(len(faces), dtype=np.int32), cam, pose)
+        np.testing.assert_array_equal(by_face, face)
+        np.testing.assert_array_equal(np.divide(1, iz, out=np.zeros(iz.shape), where=iz > 0).astype(np.float32),
+                                      depth)
+        by_label, _, seen, cover = raster.render(points, faces, labels, cam, pose, miss=0,
+                                                 visibility=cam.scaled(cam.width // 4, cam.height // 4))
+        np.testing.assert_array_equal(by_label, np.append(labels, 0)[face])  # ties: lower label = lower face
+        assert (seen <= cover).all() and seen.sum() <= (cam.width // 4) * (cam.height // 4)
     assert clipped > 0  # the clipping path ran
+    assert (face >= 0).mean() > 0.3  # the floor scene is in view
+
+
+def test_triangles_beside_or_behind_the_camera_are_culled_not_clipped():
+    # a wall strip through the camera's plane, entirely left of the view: once clipped and drawn for nothing
+    pts = np.array([[-5.0, -1, -1], [-4.0, -1, 3], [-4.5, 1, 0.5]])
+    cam = Camera(np.array([[500.0, 0, 31.5], [0, 500.0, 23.5], [0, 0, 1]]), 64, 48)
+    face = np.array([[0, 1, 2]], np.int32)
+    assert len(raster.screen_triangles(pts, face, cam.K, np.eye(4), 64, 48)) == 0  # was clipped into 2 pieces
+    inside = np.array([[-0.2, -0.1, -1], [0.1, -0.1, 3], [0.0, 0.1, 2]])  # crossing the near plane in view
+    tris = raster.screen_triangles(inside, face, cam.K, np.eye(4), 64, 48)
+    assert len(tris) == 2 and (raster.zbuffer(tris, 64, 48, parallel=False)[0] >= 0).sum() > 1000

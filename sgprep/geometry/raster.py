@@ -84,7 +84,9 @@ def _screen(p, fx, fy, cx, cy):
 
 
 #: Outcode bits of a camera-space vertex: behind the near plane, outside the guard band (must clip),
-#: and beyond each image border (a triangle with all three vertices beyond one border covers no pixel).
+#: and beyond each image border (a triangle with all three vertices beyond one border covers no pixel;
+#: behind the near plane, "beyond" is the open side of the border's plane through the camera centre,
+#: so triangles beside or behind the camera are culled without clipping them first).
 _NEAR, _GUARD, _LEFT, _RIGHT, _TOP, _BOTTOM = 1, 2, 4, 8, 16, 32
 
 
@@ -98,11 +100,20 @@ def _vertices(points, rot, trans, fx, fy, cx, cy, width, height, near):
         px, py, pz = points[i, 0] - trans[0], points[i, 1] - trans[1], points[i, 2] - trans[2]
         for k in range(3):
             cam[i, k] = rot[0, k] * px + rot[1, k] * py + rot[2, k] * pz
-        z = cam[i, 2]
-        if z < near:
-            code[i] = _NEAR
+        x, y, z = cam[i, 0], cam[i, 1], cam[i, 2]
+        if z < near:  # the image borders as planes through the camera centre, which hold for any z
+            c = _NEAR
+            if fx * x + (cx + 0.5) * z < 0:
+                c |= _LEFT
+            if fx * x - (width - 0.5 - cx) * z > 0:
+                c |= _RIGHT
+            if fy * y + (cy + 0.5) * z < 0:
+                c |= _TOP
+            if fy * y - (height - 0.5 - cy) * z > 0:
+                c |= _BOTTOM
+            code[i] = c
             continue
-        u, v = fx * cam[i, 0] / z + cx, fy * cam[i, 1] / z + cy
+        u, v = fx * x / z + cx, fy * y / z + cy
         screen[i, 0], screen[i, 1], screen[i, 2] = u, v, 1.0 / z
         c = 0
         if u < -GUARD or u > width + GUARD or v < -GUARD or v > height + GUARD:
