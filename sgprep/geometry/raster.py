@@ -296,16 +296,17 @@ def _pass(tris, ax, bx, ay, by, values, order, row0, row1, width, iz_buf, value_
             for y in range(ys, ye + 1):
                 e0, e1, e2 = r0, r1, r2
                 izrow = iz0 + dzy * (y - yo)
-                for x in range(xs, xe + 1):
+                yu = np.uint64(y)
+                for xu in range(np.uint64(xs), np.uint64(xe + 1)):
                     if (e0 | e1 | e2) >= 0:
                         if stamp is not None:
-                            if stamp[y, x] != value:
-                                stamp[y, x] = value
+                            if stamp[yu, xu] != value:
+                                stamp[yu, xu] = value
                                 cover[value] += 1
-                        z = izrow + dzx * (x - xo)
-                        if z > iz_buf[y, x] or (z == iz_buf[y, x] and value < value_buf[y, x]):
-                            iz_buf[y, x] = z
-                            value_buf[y, x] = value
+                        z = izrow + dzx * (np.int64(xu) - xo)
+                        if z > iz_buf[yu, xu] or (z == iz_buf[yu, xu] and value < value_buf[yu, xu]):
+                            iz_buf[yu, xu] = z
+                            value_buf[yu, xu] = value
                     e0 += a0
                     e1 += a1
                     e2 += a2
@@ -338,15 +339,16 @@ def _pass(tris, ax, bx, ay, by, values, order, row0, row1, width, iz_buf, value_
             elif a2 < 0:
                 hi = min(hi, -q2)
             izrow = iz0 + dzy * (y - yo)
-            for x in range(lo, hi + 1):
+            yu = np.uint64(y)  # unsigned indices (they are ≥ 0 here) spare numba's negative-index wraparound
+            for xu in range(np.uint64(lo), np.uint64(hi + 1)):
                 if stamp is not None:
-                    if stamp[y, x] != value:
-                        stamp[y, x] = value
+                    if stamp[yu, xu] != value:
+                        stamp[yu, xu] = value
                         cover[value] += 1
-                z = izrow + dzx * (x - xo)
-                if z > iz_buf[y, x] or (z == iz_buf[y, x] and value < value_buf[y, x]):
-                    iz_buf[y, x] = z
-                    value_buf[y, x] = value
+                z = izrow + dzx * (np.int64(xu) - xo)
+                if z > iz_buf[yu, xu] or (z == iz_buf[yu, xu] and value < value_buf[yu, xu]):
+                    iz_buf[yu, xu] = z
+                    value_buf[yu, xu] = value
             q0, s0 = _edge_step(q0, s0, d0, qb0, rb0)
             q1, s1 = _edge_step(q1, s1, d1, qb1, rb1)
             q2, s2 = _edge_step(q2, s2, d2, qb2, rb2)
