@@ -75,3 +75,16 @@ def test_object_stats():
     assert st.object_ids.tolist() == [7, 300]
     assert st.pixels.tolist() == [18, 1]
     assert st.boxes.tolist() == [[3, 2, 9, 5], [29, 10, 30, 11]]
+
+
+def test_a_label_map_gives_the_stats_of_its_id_map():
+    # what the projector passes (labels into a sorted id table) must equal the stats of the ids themselves
+    rng = np.random.default_rng(5)
+    ids_table = np.array([0, 3, 7, 300, 65535], np.uint16)
+    labels = rng.integers(0, len(ids_table), (30, 31)).repeat(2, 0).astype(np.int32)
+    labels[:, :5] = 2  # a tall strip of one object
+    a = frame_stats(ids_table[labels], 3, 7, "sgprep")
+    b = frame_stats(labels, 3, 7, "sgprep", values=ids_table)
+    for key in ("labels", "coverage", "object_ids", "pixels", "boxes"):
+        np.testing.assert_array_equal(getattr(a, key), getattr(b, key))
+    assert b.object_ids.tolist() == [3, 7, 300, 65535]

@@ -267,7 +267,8 @@ def _pass(tris, ax, bx, ay, by, values, order, row0, row1, width, iz_buf, value_
     slower): a helper taking the buffers, called per triangle, spent a third of the time counting
     array references.
     """
-    for t in order:
+    for i in order:
+        t = np.uint64(i)  # unsigned indices spare numba's negative-index wraparound (as below)
         X0, Y0 = _snap(ax * tris[t, 0] + bx), _snap(ay * tris[t, 1] + by)
         X1, Y1 = _snap(ax * tris[t, 3] + bx), _snap(ay * tris[t, 4] + by)
         X2, Y2 = _snap(ax * tris[t, 6] + bx), _snap(ay * tris[t, 7] + by)
@@ -339,7 +340,7 @@ def _pass(tris, ax, bx, ay, by, values, order, row0, row1, width, iz_buf, value_
             elif a2 < 0:
                 hi = min(hi, -q2)
             izrow = iz0 + dzy * (y - yo)
-            yu = np.uint64(y)  # unsigned indices (they are ≥ 0 here) spare numba's negative-index wraparound
+            yu = np.uint64(y)
             for xu in range(np.uint64(lo), np.uint64(hi + 1)):
                 if stamp is not None:
                     if stamp[yu, xu] != value:
