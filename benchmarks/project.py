@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import os
 import pickle
-import resource
 import subprocess
 import sys
 import tempfile
@@ -136,9 +135,14 @@ def main() -> None:
                              original_pipeline(scan, frames, cam, tuple(cfg.project.patch_grid), work)))
         except ImportError as err:
             print(f"original pipeline skipped: {err}")
-        subprocess.run([sys.executable, "-m", "sgprep", "project", "--dataset", args.dataset, "--root", str(tmp / "data"),
-                        "--out", str(tmp / "rss")], check=True, capture_output=True)
-        peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024  # kB on Linux
+        child = subprocess.Popen([sys.executable, "-m", "sgprep", "project", "--dataset", args.dataset, "--root",
+                                  str(tmp / "data"), "--out", str(tmp / "rss")], stdout=subprocess.DEVNULL,
+                                 stderr=subprocess.DEVNULL)
+        _, status, usage = os.wait4(child.pid, 0)  # this child's own peak (RUSAGE_CHILDREN is the max of all)
+        child.returncode = os.waitstatus_to_exitcode(status)
+        if child.returncode:
+            raise SystemExit(f"sgprep project failed in the RSS run (exit {child.returncode})")
+        peak = usage.ru_maxrss / 1024  # kB on Linux
         width = max(len(r[0]) for r in rows)
         print(f"{'path':<{width}}  {'s':>7}  {'Mpix/s':>7}  {'vs original':>11}  {'vs packet limit':>15}")
         orig = next((t for name, t in rows if name.startswith("original")), None)

@@ -248,111 +248,102 @@ def _rows_of(b, c, ys, ye):
     return ys, min(ye, c // -b)  # y ≤ ⌊c/−b⌋
 
 
+@njit(cache=True, inline="always")
+def _triangle(u0, v0, w0, u1, v1, w1, u2, v2, w2, ax, bx, ay, by, row0, row1, width):
+    """Setup of one projected triangle on the camera ``u' = ax·u + bx``, ``v' = ay·v + by``: scalars only,
+    so the pass calling it per triangle counts no array references.
+
+    Returns (ok, ys, ye, xs, xe, edges, iz0, dzx, dzy, xo, yo): ``ok`` False when no pixel centre of
+    rows [row0, row1) can be covered; rows [ys, ye] and columns [xs, xe] to visit (a horizontal edge
+    already bounds the rows); ``edges`` the three (A, B, C + bias) with inside E ≥ 0; 1/z at pixel
+    (x, y) is ``iz0 + dzy·(y − yo) + dzx·(x − xo)``: its plane from the exact edge values at vertex 0's
+    pixel, a function of (triangle, x, y) only, so row bands and drawing order cannot change it.
+    """
+    X0, Y0, X1, Y1 = _snap(ax * u0 + bx), _snap(ay * v0 + by), _snap(ax * u1 + bx), _snap(ay * v1 + by)
+    X2, Y2 = _snap(ax * u2 + bx), _snap(ay * v2 + by)
+    ys, ye = _range(Y0, Y1, Y2, row0, row1 - 1)
+    xs, xe = _range(X0, X1, X2, 0, width - 1)
+    area, swapped, ((a0, b0, c0, k0), (a1, b1, c1, k1), (a2, b2, c2, k2)) = _setup(X0, Y0, X1, Y1, X2, Y2)
+    if ys > ye or xs > xe or area == 0:  # no pixel centre in its box (most triangles of a reduced pass)
+        return False, 0, -1, 0, -1, ((0, 0, 0), (0, 0, 0), (0, 0, 0)), 0.0, 0.0, 0.0, 0, 0
+    if swapped:
+        w1, w2 = w2, w1
+    inv = 1.0 / area
+    xo, yo = X0 >> SHIFT, Y0 >> SHIFT
+    iz0 = ((a0 * xo + b0 * yo + c0) * w0 + (a1 * xo + b1 * yo + c1) * w1 + (a2 * xo + b2 * yo + c2) * w2) * inv
+    dzx = (a0 * w0 + a1 * w1 + a2 * w2) * inv
+    dzy = (b0 * w0 + b1 * w1 + b2 * w2) * inv
+    c0, c1, c2 = c0 + k0, c1 + k1, c2 + k2
+    for a, b, c in ((a0, b0, c0), (a1, b1, c1), (a2, b2, c2)):
+        if a == 0:
+            ys, ye = _rows_of(b, c, ys, ye)
+    return True, ys, ye, xs, xe, ((a0, b0, c0), (a1, b1, c1), (a2, b2, c2)), iz0, dzx, dzy, xo, yo
+
+
+@njit(cache=True, inline="always")
+def _span(xs, xe, a0, q0, a1, q1, a2, q2):
+    """A row's span [lo, hi] within [xs, xe] from the three edges' walked bounds (:func:`_edge_walk`)."""
+    lo, hi = xs, xe
+    for a, q in ((a0, q0), (a1, q1), (a2, q2)):
+        if a > 0:
+            lo = max(lo, q)
+        elif a < 0:
+            hi = min(hi, -q)
+    return lo, hi
+
+
 @njit(cache=True, nogil=True)
 def _pass(tris, ax, bx, ay, by, values, order, row0, row1, width, iz_buf, value_buf, stamp, cover):
-    """Z-buffer rows ``order`` of :func:`_project` ``tris`` into rows [row0, row1), in that order, on the
-    camera ``u' = ax·u + bx``, ``v' = ay·v + by`` (vertices snapped to it by :func:`_snap`).
+    """Z-buffer rows ``order`` of :func:`_project` ``tris``, in that order, into rows [row0, row1) of the
+    camera ``u' = ax·u + bx``, ``v' = ay·v + by``; the nearest 1/z wins, coplanar ties the lower
+    ``values[t]`` (a face index, or the label of faces sorted by label: the same label either way).
 
-    The nearest 1/z wins, coplanar ties the lower ``values[t]`` (a face index, or a label of faces sorted
-    by label: both pick the same label). Narrow triangles test each pixel centre of their box, stepping
-    the edge values by exact integer additions; wider ones take each row's span from walking the edges'
-    bounds exactly (:func:`_edge_walk`): both hold exactly the centres the direct per-pixel edge test
-    accepts, so speed never changes a label. 1/z comes from the triangle's plane through vertex 0's
-    pixel, a function of (triangle, x, y) only, so row bands and the order of drawing cannot change it.
-    With a ``stamp`` (None: none, and the counting compiles away) it also counts, in ``cover[value]``, the
-    pixels each triangle covers that its value had not covered yet (the no-occlusion count of the
-    visibility pass).
-
-    One call per pass, the pixel loops written out here (twice: one loop for both kinds of span measured
-    slower): a helper taking the buffers, called per triangle, spent a third of the time counting
-    array references.
+    Narrow triangles test each centre of their box, edge values stepped by exact integer additions;
+    wider ones take each row's span from walking the edges' bounds exactly: both take exactly the
+    centres the direct per-pixel test accepts. With a ``stamp`` (None: the counting compiles away) it
+    counts in ``cover[value]`` the pixels each value covers, once (the visibility pass's no-occlusion
+    count). One call per pass, the loops written out: a helper taking the buffers, called per triangle,
+    spent a third of the time counting array references; unsigned indices spare the wraparound.
     """
     for i in order:
-        t = np.uint64(i)  # unsigned indices spare numba's negative-index wraparound (as below)
-        X0, Y0 = _snap(ax * tris[t, 0] + bx), _snap(ay * tris[t, 1] + by)
-        X1, Y1 = _snap(ax * tris[t, 3] + bx), _snap(ay * tris[t, 4] + by)
-        X2, Y2 = _snap(ax * tris[t, 6] + bx), _snap(ay * tris[t, 7] + by)
-        ys, ye = _range(Y0, Y1, Y2, row0, row1 - 1)
-        xs, xe = _range(X0, X1, X2, 0, width - 1)
-        if ys > ye or xs > xe:  # no pixel centre in its box (most triangles of a reduced-size pass)
+        t = np.uint64(i)
+        ok, ys, ye, xs, xe, ((a0, b0, c0), (a1, b1, c1), (a2, b2, c2)), iz0, dzx, dzy, xo, yo = _triangle(
+            tris[t, 0], tris[t, 1], tris[t, 2], tris[t, 3], tris[t, 4], tris[t, 5], tris[t, 6], tris[t, 7],
+            tris[t, 8], ax, bx, ay, by, row0, row1, width)
+        if not ok:
             continue
-        area, swapped, edges = _setup(X0, Y0, X1, Y1, X2, Y2)
-        if area == 0:
-            continue
-        (a0, b0, c0, k0), (a1, b1, c1, k1), (a2, b2, c2, k2) = edges
-        w0, w1, w2 = tris[t, 2], tris[t, 5], tris[t, 8]
-        if swapped:
-            w1, w2 = w2, w1
-        value = values[t]
-        inv = 1.0 / area
-        # 1/z is affine in screen space: its plane from the exact edge values at a pixel of the triangle's
-        # own (vertex 0's), so it does not depend on where a band clips the triangle
-        xo, yo = X0 >> SHIFT, Y0 >> SHIFT
-        iz0 = ((a0 * xo + b0 * yo + c0) * w0 + (a1 * xo + b1 * yo + c1) * w1 + (a2 * xo + b2 * yo + c2) * w2) * inv
-        dzx = (a0 * w0 + a1 * w1 + a2 * w2) * inv
-        dzy = (b0 * w0 + b1 * w1 + b2 * w2) * inv
-        c0, c1, c2 = c0 + k0, c1 + k1, c2 + k2
-        if xe - xs < NARROW:  # a few columns: test each centre, stepping the edge values (no divisions)
-            r0, r1, r2 = a0 * xs + b0 * ys + c0, a1 * xs + b1 * ys + c1, a2 * xs + b2 * ys + c2
-            for y in range(ys, ye + 1):
+        value, narrow = values[t], xe - xs < NARROW
+        r0, r1, r2 = a0 * xs + b0 * ys + c0, a1 * xs + b1 * ys + c1, a2 * xs + b2 * ys + c2
+        idle = (0, 0, 1, 0, 0)  # no walk: narrow triangles test each centre, horizontal edges bound the rows
+        q0, s0, d0, qb0, rb0 = idle if narrow or a0 == 0 else _edge_walk(a0, b0, c0, ys)
+        q1, s1, d1, qb1, rb1 = idle if narrow or a1 == 0 else _edge_walk(a1, b1, c1, ys)
+        q2, s2, d2, qb2, rb2 = idle if narrow or a2 == 0 else _edge_walk(a2, b2, c2, ys)
+        for y in range(ys, ye + 1):
+            izrow, yu = iz0 + dzy * (y - yo), np.uint64(y)
+            if narrow:
                 e0, e1, e2 = r0, r1, r2
-                izrow = iz0 + dzy * (y - yo)
-                yu = np.uint64(y)
                 for xu in range(np.uint64(xs), np.uint64(xe + 1)):
                     if (e0 | e1 | e2) >= 0:
-                        if stamp is not None:
-                            if stamp[yu, xu] != value:
-                                stamp[yu, xu] = value
-                                cover[value] += 1
+                        if stamp is not None and stamp[yu, xu] != value:
+                            stamp[yu, xu] = value
+                            cover[value] += 1
                         z = izrow + dzx * (np.int64(xu) - xo)
                         if z > iz_buf[yu, xu] or (z == iz_buf[yu, xu] and value < value_buf[yu, xu]):
-                            iz_buf[yu, xu] = z
-                            value_buf[yu, xu] = value
-                    e0 += a0
-                    e1 += a1
-                    e2 += a2
-                r0 += b0
-                r1 += b1
-                r2 += b2
-            continue
-        # a horizontal edge (a = 0) bounds the rows, the others each row's span
-        if a0 == 0:
-            ys, ye = _rows_of(b0, c0, ys, ye)
-        if a1 == 0:
-            ys, ye = _rows_of(b1, c1, ys, ye)
-        if a2 == 0:
-            ys, ye = _rows_of(b2, c2, ys, ye)
-        q0, s0, d0, qb0, rb0 = _edge_walk(a0 if a0 != 0 else 1, b0, c0, ys)
-        q1, s1, d1, qb1, rb1 = _edge_walk(a1 if a1 != 0 else 1, b1, c1, ys)
-        q2, s2, d2, qb2, rb2 = _edge_walk(a2 if a2 != 0 else 1, b2, c2, ys)
-        for y in range(ys, ye + 1):
-            lo, hi = xs, xe
-            if a0 > 0:
-                lo = max(lo, q0)
-            elif a0 < 0:
-                hi = min(hi, -q0)
-            if a1 > 0:
-                lo = max(lo, q1)
-            elif a1 < 0:
-                hi = min(hi, -q1)
-            if a2 > 0:
-                lo = max(lo, q2)
-            elif a2 < 0:
-                hi = min(hi, -q2)
-            izrow = iz0 + dzy * (y - yo)
-            yu = np.uint64(y)
-            for xu in range(np.uint64(lo), np.uint64(hi + 1)):
-                if stamp is not None:
-                    if stamp[yu, xu] != value:
-                        stamp[yu, xu] = value
-                        cover[value] += 1
-                z = izrow + dzx * (np.int64(xu) - xo)
-                if z > iz_buf[yu, xu] or (z == iz_buf[yu, xu] and value < value_buf[yu, xu]):
-                    iz_buf[yu, xu] = z
-                    value_buf[yu, xu] = value
+                            iz_buf[yu, xu], value_buf[yu, xu] = z, value
+                    e0, e1, e2 = e0 + a0, e1 + a1, e2 + a2
+                r0, r1, r2 = r0 + b0, r1 + b1, r2 + b2
+                continue
+            lo, hi = _span(xs, xe, a0, q0, a1, q1, a2, q2)
             q0, s0 = _edge_step(q0, s0, d0, qb0, rb0)
             q1, s1 = _edge_step(q1, s1, d1, qb1, rb1)
             q2, s2 = _edge_step(q2, s2, d2, qb2, rb2)
+            for xu in range(np.uint64(lo), np.uint64(hi + 1)):
+                if stamp is not None and stamp[yu, xu] != value:
+                    stamp[yu, xu] = value
+                    cover[value] += 1
+                z = izrow + dzx * (np.int64(xu) - xo)
+                if z > iz_buf[yu, xu] or (z == iz_buf[yu, xu] and value < value_buf[yu, xu]):
+                    iz_buf[yu, xu], value_buf[yu, xu] = z, value
 
 
 @njit(cache=True, nogil=True)
