@@ -303,7 +303,9 @@ def _pass(tris, ax, bx, ay, by, values, order, row0, row1, width, iz_buf, value_
     centres the direct per-pixel test accepts. With a ``stamp`` (None: the counting compiles away) it
     counts in ``cover[value]`` the pixels each value covers, once (the visibility pass's no-occlusion
     count). One call per pass, the loops written out: a helper taking the buffers, called per triangle,
-    spent a third of the time counting array references; unsigned indices spare the wraparound.
+    spent a third of the time counting array references; unsigned indices spare the wraparound. The
+    pixel loop is written twice on purpose: one loop after a per-row span for both kinds measured
+    10–13 % slower per frame (interleaved A/B).
     """
     for i in order:
         t = np.uint64(i)
@@ -451,7 +453,7 @@ def zbuffer(tris: np.ndarray, width: int, height: int, parallel: bool = True) ->
 
 def render(points: np.ndarray, faces: np.ndarray, values: np.ndarray, camera, pose: np.ndarray, visibility=None,
            miss: int = -1, full: bool = True, near: float = NEAR):
-    """Rasterize one camera, and optionally count visibility on a second, in one pass over the triangles.
+    """Rasterize one camera, and optionally count visibility on a second, from one projection of the triangles.
 
     The full-resolution map equals ``zbuffer(screen_triangles(...))`` with each face index replaced by
     its value (tested); ``visibility`` is another pinhole at the same pose whose view lies within

@@ -65,8 +65,8 @@ class FrameProducts:
 class FrameProjector:
     """One scan's mesh and cameras, ready to turn a frame into its :class:`FrameProducts`; thread-safe.
 
-    Each frame is rasterized in one pass over the triangles that writes labels, not face ids (a face's
-    label is all any product needs) and counts the occlusion-aware visibility on the reduced camera;
+    Each frame's triangles are projected once, then rasterized writing labels, not face ids (a face's
+    label is all any product needs), and drawn again on the reduced camera for occlusion-aware visibility;
     ``engine: embree`` only changes who renders the full-resolution map and depth.
     """
 
@@ -78,11 +78,10 @@ class FrameProjector:
             raise DataError(scan.folder, f"has instance ids above {MAX_ID}", "such ids do not fit the uint16 shards")
         # Triangles grouped by label (stable), so the visibility pass counts each object's pixels once.
         # Labels are compact: label k is instance id ids[k], and ids[0] = 0 (unannotated, or no surface).
-        self.ids, label = np.unique(np.append(0, face_labels(instance, mesh.faces)), return_inverse=True)
-        label = label[1:].astype(np.int32)
+        ids, label = np.unique(np.append(0, face_labels(instance, mesh.faces)), return_inverse=True)
+        self.ids, label = ids.astype(np.uint16), label[1:].astype(np.int32)
         order = np.argsort(label, kind="stable")
         self.points, self.faces, self.labels = mesh.points, np.ascontiguousarray(mesh.faces[order]), label[order]
-        self.ids = self.ids.astype(np.uint16)
         self.mesh_ids = set(np.unique(mesh.instance).tolist()) - {0}
         self.stored_cam, self.depth_cam = scan.cameras()
         self.color_cam = self.stored_cam if p.resolution is None else self.stored_cam.scaled(*p.resolution)
