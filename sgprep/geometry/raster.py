@@ -27,13 +27,28 @@ from __future__ import annotations
 
 import numba
 import numpy as np
-from numba import njit, prange
+from llvmlite import ir
+from numba import njit, prange, types
+from numba.extending import intrinsic
 
 NEAR = 0.01  # metres; geometry closer to the camera than this is clipped
 SHIFT = 8
 SUBPIXEL = 1 << SHIFT  # vertices snap to 1/SUBPIXEL px
 GUARD = float(2 ** 20)  # px beyond the image edges a screen vertex may lie; farther, triangles are clipped
 NARROW = 8  # px: narrower bounding boxes test every centre; wider ones walk their edges (both exact)
+
+
+@intrinsic
+def _scalar(typingctx):
+    """An empty instruction the compiler must keep where it is, so LLVM leaves the loop it sits in scalar.
+
+    Vectorized, the pixel loops need masked loads and stores (``vmaskmovpd``), microcoded on AMD Zen 2:
+    the full-resolution pass measured 22 % slower per frame on this machine class (benchmarks/project.py).
+    """
+    def codegen(context, builder, signature, args):
+        builder.asm(ir.FunctionType(ir.VoidType(), []), "", "", [], side_effect=True)
+        return context.get_dummy_value()
+    return types.void(), codegen
 
 
 @njit(cache=True, inline="always")
@@ -232,12 +247,9 @@ def _edge_walk(a, b, c, y):
 @njit(cache=True, inline="always")
 def _edge_step(q, r, d, qb, rb):
     """The next row's (q, r) of :func:`_edge_walk`: N decreases by b = qb·d + rb."""
-    q -= qb
     r += rb
-    if r >= d:
-        r -= d
-        q -= 1
-    return q, r
+    carry = r >= d  # as data, not a branch: the carry's pattern is the edge's slope, unpredictable
+    return q - qb - carry, r - (d if carry else 0)
 
 
 @njit(cache=True, inline="always")
@@ -325,6 +337,7 @@ def _pass(tris, ax, bx, ay, by, values, order, row0, row1, width, iz_buf, value_
             if narrow:
                 e0, e1, e2 = r0, r1, r2
                 for xu in range(np.uint64(xs), np.uint64(xe + 1)):
+                    _scalar()
                     if (e0 | e1 | e2) >= 0:
                         if stamp is not None and stamp[yu, xu] != value:
                             stamp[yu, xu] = value
@@ -340,6 +353,7 @@ def _pass(tris, ax, bx, ay, by, values, order, row0, row1, width, iz_buf, value_
             q1, s1 = _edge_step(q1, s1, d1, qb1, rb1)
             q2, s2 = _edge_step(q2, s2, d2, qb2, rb2)
             for xu in range(np.uint64(lo), np.uint64(hi + 1)):
+                _scalar()
                 if stamp is not None and stamp[yu, xu] != value:
                     stamp[yu, xu] = value
                     cover[value] += 1
