@@ -239,3 +239,20 @@ def test_pose_qa_median_equals_numpys(n):
         x = x.astype(np.float32)
         assert _median(x) == float(np.median(x))
     assert _median(np.arange(n, dtype=np.float32)[::-1]) == float(np.median(np.arange(n)))
+
+
+def test_pose_qa_agreement_compares_in_float32_as_numpy_does():
+    """Errors equal to the tolerance's float32 count as outside it, as ``float32_errors < tolerance`` says."""
+    from sgprep.datasets import open_dataset
+    from sgprep.products.depth_qa import depth_qa
+
+    scan = open_dataset("3rscan", SAMPLE / "3rscan").scan(RScan(SAMPLE / "3rscan").scan_ids()[0])
+    frame, depth_cam = next(iter(scan.frames())), scan.cameras()[1]
+    sensor = frame.depth_m()
+    rendered = np.where(sensor > 0, sensor + np.float32(0.25) * (np.arange(sensor.size) % 3).reshape(sensor.shape),
+                        0).astype(np.float32)
+    err = np.abs(rendered - sensor)[(sensor > 0) & (rendered > 0)]
+    tolerance = float(np.nextafter(float(err.max()), 1.0))  # above the largest error, equal to it in float32
+    assert np.float32(tolerance) == err.max() and (err < tolerance).mean() < 1
+    valid, agreement, median = depth_qa(frame, rendered, depth_cam, tolerance)
+    assert agreement == float((err < tolerance).mean()) and median == float(np.median(err))

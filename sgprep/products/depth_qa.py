@@ -44,15 +44,17 @@ def depth_at(pixels: np.ndarray, iz: np.ndarray | None = None, depth: np.ndarray
 
 
 @njit(cache=True, nogil=True)
-def _errors(sensor, rendered):
-    """|rendered − sensor| (float32) where both are > 0."""
-    err, m = np.empty(sensor.size, np.float32), 0
+def _errors(sensor, rendered, tolerance):
+    """|rendered − sensor| (float32) where both are > 0, and how many are below ``tolerance`` (float32,
+    as NumPy compares a float32 array with a Python float)."""
+    err, m, close = np.empty(sensor.size, np.float32), 0, 0
     for i in range(sensor.size):
         s, r = sensor.flat[i], rendered.flat[i]
         if s > 0 and r > 0:
             err[m] = abs(r - s)
+            close += err[m] < tolerance
             m += 1
-    return err[:m]
+    return err[:m], close
 
 
 def _median(x: np.ndarray) -> float:
@@ -77,7 +79,7 @@ def depth_qa(frame: Frame, rendered: np.ndarray, depth_cam: Camera, tolerance: f
         return None
     if sensor.shape != (depth_cam.height, depth_cam.width):
         return None
-    err = _errors(sensor, rendered)
+    err, close = _errors(sensor, rendered, np.float32(tolerance))
     if not len(err):
         return 0.0, None, None
-    return len(err) / sensor.size, float((err < tolerance).mean()), _median(err)
+    return len(err) / sensor.size, close / len(err), _median(err)
