@@ -42,8 +42,10 @@ NARROW = 8  # px: narrower bounding boxes test every centre; wider ones walk the
 def _scalar(typingctx):
     """An empty instruction the compiler must keep where it is, so LLVM leaves the loop it sits in scalar.
 
-    Vectorized, the pixel loops need masked loads and stores (``vmaskmovpd``), microcoded on AMD Zen 2:
-    the full-resolution pass measured 22 % slower per frame on this machine class (benchmarks/project.py).
+    LLVM vectorizes the pixel loops with masked loads and stores (``vmaskmovpd``, ``vpmaskmovd``),
+    microcoded on AMD Zen 2, and spans here are a few pixels long: both passes of a frame measured
+    22 % slower vectorized on this machine class (3RScan 21.7 against 16.9 ms, ScanNet 12.2 against
+    10.6, interleaved A/B on the benchmark scan, identical outputs).
     """
     def codegen(context, builder, signature, args):
         builder.asm(ir.FunctionType(ir.VoidType(), []), "", "", [], side_effect=True)
@@ -317,7 +319,7 @@ def _pass(tris, ax, bx, ay, by, values, order, row0, row1, width, iz_buf, value_
     count). One call per pass, the loops written out: a helper taking the buffers, called per triangle,
     spent a third of the time counting array references; unsigned indices spare the wraparound. The
     pixel loop is written twice on purpose: one loop after a per-row span for both kinds measured
-    10–13 % slower per frame (interleaved A/B).
+    3–13 % slower per frame (interleaved A/B, on two CPUs). Both stay scalar (:func:`_scalar`).
     """
     for i in order:
         t = np.uint64(i)
