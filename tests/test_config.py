@@ -59,6 +59,7 @@ def test_a_bad_value_names_its_source_never_the_bundled_yaml(tmp_path):
 def test_the_bundled_sample_is_found_from_any_directory(tmp_path, monkeypatch):
     import sgprep
     from conftest import SAMPLE
+    from test_sample import assert_regenerates
 
     monkeypatch.chdir(tmp_path)  # no sample_data/ here
     result = _run("project", "--dataset", "scannet", "--out", str(tmp_path / "a"))
@@ -69,10 +70,7 @@ def test_the_bundled_sample_is_found_from_any_directory(tmp_path, monkeypatch):
     result = _run("project", "--dataset", "scannet", "--out", str(tmp_path / "b"))
     assert result.exit_code == 0, result.output
     assert "generating the bundled sample" in result.output
-    generated = next((tmp_path / "cache").glob("sample-scannet-*"))
-    for path in (SAMPLE / "scannet").rglob("*"):  # the same bytes as the bundled copy
-        if path.is_file():
-            assert (generated / path.relative_to(SAMPLE / "scannet")).read_bytes() == path.read_bytes(), path
+    assert_regenerates(next((tmp_path / "cache").glob("sample-scannet-*")), SAMPLE / "scannet", "scannet")
     again = _run("project", "--dataset", "scannet", "--out", str(tmp_path / "b"))
     assert again.exit_code == 0 and "generating" not in again.output
 
