@@ -43,9 +43,9 @@ def _scalar(typingctx):
     """An empty instruction the compiler must keep where it is, so LLVM leaves the loop it sits in scalar.
 
     LLVM vectorizes the pixel loops with masked loads and stores (``vmaskmovpd``, ``vpmaskmovd``),
-    microcoded on AMD Zen 2, and spans here are a few pixels long: both passes of a frame measured
-    22 % slower vectorized on this machine class (3RScan 21.7 against 16.9 ms, ScanNet 12.2 against
-    10.6, interleaved A/B on the benchmark scan, identical outputs).
+    microcoded on AMD Zen 2, and spans here are a few pixels long: both passes of a frame took 21.7
+    against 16.9 ms vectorized and scalar for 3RScan, 12.2 against 10.6 ms for ScanNet (interleaved
+    A/B on the benchmark scan, identical outputs).
     """
     def codegen(context, builder, signature, args):
         builder.asm(ir.FunctionType(ir.VoidType(), []), "", "", [], side_effect=True)
@@ -250,7 +250,7 @@ def _edge_walk(a, b, c, y):
 def _edge_step(q, r, d, qb, rb):
     """The next row's (q, r) of :func:`_edge_walk`: N decreases by b = qb·d + rb."""
     r += rb
-    carry = r >= d  # as data, not a branch: the carry's pattern is the edge's slope, unpredictable
+    carry = r >= d  # as data, not a branch: 1–5 % faster per frame (A/B)
     return q - qb - carry, r - (d if carry else 0)
 
 
