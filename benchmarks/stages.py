@@ -72,9 +72,8 @@ def main() -> None:
         rendered = {i: depth_at(fp.depth_pixels, iz=r[1]) for i, r in both.items()}
         stages = {
             "colour-image check (header only)": lambda f: colour_fault(f, fp.stored_cam),
-            "projection, culling, clipping": lambda f: raster._project(
-                fp.points, fp.faces, np.ascontiguousarray(f.pose[:3, :3]), np.ascontiguousarray(f.pose[:3, 3]),
-                cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height, raster.NEAR),
+            "projection, culling, clipping": lambda f: raster.screen_triangles(fp.points, fp.faces, cam.K, f.pose,
+                                                                               cam.width, cam.height),
             "projection + full-resolution pass": lambda f: raster.render(fp.points, fp.faces, fp.labels, cam,
                                                                          f.pose, miss=0),
             "projection + visibility pass": lambda f: raster.render(fp.points, fp.faces, fp.labels, cam, f.pose,

@@ -243,10 +243,10 @@ def test_pose_qa_median_equals_numpys(n):
 
 def test_pose_qa_agreement_compares_in_float32_as_numpy_does():
     """Errors equal to the tolerance's float32 count as outside it, as ``float32_errors < tolerance`` says."""
-    from sgprep.datasets import open_dataset
     from sgprep.products.depth_qa import depth_qa
 
-    scan = open_dataset("3rscan", SAMPLE / "3rscan").scan(RScan(SAMPLE / "3rscan").scan_ids()[0])
+    ds = RScan(SAMPLE / "3rscan")
+    scan = ds.scan(ds.scan_ids()[0])
     frame, depth_cam = next(iter(scan.frames())), scan.cameras()[1]
     sensor = frame.depth_m()
     rendered = np.where(sensor > 0, sensor + np.float32(0.25) * (np.arange(sensor.size) % 3).reshape(sensor.shape),

@@ -32,26 +32,28 @@ def test_same_seed_same_bytes_other_seed_other_data(tmp_path):
 #: reciprocal approximations), so across CPUs a few hit distances differ in the last bit, a depth rounds
 #: to the next millimetre or an edge pixel hits the neighbouring face (≤ 0.04 % of values, Zen 2 against
 #: the CPU that made sample_data/). Everything else must be byte-identical on any machine.
-FRAME_FILES = {"sequence.zip", ".sens"}
+FRAME_FILES = ("sequence.zip", ".sens")  # path endings
 FRAME_TOLERANCE = 1e-3  # largest fraction of colour values or depth pixels that may differ across CPUs
 
 
 def assert_regenerates(fresh: Path, bundled: Path, dataset: str) -> None:
     """``fresh`` holds ``bundled`` regenerated: every file of it, byte-identical except the frame
     containers, whose frames must have the same poses and all but :data:`FRAME_TOLERANCE` of their
-    colour values and depth pixels equal, depth within one unit."""
+    colour values and depth pixels equal, depth within one unit, and the same cameras."""
     import numpy as np
 
     from sgprep.datasets import open_dataset
 
     a, b = tree_digest(fresh), tree_digest(bundled)
     assert set(b) <= set(a)
-    frames = {k for k in b if Path(k).name in FRAME_FILES or Path(k).suffix in FRAME_FILES}
-    assert frames and [k for k in b if a[k] != b[k] and k not in frames] == []
+    assert any(k.endswith(FRAME_FILES) for k in b)
+    assert [k for k in b if a[k] != b[k] and not k.endswith(FRAME_FILES)] == []
     new, old = open_dataset(dataset, fresh), open_dataset(dataset, bundled)
+    assert new.scan_ids() == old.scan_ids()
     for scan_id in old.scan_ids():
-        pairs = list(zip(new.scan(scan_id).frames(), old.scan(scan_id).frames(), strict=True))
-        for f, g in pairs:
+        for c, d in zip(new.scan(scan_id).cameras(), old.scan(scan_id).cameras(), strict=True):
+            assert np.array_equal(c.K, d.K) and (c.width, c.height) == (d.width, d.height), scan_id
+        for f, g in zip(new.scan(scan_id).frames(), old.scan(scan_id).frames(), strict=True):
             assert np.array_equal(f.pose, g.pose), (scan_id, f.index)
             colour, depth = f.color().astype(int) - g.color(), f.depth().astype(int) - g.depth()
             assert (colour != 0).mean() <= FRAME_TOLERANCE, (scan_id, f.index)
@@ -73,10 +75,12 @@ def test_bundled_sample_is_small():
     assert size <= 25 * 2**20
 
 
-@pytest.mark.parametrize("fault", ["colour", "depth"])
+@pytest.mark.parametrize("fault", ["colour", "depth", "intrinsics"])
 def test_a_changed_frame_fails_the_regeneration_check(tmp_path, fault):
     """The control of :func:`assert_regenerates`: the bundled sample passes against itself, and one
-    frame's colour darkened by 2 levels, or one depth image off by 2 mm, fails it."""
+    frame's colour darkened by 2 levels, one depth image off by 2 mm, or the colour focal length
+    changed in the container's header, fails it."""
+    import re
     import shutil
     import zipfile
 
@@ -93,6 +97,8 @@ def test_a_changed_frame_fails_the_regeneration_check(tmp_path, fault):
     if fault == "colour":
         name = "frame-000000.color.jpg"
         entries[name] = encode_jpeg(np.clip(decode_color(entries[name]).astype(int) - 2, 0, 255).astype(np.uint8))
+    elif fault == "intrinsics":
+        entries["_info.txt"] = re.sub(rb"(ColorIntrinsic = )", rb"\g<1>1", entries["_info.txt"])  # fx 757 → 1757
     else:
         name = "frame-000000.depth.pgm"
         depth = decode_pgm16(entries[name])
