@@ -5,7 +5,7 @@ import pytest
 
 from conftest import SAMPLE
 from sgprep.geometry import raster
-from sgprep.geometry.engines import make_engine
+from sgprep.geometry.engines import ENGINES, make_engine
 from sgprep.geometry.camera import Camera
 from sgprep.products.frame import face_labels
 from sgprep.datasets.rscan import RScan
@@ -45,6 +45,70 @@ def test_engines_agree_on_instances():
             np.testing.assert_allclose(dz[hit], de[hit], rtol=1e-4, atol=1e-4)
     assert agree / total >= 0.9995
     assert interior_agree == interior
+
+
+def _pixel_cone(cam: Camera, pose: np.ndarray, depth: np.ndarray, step: int = 7, start: int = 2):
+    """A closed mesh whose front is a grid of ``depth.shape`` vertices lying exactly on the rays of
+    pixel centres ``start + step·k`` (u and v), split both ways, and whose back is a fan from the
+    grid's outline to one apex behind it: rays through the front's inner pixel centres pass exactly
+    through its shared vertices and diagonal edges. (V, 3) world points and (F, 3) faces."""
+    n = depth.shape[0]
+    g = start + step * np.arange(n, dtype=float)
+    uu, vv = np.meshgrid(g, g)
+    cam_pts = np.stack([(uu - cam.cx) / cam.fx * depth, (vv - cam.cy) / cam.fy * depth, depth], -1).reshape(-1, 3)
+    faces = []
+    for r in range(n - 1):
+        for c in range(n - 1):
+            a, b, d, e = r * n + c, r * n + c + 1, (r + 1) * n + c, (r + 1) * n + c + 1
+            faces += [(a, b, e), (a, e, d)] if (r + c) % 2 else [(a, b, d), (b, e, d)]
+    ring = [*range(n - 1), *range(n - 1, n * n - 1, n), *range(n * n - 1, n * (n - 1), -1), *range(n * (n - 1), 0, -n)]
+    apex = len(cam_pts)
+    faces += [(ring[k + 1], ring[k], apex) for k in range(-1, len(ring) - 1)]
+    centre = cam_pts.mean(0) * [1, 1, 0] + [0, 0, depth.max() + 2]  # behind the front
+    points = np.vstack([cam_pts, centre]) @ pose[:3, :3].T + pose[:3, 3]
+    return points, np.array(faces, np.int32)
+
+
+def _random_pose(rng) -> np.ndarray:
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    pose = np.eye(4)
+    pose[:3, :3], pose[:3, 3] = q * np.sign(np.linalg.det(q)), rng.uniform(-3, 3, 3)
+    return pose
+
+
+def _probe_misses(engine: str, seeds=range(40), drop: int | None = None) -> tuple[int, int]:
+    """(misses, pixel centres) over the inner front of random pixel cones: every one of them lies on
+    the front, many exactly on a shared edge or vertex of it; a crack there shows the back or nothing."""
+    misses = pixels = 0
+    for seed in seeds:
+        rng = np.random.default_rng(seed)
+        fx = rng.uniform(40, 90)  # not a power of two: the rays' float32 rounding is not exact
+        cam = Camera(np.array([[fx, 0, 31.5], [0, fx * rng.uniform(0.9, 1.1), 23.5], [0, 0, 1]]), 64, 48)
+        pose = _random_pose(rng)
+        depth = np.full((7, 7), 5.0)
+        depth[1:-1, 1:-1] = rng.uniform(3, 4.5, (5, 5))  # the outline deepest: the back never occludes the front
+        points, faces = _pixel_cone(cam, pose, depth)
+        if drop is not None:  # a real hole: one front triangle missing, so the back shows through it
+            faces[drop] = faces[-1]
+        face, _ = make_engine(engine, points, faces).render(cam, pose)
+        inner = face[3:44, 3:44]  # the front spans pixel centres 2..44; its outline is not shared
+        assert (face[:, 45:] < 0).all() and (face[45:] < 0).all() and (face[:2] < 0).all()
+        misses += int(((inner < 0) | (inner >= 2 * 6 * 6)).sum())  # front faces come first
+        pixels += inner.size
+    return misses, pixels
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+def test_rays_through_shared_edges_and_vertices_hit(engine):
+    misses, pixels = _probe_misses(engine)
+    assert pixels == 40 * 41 * 41 and misses == 0, f"{misses} of {pixels} pixel centres on the surface missed"
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+def test_the_probe_sees_a_real_hole(engine):
+    # control: a triangle missing from the front (a 7-pixel cell's half) is not a crack to close
+    misses, _ = _probe_misses(engine, seeds=[0], drop=2 * 6 * 3 + 5)
+    assert 12 <= misses <= 30
 
 
 def test_zbuffer_clips_triangles_through_the_near_plane():
