@@ -142,6 +142,41 @@ def test_round_trip_and_exports(built):
         assert len(s) == len({tuple(sorted(e)) for e in loaded.edges()})
 
 
+def _scenegraphloc_root(edges) -> int:
+    """The original's rule, as written there: ``argmax(bincount(pairs.flatten()))`` over the
+    de-duplicated (subject, object) pairs of instance ids."""
+    pairs = []
+    for s, o in edges:
+        if [s, o] not in pairs:
+            pairs.append([s, o])
+    return int(np.argmax(np.bincount(np.array(pairs).flatten())))
+
+
+def test_root_is_scenegraphlocs(built, rscan_copy):
+    cfg, out, _ = built
+    for scan_id in RScan(rscan_copy).scan_ids():
+        graph = load_graph(out, "3rscan", scan_id)
+        assert graph.graph["root"] == _scenegraphloc_root(list(graph.edges()))
+    # a pair annotated both ways counts twice: b (pairs b→c, c→b, b→d, d→b) outranks a (a→c, a→d,
+    # a→e), which has more distinct neighbours; multi-label pairs count once; ties to the smallest id
+    sid = RScan(rscan_copy).scan_ids()[0]
+    vocab = json.loads((out / "3rscan" / "vocabulary.json").read_text())
+    a, b, c, d, e = sorted(load_graph(out, "3rscan", sid).nodes)[:5]
+    p0, p1 = vocab["predicates"][14:16]
+    cases = {b: [(b, c, 14), (b, c, 15), (c, b, 14), (b, d, 14), (d, b, 15), (a, c, 14), (a, d, 14), (a, e, 14)],
+             a: [(c, b, 14), (b, c, 14), (d, a, 14), (a, d, 14)]}  # a tie: a, b, c, d in 2 pairs each
+    for want, rels in cases.items():
+        rel_path = rscan_copy / "relationships.json"
+        data = json.loads(rel_path.read_text())
+        next(x for x in data["scans"] if x["scan"] == sid)["relationships"] = \
+            [[s, o, pid, p0 if pid == 14 else p1] for s, o, pid in rels]
+        rel_path.write_text(json.dumps(data))
+        report = {"dropped_edges": {}, "too_few_points": [], "missing_from_objects_json": [], "padded_nodes": 0}
+        nodes = scan_tables(GraphJob(_cfg("3rscan", rscan_copy, out), sid, vocab), report)["nodes"].to_pylist()
+        assert report["edges"] == len(rels)
+        assert [n["node_id"] for n in nodes if n["is_root"]] == [want] == [_scenegraphloc_root([r[:2] for r in rels])]
+
+
 def test_reruns_are_byte_identical(built, rscan_root, tmp_path):
     _, out, _ = built
     run(_cfg("3rscan", rscan_root, tmp_path, jobs=2))

@@ -145,11 +145,11 @@ def _relations(scene: Scene, nodes: list, vocab: dict, g: GraphsConfig, report: 
 
 
 def _root(node_ids: list[int], edges: list[tuple], num_points: dict[int, int]) -> int:
-    """Most connected node over distinct annotated pairs (ties: smallest id); no edges: most points."""
+    """SceneGraphLoc's root: the node in most distinct (subject, object) pairs, so a pair annotated
+    both ways counts twice (ties: smallest id, as its ``argmax``); no edges: most points."""
     degree = Counter()
-    for a, b in {tuple(sorted((s, o))) for s, o, *_ in edges}:
-        degree[a] += 1
-        degree[b] += 1
+    for pair in {(s, o) for s, o, *_ in edges}:
+        degree.update(pair)
     if degree:
         return min(node_ids, key=lambda n: (-degree[n], n))
     return min(node_ids, key=lambda n: (-num_points[n], n))
