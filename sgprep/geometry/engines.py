@@ -65,8 +65,7 @@ class EmbreeEngine:
     def _camera_rays(self, camera: Camera) -> np.ndarray:
         key = (camera.width, camera.height, *camera.K.ravel().tolist())
         if key not in self._rays:
-            v, u = np.mgrid[0:camera.height, 0:camera.width]
-            self._rays = {key: pixel_directions(camera, u.ravel(), v.ravel())}
+            self._rays = {key: pixel_directions(camera)}
         return self._rays[key]
 
     def _cast(self, origin: np.ndarray, d: np.ndarray, threads: int) -> tuple[np.ndarray, np.ndarray]:
@@ -84,7 +83,8 @@ class EmbreeEngine:
 
     def render(self, camera: Camera, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(H, W) int32 face index (−1 = miss) and (H, W) float32 camera-z depth in metres (0 = miss)."""
-        face, depth = self._cast(pose[:3, 3], world_directions(self._camera_rays(camera), pose), self.threads)
+        d = world_directions(self._camera_rays(camera), pose).astype(np.float32)
+        face, depth = self._cast(pose[:3, 3], d, self.threads)
         # d has z = 1 in camera coordinates, so tfar is the camera-z depth
         face, depth = face.reshape(camera.height, camera.width), depth.reshape(camera.height, camera.width)
         self._close_cracks(camera, pose, face, depth)
@@ -99,7 +99,7 @@ class EmbreeEngine:
             return
         nudge = CRACK_NUDGE * np.array([[-1, -1], [1, -1], [-1, 1], [1, 1]])
         d_cam = pixel_directions(camera, (u[:, None] + nudge[:, 0]).ravel(), (v[:, None] + nudge[:, 1]).ravel())
-        f, t = self._cast(pose[:3, 3], world_directions(d_cam, pose), 1)
+        f, t = self._cast(pose[:3, 3], world_directions(d_cam, pose).astype(np.float32), 1)
         t = np.where(f >= 0, t, np.inf).reshape(-1, 4)
         best = np.argmin(t, 1)
         nearest, rows = t[np.arange(len(v)), best], np.arange(len(v)) * 4 + best
@@ -108,22 +108,26 @@ class EmbreeEngine:
         depth[v[closer], u[closer]] = nearest[closer]
 
 
-#: How far (pixels) from a crack's centre its four rays are cast again: far above the few ulps of a
-#: crack at a vertex (≈1e-5 px), far below anything an image resolves.
+#: How far (pixels) from a crack's centre its four rays are cast again: above the float32 rounding of a
+#: ray's direction (≈6e-8 of its length: ≈1e-4 px at a focal length of 1,000 px), far below anything
+#: an image resolves.
 CRACK_NUDGE = 1e-3
 
 
-def pixel_directions(camera: Camera, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+def pixel_directions(camera: Camera, u: np.ndarray | None = None, v: np.ndarray | None = None) -> np.ndarray:
     """(N, 3) camera-frame ray directions ``K⁻¹ (u, v, 1)`` (z = 1) through (N,) pixel coordinates,
-    integers at pixel centres (sgprep's convention, docs/conventions.md)."""
+    integers at pixel centres (sgprep's convention, docs/conventions.md); without ``u``, ``v``:
+    through every pixel centre, row-major (N = H·W)."""
+    if u is None:
+        v, u = (g.ravel() for g in np.mgrid[0:camera.height, 0:camera.width])
     return np.stack([(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, np.ones(len(u))], 1)
 
 
 def world_directions(d_cam: np.ndarray, pose: np.ndarray) -> np.ndarray:
-    """(N, 3) float32 world directions of (N, 3) camera-frame ones under a (4, 4) camera-to-world pose."""
+    """(N, 3) world directions of (N, 3) camera-frame ones under a (4, 4) camera-to-world pose."""
     r = pose[:3, :3]
     # Broadcasting, not a BLAS matmul: a GEMM here wakes OpenBLAS threads that steal the other core.
-    return (d_cam[:, :1] * r[:, 0] + d_cam[:, 1:2] * r[:, 1] + d_cam[:, 2:] * r[:, 2]).astype(np.float32)
+    return d_cam[:, :1] * r[:, 0] + d_cam[:, 1:2] * r[:, 1] + d_cam[:, 2:] * r[:, 2]
 
 
 def deeper_than_neighbours(far: np.ndarray) -> np.ndarray:

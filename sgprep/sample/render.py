@@ -5,18 +5,11 @@ from __future__ import annotations
 import numpy as np
 
 from sgprep.geometry.camera import Camera
+from sgprep.geometry.engines import pixel_directions, world_directions
 from sgprep.sample.room import RoomMesh
 
 BACKGROUND = np.array([18, 18, 22], np.uint8)
 _LIGHT = np.array([0.35, -0.45, 0.82]) / np.linalg.norm([0.35, -0.45, 0.82])
-
-
-def pixel_rays(camera: Camera) -> np.ndarray:
-    """(H·W, 3) camera-frame ray directions ``K⁻¹ (u, v, 1)`` through pixel centres (z = 1), row-major."""
-    v, u = np.mgrid[0:camera.height, 0:camera.width]
-    x = (u.ravel() - camera.cx) / camera.fx
-    y = (v.ravel() - camera.cy) / camera.fy
-    return np.stack([x, y, np.ones_like(x)], 1)
 
 
 class Renderer:
@@ -27,6 +20,8 @@ class Renderer:
         from embreex.rtcore_scene import EmbreeScene
 
         self.mesh = mesh
+        # Embree's fast mode, as sample_data/ was made: its rare 1-pixel crack (docs/products.md) is a
+        # sensor dropout in these frames, not a label.
         self.scene = EmbreeScene(robust=False)
         TriangleMesh(self.scene, mesh.vertices.astype(np.float32), mesh.faces)
         first = mesh.faces[:, 0]
@@ -37,10 +32,7 @@ class Renderer:
     def cast(self, camera: Camera, pose: np.ndarray):
         """Per pixel (row-major): face index (−1 = miss), camera-z depth in metres, world hit point,
         unit geometric normal."""
-        d_cam = pixel_rays(camera)
-        r = pose[:3, :3]
-        # Broadcasting, not a BLAS matmul: keeps OpenBLAS threads from waking up.
-        d = d_cam[:, :1] * r[:, 0] + d_cam[:, 1:2] * r[:, 1] + d_cam[:, 2:] * r[:, 2]
+        d = world_directions(pixel_directions(camera), pose)
         origins = np.broadcast_to(pose[:3, 3].astype(np.float32), d.shape)
         hit = self.scene.run(np.ascontiguousarray(origins), d.astype(np.float32), output=True)
         face, t = hit["primID"], hit["tfar"].astype(np.float64)
