@@ -2,7 +2,9 @@
 
 Both engines take a mesh once per scan and then render (face index, camera-z depth) maps per
 camera and pose; they agree on the instance id of every pixel except ties on shared triangle
-edges (tested). ``zbuffer`` is the default: it is the faster one on CPUs (benchmarks/project.py).
+edges (tested), and both are watertight: a ray exactly through an edge or vertex shared by
+triangles hits one of them (tested). ``zbuffer`` is the default: it is the faster one on CPUs
+(benchmarks/project.py).
 """
 
 from __future__ import annotations
