@@ -17,18 +17,12 @@ import tempfile
 from pathlib import Path
 from typing import Callable
 
+from sgprep import cache_root
 from sgprep.config import SampleConfig
 
 #: The generated set: enough rooms for N = 10 in the test split, small enough for ~1 min on 2 cores.
 TRAINING_SET = SampleConfig(rooms=12, rescans=2, frames=6, seed=3, detail=2.0, validation=8)
 _DONE = "sgprep-sample.json"  # written last: a folder without it is an interrupted generation
-
-
-def cache_root() -> Path:
-    """``$SGPREP_CACHE``, else ``$XDG_CACHE_HOME/sgprep``, else ``~/.cache/sgprep``."""
-    if os.environ.get("SGPREP_CACHE"):
-        return Path(os.environ["SGPREP_CACHE"])
-    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "sgprep"
 
 
 def cached_path(dataset: str, cfg: SampleConfig = TRAINING_SET, kind: str = "train-minimal") -> Path:
