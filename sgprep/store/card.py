@@ -1,9 +1,15 @@
 """``OUT/README.md``: a Hugging Face dataset card, so ``datasets.load_dataset(OUT, "patches")`` reads the
 shards with their own dtypes (uint16 labels stay uint16) and their train/val/test splits.
 
-One card config per table: named ``<table>`` when OUT holds one dataset, ``<dataset>-<table>``
-when it holds several; its splits list the shards of each split's scans. Written after every stage
-run from the manifest, so it always describes what is on disk.
+One card config per dataset and table, ``<dataset>-<table>`` (``3rscan-patches``), a name that holds
+whatever else OUT holds; while OUT holds one dataset, a second config named ``<table>`` lists the
+same files. Its splits list the files of each split's scans. Written after every stage run and
+``sgprep pack`` from the manifest, so it always describes what is on disk.
+
+The features keep the shards' Arrow types: ``ds.features``, ``with_format("arrow")`` and
+``ds.data`` give uint16 labels. ``with_format("numpy")`` and ``"torch"`` give int64 (and float32 for
+floats) in batches: that is ``datasets``' own formatter, which casts every integer array to int64
+whatever the features say (a plain ``load_dataset("parquet", …)`` without this card does the same).
 """
 
 from __future__ import annotations
@@ -64,25 +70,38 @@ def write_card(out: str | Path) -> Path | None:
     if not (out / MANIFEST).is_file():
         return None
     data = read_manifest(out / MANIFEST)
-    datasets = data["datasets"]
     configs, infos = [], []
     for (dataset, table), files in sorted(_shards(data).items()):
-        name = table if len(datasets) == 1 else f"{dataset}-{table}"
         splits = [{"split": s, "path": sorted(files[s])} for s in SPLITS if files.get(s)]
         if not splits:
             continue
-        configs.append({"config_name": name, "data_files": splits})
-        first = out / splits[0]["path"][0]
-        infos.append({"config_name": name, "features": hf_features(pq.read_schema(first).remove_metadata())})
+        features = hf_features(pq.read_schema(out / splits[0]["path"][0]).remove_metadata())
+        for name in [f"{dataset}-{table}"] + ([table] if len(data["datasets"]) == 1 else []):
+            configs.append({"config_name": name, "data_files": splits})
+            infos.append({"config_name": name, "features": features})
+    names = [c["config_name"] for c in configs]
+    example = next((n for n in names if n.endswith("patches")), names[0] if names else "3rscan-patches")
     head = yaml.safe_dump({"configs": configs, "dataset_info": infos}, sort_keys=False, width=120)
     body = ("# sgprep shards\n\nGround truth for cross-modal localization on 3D scene graphs, written by sgprep: "
-            "one Parquet shard per scan and table. Configs: " + ", ".join(c["config_name"] for c in configs) +
-            ".\n\n```python\nfrom datasets import load_dataset\nds = load_dataset(\"" + str(out) + "\", \"" +
-            (configs[0]["config_name"] if configs else "patches") + "\")\n```\n\nConventions (id 0, orientation, "
-            "units) are in each shard's `sgprep` schema metadata and in sgprep's docs/conventions.md.\n")
+            f"{_layout(data)}. Configs: " + ", ".join(names) + ".\n\n```python\nfrom datasets import load_dataset\n"
+            f"ds = load_dataset(\"{out}\", \"{example}\")\n```\n\nLabels and ids keep their stored types (uint16) in "
+            "`ds.features` and `ds.with_format(\"arrow\")`; `with_format(\"numpy\")` casts integer arrays to int64 "
+            "(that is `datasets`' formatter). Conventions (id 0, orientation, units) are in each shard's `sgprep` "
+            "schema metadata and in sgprep's docs/conventions.md.\n")
     path = out / CARD
     write_text_atomic(path, f"---\n{head}---\n\n{body}")
     return path
+
+
+def _layout(data: dict) -> str:
+    """How the tables are stored, in words: per-scan shards, packed files (``sgprep pack``), or both."""
+    packed = {shard.get("row_group") is not None for *_, shard in shard_entries(data)}
+    if packed == {True}:
+        return "Parquet files packed by `sgprep pack`, one row group per scan, per table and split"
+    if packed == {True, False}:
+        return ("Parquet files packed by `sgprep pack` (one row group per scan), and one shard per scan "
+                "for the scans recomputed since")
+    return "one Parquet shard per scan and table"
 
 
 def _shards(data: dict) -> dict[tuple[str, str], dict[str, set[str]]]:
