@@ -65,13 +65,14 @@ def test_the_bundled_sample_is_found_from_any_directory(tmp_path, monkeypatch):
     result = _run("project", "--dataset", "scannet", "--out", str(tmp_path / "a"))
     assert result.exit_code == 0, result.output  # an editable install: the checkout's sample_data/
     # an installed package has no sample_data/ beside it: the sample is generated once into the cache
+    # (3RScan's: the quicker of the two to render, and the same code path for both)
     monkeypatch.setattr(sgprep, "__file__", str(tmp_path / "site" / "sgprep" / "__init__.py"))
     monkeypatch.setenv("SGPREP_CACHE", str(tmp_path / "cache"))
-    result = _run("project", "--dataset", "scannet", "--out", str(tmp_path / "b"))
+    result = _run("project", "--dataset", "3rscan", "--out", str(tmp_path / "b"))
     assert result.exit_code == 0, result.output
     assert "generating the bundled sample" in result.output
-    assert_regenerates(next((tmp_path / "cache").glob("sample-scannet-*")), SAMPLE / "scannet", "scannet")
-    again = _run("project", "--dataset", "scannet", "--out", str(tmp_path / "b"))
+    assert_regenerates(next((tmp_path / "cache").glob("sample-3rscan-*")), SAMPLE / "3rscan", "3rscan")
+    again = _run("project", "--dataset", "3rscan", "--out", str(tmp_path / "b"))
     assert again.exit_code == 0 and "generating" not in again.output
 
 

@@ -28,6 +28,7 @@ import pytest
 import faults as F
 from sgprep.datasets.frames import (INVALID_POSE, MISSING_COLOUR, MISSING_POSE, NO_DEPTH_QA, UNREADABLE_COLOUR,
                                     UNREADABLE_POSE)
+from sgprep.datasets.scannet import EXPORT_DIRS
 from sgprep.sample import write_rscan, write_scannet
 
 SAMPLES = {"3rscan": dict(rooms=1, rescans=1, frames=6, seed=3, detail=2.0),
@@ -259,8 +260,10 @@ CASES = RSCAN + SCANNET + _file_cases("3rscan", RSCAN_FILES) + _file_cases("scan
 def samples(tmp_path_factory) -> Path:
     base = tmp_path_factory.mktemp("corpus-samples")
     write_rscan(base / "3rscan", **SAMPLES["3rscan"])
-    write_scannet(base / "scannet", **SAMPLES["scannet"])
     write_scannet(base / "scannet-export", **SAMPLES["scannet"], export=True)
+    # the export only adds SensReader's folders (tests/test_sample.py): one rendering serves both layouts
+    shutil.copytree(base / "scannet-export", base / "scannet", ignore=lambda folder, names: [
+        n for n in names if Path(folder).parent.name == "scans" and n in EXPORT_DIRS])
     for sens in (base / "scannet-export").rglob("*.sens"):
         sens.unlink()
     return base

@@ -63,6 +63,17 @@ def test_numba_imported_before_sgprep_still_caches_outside_the_package(installed
     assert jit_files(tmp_path / "cache" / "numba")
 
 
+def test_worker_processes_cache_outside_the_package(installed, tmp_path):
+    """``--jobs N`` runs scans in loky worker processes: they compile there, and cache in the user cache."""
+    code = ("import numpy as np; from joblib import Parallel, delayed; "
+            "from sgprep.graphs.sampling import farthest_points; "
+            "out = Parallel(n_jobs=2, backend='loky')(delayed(farthest_points)(np.eye(3), 2, 0) for _ in range(2)); "
+            "assert [list(o) for o in out] == [[0, 1], [0, 1]]")
+    run_python(code, installed, {"SGPREP_CACHE": str(tmp_path / "cache")})
+    assert jit_files(installed) == []
+    assert jit_files(tmp_path / "cache" / "numba")
+
+
 def test_control_a_jitted_module_of_its_own_caches_in_its_folder(tmp_path):
     """The check can fail: numba's default puts a module's cache in its own ``__pycache__``."""
     (tmp_path / "probe.py").write_text("from numba import njit\n\n@njit(cache=True)\ndef f(x):\n    return x + 1\n")

@@ -28,6 +28,19 @@ def test_same_seed_same_bytes_other_seed_other_data(tmp_path):
         assert tree_digest(a) != tree_digest(c)
 
 
+def test_the_scannet_export_only_adds_sensreader_folders(tmp_path):
+    """What lets tests/test_corpus.py render ScanNet once for both layouts (.sens, and export only)."""
+    from sgprep.datasets.scannet import EXPORT_DIRS
+    from sgprep.sample import write_scannet
+
+    write_scannet(tmp_path / "sens", rooms=1, rescans=1, frames=2, seed=3, detail=1.5)
+    write_scannet(tmp_path / "both", rooms=1, rescans=1, frames=2, seed=3, detail=1.5, export=True)
+    sens, both = tree_digest(tmp_path / "sens"), tree_digest(tmp_path / "both")
+    added = {k for k in both if k not in sens}
+    assert added and {k.split("/")[2] for k in added} == set(EXPORT_DIRS)  # scans/<scan>/<folder>/…
+    assert {k: both[k] for k in sens} == sens
+
+
 #: Files holding the frames Embree renders: its arithmetic depends on the CPU it runs on (vector width,
 #: reciprocal approximations), so across CPUs a few hit distances differ in the last bit, a depth rounds
 #: to the next millimetre or an edge pixel hits the neighbouring face (≤ 0.04 % of values, Zen 2 against
