@@ -63,6 +63,7 @@ def test_dtypes_are_what_the_docs_say(both, tmp_path):
     train = load(both, "3rscan-patches", tmp_path)["train"]
     assert train.features["labels"] == datasets.List(datasets.Value("uint16"), length=144)
     assert str(train.with_format("arrow")[:2]["labels"].type.value_type) == "uint16"
+    assert str(train.data.schema.field("labels").type.value_type) == "uint16"
     assert train.with_format("numpy")[:2]["labels"].dtype == train.with_format("numpy")[0]["labels"].dtype == np.int64
     assert train.with_format("numpy")[:2]["labels"].shape == (2, 144)
     if datasets.config.TORCH_AVAILABLE:
