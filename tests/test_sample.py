@@ -17,28 +17,20 @@ def tree_digest(root: Path) -> dict[str, str]:
 
 
 def test_same_seed_same_bytes_other_seed_other_data(tmp_path):
+    """Also: ScanNet's SensReader export only adds its folders, every other file the same, which lets
+    tests/test_corpus.py render ScanNet once for both layouts (.sens, and export only)."""
+    from sgprep.datasets.scannet import EXPORT_DIRS
     from sgprep.sample import write_rscan, write_scannet
 
     for writer in (write_rscan, write_scannet):
         a, b, c = (tmp_path / writer.__name__ / k for k in "abc")
         writer(a, rooms=1, rescans=1, frames=2, seed=3, detail=1.5)
-        writer(b, rooms=1, rescans=1, frames=2, seed=3, detail=1.5)
+        writer(b, rooms=1, rescans=1, frames=2, seed=3, detail=1.5, **({"export": True} if writer is write_scannet else {}))
         writer(c, rooms=1, rescans=1, frames=2, seed=4, detail=1.5)
-        assert tree_digest(a) == tree_digest(b)
-        assert tree_digest(a) != tree_digest(c)
-
-
-def test_the_scannet_export_only_adds_sensreader_folders(tmp_path):
-    """What lets tests/test_corpus.py render ScanNet once for both layouts (.sens, and export only)."""
-    from sgprep.datasets.scannet import EXPORT_DIRS
-    from sgprep.sample import write_scannet
-
-    write_scannet(tmp_path / "sens", rooms=1, rescans=1, frames=2, seed=3, detail=1.5)
-    write_scannet(tmp_path / "both", rooms=1, rescans=1, frames=2, seed=3, detail=1.5, export=True)
-    sens, both = tree_digest(tmp_path / "sens"), tree_digest(tmp_path / "both")
-    added = {k for k in both if k not in sens}
-    assert added and {k.split("/")[2] for k in added} == set(EXPORT_DIRS)  # scans/<scan>/<folder>/…
-    assert {k: both[k] for k in sens} == sens
+        same, export = tree_digest(a), tree_digest(b)
+        assert {k: export[k] for k in same} == same
+        assert {k.split("/")[2] for k in export if k not in same} == (set(EXPORT_DIRS) if writer is write_scannet else set())
+        assert same != tree_digest(c)
 
 
 #: Files holding the frames Embree renders: its arithmetic depends on the CPU it runs on (vector width,
