@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from sgprep.datasets.base import Scan
+from sgprep.errors import DataError
 from sgprep.geometry.transforms import transform_points
 from sgprep.viz.colors import palette
 
@@ -27,8 +28,9 @@ def scan_glb(scan: Scan, path: Path, every: int = 1) -> Path:
     of every ``every``-th frame with a usable pose."""
     try:
         import trimesh
-    except ImportError as err:
-        raise ImportError("the .glb export needs trimesh: pip install 'sgprep[viz]'") from err
+    except ImportError:
+        raise DataError("trimesh", "is not installed (the .glb export needs it)", "pip install 'sgprep[viz]'") \
+            from None
     mesh = scan.mesh()
     colors = palette(scan.room_id, np.unique(mesh.instance))[mesh.instance.astype(np.int64)]
     scene = trimesh.Scene()

@@ -1,15 +1,19 @@
 """The pictures of ``sgprep viz``, each an (H, W, 3) uint8 RGB array drawn from the shards and the raw
-frames with OpenCV/numpy (so tests can read its pixels); :func:`save_png` writes one.
+frames with OpenCV/numpy (so tests can read its pixels), under a title band naming the dataset, the
+scan (reference or rescan of which), and the frame or object; :func:`save_picture` writes one.
 
 * :func:`frame_picture` — a frame with its per-pixel instance overlay (re-projected from the mesh),
-  the patch grid with each patch's label and coverage, and a legend; upright for 3RScan.
+  the patch grid with each patch's label and coverage, and a legend; upright for 3RScan, enlarged
+  until a patch holds its two lines of text (ScanNet's 14-px patches: 3×).
 * :func:`object_sheet` — an object's top-K views, each with its crop levels, pixels and visibility.
-* :func:`floor_plan` — a top-down plan of scene graphs (nodes at centroids, edges with predicates),
-  several scans side by side in the first one's frame, objects coloured by change class on request.
+* :func:`patch_thumbnail` — a small frame with its patch labels as colours (the report's frame strip).
+
+The top-down plans of scene graphs and changes are in :mod:`sgprep.viz.plans`.
 """
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import cv2
@@ -18,28 +22,49 @@ import numpy as np
 from sgprep.datasets.base import Scan
 from sgprep.geometry.camera import Camera, rotate_image_cw
 from sgprep.geometry.engines import make_engine
-from sgprep.geometry.transforms import transform_points
-from sgprep.graphs.io import read_rows
+from sgprep.graphs.relations import STRUCTURE
 from sgprep.io.images import decode_png16, encode_png
 from sgprep.products.frame import face_labels
-from sgprep.products.patches import patch_index
+from sgprep.products.patches import patch_edges, patch_index
 from sgprep.store.layout import read_scan
-from sgprep.viz.colors import CHANGE_COLORS, object_color, palette
+from sgprep.viz import text
+from sgprep.viz.colors import ink, object_color, palette
 
-FONT = cv2.FONT_HERSHEY_SIMPLEX
+MIN_CELL = 40  # pixels a patch needs to hold its two lines of text; smaller grids are enlarged
+LEGEND_W = 190
 
 
-def save_png(image: np.ndarray, path: Path) -> Path:
-    """Write an RGB picture as PNG (parents created)."""
+def save_picture(image: np.ndarray, path: Path, quality: int = 88) -> Path:
+    """Write an RGB picture as PNG (lossless) or, for a ``.jpg`` path, JPEG; parents created."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(encode_png(image))
+    if path.suffix == ".jpg":
+        data = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])[1]
+        path.write_bytes(data.tobytes())
+    else:
+        path.write_bytes(encode_png(image))
     return path
+
+
+def caption(scan: Scan) -> str:
+    """``<dataset> scan <id>`` and, where the dataset has reference scans, ``(reference)`` or
+    ``(rescan of <reference id>)``."""
+    ref = scan.reference()
+    role = "" if ref is None else " (reference)" if ref.scan_id == scan.scan_id else f" (rescan of {ref.scan_id})"
+    return f"{scan.dataset.name} scan {scan.scan_id}{role}"
 
 
 def projection_camera(scan: Scan, resolution) -> Camera:
     """The colour camera ``project`` labelled at (``resolution`` (W, H) or None: native)."""
     cam = scan.cameras()[0]
     return cam if resolution is None else cam.scaled(*resolution)
+
+
+def find_frame(scan: Scan, frame_idx: int):
+    """The frame of index ``frame_idx`` (ValueError when the scan has none)."""
+    for frame in scan.frames():
+        if frame.index == frame_idx:
+            return frame
+    raise ValueError(f"{scan.scan_id} has no frame {frame_idx}")
 
 
 def render(scan: Scan, frame, cam: Camera) -> tuple[np.ndarray, np.ndarray]:
@@ -61,154 +86,144 @@ def id_map(out: Path, dataset: str, scan: Scan, frame, cam: Camera) -> np.ndarra
     return render(scan, frame, cam)[0]
 
 
-def _text(img: np.ndarray, text: str, xy, scale: float = 0.4, color=(255, 255, 255)) -> None:
-    x, y = int(xy[0]), int(xy[1])
-    cv2.putText(img, text, (x, y), FONT, scale, (0, 0, 0), 3, cv2.LINE_AA)
-    cv2.putText(img, text, (x, y), FONT, scale, color, 1, cv2.LINE_AA)
+def patch_row(out: Path, dataset: str, scan_id: str, frame_idx: int) -> dict:
+    """The ``patches`` row of one frame (ValueError when the frame was not projected)."""
+    table = read_scan(out, dataset, "patches", scan_id)
+    for row in [] if table is None else table.to_pylist():
+        if row["frame_idx"] == frame_idx:
+            return row
+    raise ValueError(f"{scan_id} has no projected frame {frame_idx}")
+
+
+def enlargement(cam: Camera, grid) -> int:
+    """The integer factor that makes the smaller side of a patch at least :data:`MIN_CELL` pixels."""
+    return max(1, math.ceil(MIN_CELL / min(cam.height / grid[0], cam.width / grid[1])))
 
 
 def frame_picture(out: Path, dataset: str, scan: Scan, frame_idx: int, resolution, grid) -> np.ndarray:
     """The frame with its instance overlay, patch grid, patch labels (id, coverage) and a legend."""
-    frame = next(f for f in scan.frames() if f.index == frame_idx)
-    cam = projection_camera(scan, resolution)
-    rgb = cv2.resize(frame.color(), (cam.width, cam.height), interpolation=cv2.INTER_AREA)
-    ids = id_map(out, dataset, scan, frame, cam)
-    room = scan.room_id
+    frame, cam, room = find_frame(scan, frame_idx), projection_camera(scan, resolution), scan.room_id
+    row, k = patch_row(out, dataset, scan.scan_id, frame_idx), enlargement(cam, grid)
+    native = id_map(out, dataset, scan, frame, cam)
+    ids = np.repeat(np.repeat(native, k, 0), k, 1)
+    rgb = cv2.resize(frame.color(), (cam.width * k, cam.height * k), interpolation=cv2.INTER_AREA)
     lut = palette(room, np.unique(ids))
     img = np.where(ids[..., None] > 0, (0.45 * rgb + 0.55 * lut[ids]).astype(np.uint8), rgb)
-    rows, cols = grid
-    cells = patch_index(cam.height, cam.width, rows, cols)
+    cells = np.repeat(np.repeat(patch_index(cam.height, cam.width, *grid), k, 0), k, 1)
     img[np.diff(cells, axis=0, prepend=cells[:1]) != 0] = 255  # row boundaries
     img[np.diff(cells, axis=1, prepend=cells[:, :1]) != 0] = 255  # column boundaries
-    turned = scan.dataset.sideways
-    if turned:
+    if scan.dataset.sideways:
         img = rotate_image_cw(img)
-    row = next(r for r in read_scan(out, dataset, "patches", scan.scan_id).to_pylist() if r["frame_idx"] == frame_idx)
-    for k, (label, cover) in enumerate(zip(row["labels"], row["coverage"])):
-        ys, xs = np.nonzero(cells == k)
-        x, y = xs.mean(), ys.mean()
+    _patch_labels(img, row, cam, grid, k, scan.dataset.sideways)
+    img = _legend(img, room, [int(i) for i in np.unique(native) if i], scan.objects())
+    zoom = f", shown {k}x" if k > 1 else ""
+    return text.titled(img, f"{caption(scan)}, frame {frame_idx}: objects per pixel; per patch its label (top) "
+                            f"and coverage{zoom}")
+
+
+def _patch_labels(img: np.ndarray, row: dict, cam: Camera, grid, k: int, turned: bool) -> None:
+    """Each patch's label and coverage, centred in its cell, in black or white by the cell's colour."""
+    rows, cols = grid
+    ys, xs = patch_edges(cam.height, rows) * k, patch_edges(cam.width, cols) * k
+    for n, (label, cover) in enumerate(zip(row["labels"], row["coverage"])):
+        r, c = divmod(n, cols)
+        x, y = (xs[c] + xs[c + 1]) / 2, (ys[r] + ys[r + 1]) / 2
         if turned:  # raw (u, v) lands on (H − 1 − v, u)
-            x, y = cam.height - 1 - y, x
-        _text(img, str(label), (x - 8, y), 0.35)
-        _text(img, f"{cover:.2f}", (x - 12, y + 11), 0.28, (220, 220, 220))
-    return _legend(img, room, [int(i) for i in np.unique(ids) if i], scan.objects())
+            x, y = cam.height * k - 1 - y, x
+        color = ink(img[int(y), int(x)])
+        text.centred(img, str(label), (x, y - 6), 0.35, color)
+        text.centred(img, f"{cover:.2f}", (x, y + 7), 0.3, color)
 
 
 def _legend(img: np.ndarray, room: str, ids: list[int], objects: dict) -> np.ndarray:
-    """``img`` with a side panel: a swatch and ``id label`` per object."""
-    panel = np.full((img.shape[0], 190, 3), 30, np.uint8)
-    for n, i in enumerate(ids[: img.shape[0] // 16]):
-        y = 14 + 16 * n
-        cv2.rectangle(panel, (6, y - 10), (18, y + 2), object_color(room, i), -1)
+    """``img`` with a side panel: a swatch and ``id class`` per object."""
+    panel = np.full((img.shape[0], LEGEND_W, 3), 30, np.uint8)
+    text.draw(panel, "objects (id class)", (8, 16), 0.4, (200, 200, 200), None)
+    for n, i in enumerate(ids[: (img.shape[0] - 30) // 16]):
+        y = 36 + 16 * n
+        cv2.rectangle(panel, (8, y - 10), (20, y + 2), object_color(room, i), -1)
         name = objects[i].label if i in objects else "?"
-        _text(panel, f"{i} {name}"[:24], (24, y), 0.38)
+        text.draw(panel, f"{i} {name}"[:24], (26, y), 0.38, (255, 255, 255), None)
     return np.concatenate([img, panel], 1)
 
 
-def most_seen(out: Path, dataset: str, scan_id: str) -> int | None:
-    """The object with the most top-K views in a scan (ties: the lowest id); None when none is seen."""
-    rows = read_scan(out, dataset, "object_views", scan_id)
-    rows = [] if rows is None else rows.to_pylist()
-    return max(rows, key=lambda r: (len(r["views"]), -r["object_id"]))["object_id"] if rows else None
+def seen_objects(out: Path, dataset: str, scan: Scan, structure: bool = False) -> list[int]:
+    """Object ids by number of top-K views, most first (ties: lowest id); without structure (floor,
+    wall, ceiling) unless ``structure``."""
+    rows = read_scan(out, dataset, "object_views", scan.scan_id)
+    labels = {i: o.label for i, o in scan.objects().items()}
+    rows = [r for r in ([] if rows is None else rows.to_pylist())
+            if r["views"] and (structure or labels.get(r["object_id"]) not in STRUCTURE)]
+    return [r["object_id"] for r in sorted(rows, key=lambda r: (-len(r["views"]), r["object_id"]))]
 
 
-def object_sheet(out: Path, dataset: str, scan: Scan, object_id: int, resolution, tile: int = 320) -> np.ndarray:
-    """An object's top-K views as a contact sheet: each tile the frame with the object's crop levels
-    (thin to thick = tight to wide), its frame index, visible pixels and visibility."""
+def most_seen(out: Path, dataset: str, scan: Scan) -> int | None:
+    """The non-structural object with the most top-K views (else any object); None when none is seen."""
+    found = seen_objects(out, dataset, scan) or seen_objects(out, dataset, scan, structure=True)
+    return found[0] if found else None
+
+
+def upright(scan: Scan, image: np.ndarray) -> np.ndarray:
+    """A stored-orientation image of ``scan`` turned upright (3RScan), else as it is."""
+    return rotate_image_cw(image) if scan.dataset.sideways else image
+
+
+def fit_height(image: np.ndarray, height: int) -> np.ndarray:
+    """``image`` resized to ``height`` pixels, aspect kept."""
+    width = max(1, round(image.shape[1] * height / image.shape[0]))
+    return cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
+
+
+def object_tiles(out: Path, dataset: str, scan: Scan, object_id: int, resolution, height: int = 320) -> list:
+    """One tile per top-K view of an object: the upright frame (``height`` px high, its own aspect)
+    with the crop levels in the object's colour (thin to thick = tight to wide) above a caption of
+    the frame index, visible pixels and visibility."""
     rows = {r["object_id"]: r["views"] for r in read_scan(out, dataset, "object_views", scan.scan_id).to_pylist()}
-    views = rows.get(object_id, [])
-    cam = projection_camera(scan, resolution)
+    cam, color = projection_camera(scan, resolution), object_color(scan.room_id, object_id)
     frames = {f.index: f for f in scan.frames()}
-    color = object_color(scan.room_id, object_id)
     tiles = []
-    for view in views:
+    for view in rows.get(object_id, []):
         rgb = cv2.resize(frames[view["frame_idx"]].color(), (cam.width, cam.height), interpolation=cv2.INTER_AREA)
         for level, (x0, y0, x1, y1) in enumerate(view["crops"]):
             cv2.rectangle(rgb, (x0, y0), (max(x0, x1 - 1), max(y0, y1 - 1)), color, 1 + 2 * level)
-        if scan.dataset.sideways:
-            rgb = rotate_image_cw(rgb)
-        scale = tile / max(rgb.shape[:2])
-        rgb = cv2.resize(rgb, (int(rgb.shape[1] * scale), int(rgb.shape[0] * scale)), interpolation=cv2.INTER_AREA)
-        canvas = np.zeros((tile, tile, 3), np.uint8)
-        canvas[: rgb.shape[0], : rgb.shape[1]] = rgb
-        _text(canvas, f"frame {view['frame_idx']}  {view['pixels']} px  vis {view['visibility']:.2f}", (6, tile - 8))
-        tiles.append(canvas)
+        tile = fit_height(upright(scan, rgb), height)
+        band = np.full((20, tile.shape[1], 3), 30, np.uint8)
+        vis = "?" if view["visibility"] is None else f"{view['visibility']:.2f}"  # None: too small to rate
+        label = f"frame {view['frame_idx']}  {view['pixels']} px  vis {vis}"
+        text.draw(band, label, (4, 14), min(0.4, 0.4 * (tile.shape[1] - 8) / text.box(label, (0, 0), 0.4)[2]),
+                  (255, 255, 255), None)
+        tiles.append(np.concatenate([tile, band], 0))
+    return tiles
+
+
+def object_sheet(out: Path, dataset: str, scan: Scan, object_id: int, resolution, height: int = 320,
+                 per_row: int = 5) -> np.ndarray:
+    """An object's top-K views (:func:`object_tiles`) as a contact sheet of ``per_row`` tiles a row."""
+    tiles = object_tiles(out, dataset, scan, object_id, resolution, height)
+    name = scan.objects()[object_id].label if object_id in scan.objects() else "?"
     if not tiles:
-        tiles = [np.zeros((tile, tile, 3), np.uint8)]
-        _text(tiles[0], f"object {object_id}: never seen", (10, tile // 2))
-    per_row = 5
+        tiles = [np.zeros((height, height, 3), np.uint8)]
+        text.draw(tiles[0], "never seen", (10, height // 2), 0.5)
     while len(tiles) % per_row and len(tiles) > per_row:
         tiles.append(np.zeros_like(tiles[0]))
     lines = [np.concatenate(tiles[i:i + per_row], 1) for i in range(0, len(tiles), per_row)]
-    return np.concatenate(lines, 0)
+    return text.titled(np.concatenate(lines, 0), f"{caption(scan)}, object {object_id} {name}: top {len(tiles)} "
+                                                 "views by visible pixels, crops tight to wide (thin to thick)")
 
 
-def plan_nodes(out: Path, dataset: str, scan: Scan, frame: np.ndarray | None) -> dict[int, dict]:
-    """Node id → {xy (2,) centroid in ``frame`` (scan → target 4×4; None: the scan's own), label}."""
-    nodes = read_rows(out, dataset, "nodes", scan.scan_id)
-    xyz = np.array([n["centroid"] for n in nodes], float).reshape(-1, 3)
-    if frame is not None:
-        xyz = transform_points(frame, xyz)
-    return {int(n["node_id"]): {"xy": p[:2], "label": n["label"]} for n, p in zip(nodes, xyz)}
-
-
-def floor_plan(out: Path, dataset: str, panels: list[tuple[Scan, np.ndarray | None, dict | None]],
-               size: int = 520, arrows: list[tuple[np.ndarray, np.ndarray]] = ()) -> np.ndarray:
-    """Top-down plans side by side: per panel (scan, its transform into the common frame or None,
-    and object id → change class to colour by, or None to colour by instance), nodes with class
-    names, edges with predicates; ``arrows`` (from, to) xy in the common frame go on the last panel.
-    One scale for all panels, +y up."""
-    placed = [plan_nodes(out, dataset, scan, frame) for scan, frame, _ in panels]
-    xy = np.array([n["xy"] for nodes in placed for n in nodes.values()]).reshape(-1, 2)
-    lo, span = xy.min(0) - 0.5, max(float((xy.max(0) - xy.min(0)).max()) + 1.0, 1e-6)
-
-    def pix(p):
-        return int((p[0] - lo[0]) / span * (size - 40)) + 20, size - 20 - int((p[1] - lo[1]) / span * (size - 40))
-
-    images = []
-    for (scan, _, change), nodes in zip(panels, placed):
-        img = np.full((size, size, 3), 245, np.uint8)
-        for e in read_rows(out, dataset, "edges", scan.scan_id):
-            if e["source"] in nodes and e["target"] in nodes:
-                a, b = pix(nodes[e["source"]]["xy"]), pix(nodes[e["target"]]["xy"])
-                cv2.line(img, a, b, (170, 170, 170), 1, cv2.LINE_AA)
-                cv2.putText(img, e["predicate"], ((a[0] + b[0]) // 2, (a[1] + b[1]) // 2), FONT, 0.28,
-                            (120, 120, 120), 1, cv2.LINE_AA)
-        for oid, n in nodes.items():
-            color = CHANGE_COLORS[change.get(oid, "unchanged")] if change is not None else object_color(scan.room_id, oid)
-            cv2.circle(img, pix(n["xy"]), 6, color, -1, cv2.LINE_AA)
-            cv2.putText(img, f"{oid} {n['label']}", (pix(n["xy"])[0] + 8, pix(n["xy"])[1] + 4), FONT, 0.33,
-                        (20, 20, 20), 1, cv2.LINE_AA)
-        cv2.putText(img, scan.scan_id[:36], (8, 16), FONT, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
-        images.append(img)
-    for a, b in arrows:
-        cv2.arrowedLine(images[-1], pix(a), pix(b), CHANGE_COLORS["rigid"], 2, cv2.LINE_AA, tipLength=0.2)
-    return np.concatenate(images, 1)
-
-
-def graph_picture(out: Path, dataset: str, scan: Scan) -> np.ndarray:
-    """A scan's scene graph from above, beside its reference's (in the reference's frame) for a rescan."""
-    ref = scan.reference()
-    if ref is None or ref.scan_id == scan.scan_id or scan.to_reference is None:
-        return floor_plan(out, dataset, [(scan, None, None)])
-    return floor_plan(out, dataset, [(ref, None, None), (scan, scan.to_reference, None)])
-
-
-def changes_picture(out: Path, dataset: str, scan: Scan) -> np.ndarray | None:
-    """A rescan beside its reference, in the reference's frame, objects coloured by change class
-    (:data:`CHANGE_COLORS`), rigid moves as arrows from where the object was to where it is; None
-    for a scan without a reference."""
-    ref = scan.reference()
-    if ref is None or ref.scan_id == scan.scan_id or scan.to_reference is None:
-        return None
-    rows = read_scan(out, dataset, "correspondences", scan.scan_id).to_pylist()
-    here = {r["object_id"]: r["change"] for r in rows if r["in_scan"]}
-    there = {r["reference_object_id"]: r["change"] for r in rows if r["in_reference"] and r["reference_object_id"]}
-    now = plan_nodes(out, dataset, scan, scan.to_reference)
-    before = plan_nodes(out, dataset, ref, None)
-    arrows = [(before[r["reference_object_id"]]["xy"], now[r["object_id"]]["xy"]) for r in rows
-              if r["change"] == "rigid" and r["object_id"] in now and r["reference_object_id"] in before]
-    return floor_plan(out, dataset, [(ref, None, there), (scan, scan.to_reference, here)], arrows=arrows)
+def patch_thumbnail(out: Path, dataset: str, scan: Scan, frame, grid, height: int = 160) -> np.ndarray:
+    """A small upright frame (``height`` px high) with each patch tinted by its label's colour (0:
+    untinted) and the frame index on it."""
+    labels = np.asarray(patch_row(out, dataset, scan.scan_id, frame.index)["labels"], np.int64).reshape(grid)
+    rgb = frame.color()
+    scale = height / rgb.shape[1 if scan.dataset.sideways else 0]
+    size = (max(1, round(rgb.shape[1] * scale)), max(1, round(rgb.shape[0] * scale)))
+    rgb = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
+    ids = cv2.resize(labels.astype(np.uint16), size, interpolation=cv2.INTER_NEAREST).astype(np.int64)
+    tint = palette(scan.room_id, np.unique(labels))[ids]
+    img = upright(scan, np.where(ids[..., None] > 0, (0.5 * rgb + 0.5 * tint).astype(np.uint8), rgb))
+    text.draw(img, f"frame {frame.index}", (4, 14), 0.4)
+    return img
 
 
 def _colour_depth(depth: np.ndarray, top: float) -> np.ndarray:
@@ -222,7 +237,7 @@ def _colour_depth(depth: np.ndarray, top: float) -> np.ndarray:
 def depth_picture(scan: Scan, frame_idx: int, resolution, tolerance: float) -> np.ndarray:
     """Rendered depth | sensor depth | |difference| (white where within ``tolerance`` m, red where not)
     of one frame, on the depth image's grid (nearest colour pixel, as pose QA samples it); upright."""
-    frame = next(f for f in scan.frames() if f.index == frame_idx)
+    frame = find_frame(scan, frame_idx)
     cam = projection_camera(scan, resolution)
     _, rendered = render(scan, frame, cam)
     sensor = frame.depth_m()
@@ -237,7 +252,7 @@ def depth_picture(scan: Scan, frame_idx: int, resolution, tolerance: float) -> n
     scale = 240 / panels[0].shape[0]
     panels = [cv2.resize(p, (int(p.shape[1] * scale), 240), interpolation=cv2.INTER_NEAREST) for p in panels]
     for p, title in zip(panels, ("rendered", "sensor", f"|error| < {tolerance} m")):
-        _text(p, title, (6, 16))
+        text.draw(p, title, (6, 16), 0.4)
     return np.concatenate(panels, 1)
 
 

@@ -7,8 +7,10 @@ from pathlib import Path
 import numpy as np
 import pyarrow.dataset as pds
 
+from sgprep.errors import DataError
 from sgprep.store.layout import read_scan
-from sgprep.viz.pictures import depth_picture, stack
+from sgprep.viz import text
+from sgprep.viz.pictures import caption, depth_picture, stack
 
 
 def _figure(rows: int, cols: int, size):
@@ -17,8 +19,9 @@ def _figure(rows: int, cols: int, size):
 
         matplotlib.use("Agg")
         from matplotlib import pyplot as plt
-    except ImportError as err:
-        raise ImportError("sgprep's plots need matplotlib: pip install 'sgprep[viz]'") from err
+    except ImportError:
+        raise DataError("matplotlib", "is not installed (sgprep's plots need it)", "pip install 'sgprep[viz]'") \
+            from None
     return plt, *plt.subplots(rows, cols, figsize=size, dpi=80, squeeze=False)
 
 
@@ -42,7 +45,8 @@ def pose_qa_plot(out: Path, dataset: str, scan_id: str, threshold: float = 0.5) 
     low = agree < threshold
     ax.plot(idx[low], agree[low], "o", ms=7, color="#d03030", label=f"below {threshold}")
     ax.axhline(threshold, color="#d03030", lw=0.8, ls="--")
-    ax.set(xlabel="frame", ylabel="agreement", ylim=(0, 1.02), title=f"pose QA: {scan_id}")
+    ax.set(xlabel="frame", ylabel="agreement", ylim=(0, 1.02),
+           title="share of pixels where rendered and sensor depth agree, per frame")
     ax.legend(loc="lower left", fontsize=8)
     return _pixels(plt, fig)
 
@@ -51,6 +55,7 @@ def stats_plot(out: Path, dataset: str) -> np.ndarray:
     """A dataset's histograms: node classes, visible objects per frame, object visibility, frames per scan."""
     folder = Path(out) / dataset
     plt, fig, axes = _figure(2, 2, (11, 7))
+    fig.suptitle(f"{dataset}: statistics of the ground truth in {out}")
     if (folder / "nodes").is_dir():
         labels = pds.dataset(folder / "nodes", format="parquet").to_table(columns=["label"]).column("label").to_pylist()
         names, counts = np.unique(labels, return_counts=True)
@@ -76,6 +81,8 @@ def pose_qa_picture(out: Path, dataset: str, scan, resolution, tolerance: float,
     plot = pose_qa_plot(out, dataset, scan.scan_id, threshold)
     rated = [f for f in read_scan(out, dataset, "frames", scan.scan_id).to_pylist() if f["depth_agreement"] is not None]
     if not rated:
-        return plot
-    worst = min(rated, key=lambda f: (f["depth_agreement"], f["frame_idx"]))["frame_idx"]
-    return stack([depth_picture(scan, worst, resolution, tolerance), plot])
+        return text.titled(plot, f"{caption(scan)}, pose QA: no frame has sensor depth to compare with")
+    worst = min(rated, key=lambda f: (f["depth_agreement"], f["frame_idx"]))
+    return text.titled(stack([depth_picture(scan, worst["frame_idx"], resolution, tolerance), plot]),
+                       f"{caption(scan)}, pose QA: worst frame {worst['frame_idx']} (agreement "
+                       f"{worst['depth_agreement']:.2f}) above every frame's agreement")

@@ -1,6 +1,13 @@
 """``sgprep report OUT``: a static HTML report in ``OUT/report/`` that opens from the file system (no
-server, no CDN): an index of datasets and scans, and a page per scan with its pictures and its
-manifest report (skipped frames, never-visible objects, pose-QA outliers).
+server, no CDN, a few lines of inline JS):
+
+* ``index.html`` — one table row per scan of every dataset: split, room, reference or rescan, frames
+  projected and skipped, objects, failures and warnings (red), pose-QA outliers and a thumbnail;
+  click a header to sort, type in the box (or open ``index.html#q=TEXT``) to filter rows.
+* ``<dataset>/<scan>/index.html`` — a page per projected scan: navigation (index, previous, next,
+  its reference and rescans), its manifest report in sentences, a strip of frames with their patch
+  labels, the most-seen non-structural objects, and its pictures as thumbnails that open the full
+  picture on click.
 
 Each page checks itself when it loads: it counts the images that failed to load and shows a red
 banner if any did (``<body data-images=… data-broken=…>``, which the browser test reads).
@@ -11,76 +18,221 @@ from __future__ import annotations
 import html
 import json
 from pathlib import Path
+from typing import Callable
+
+import numpy as np
 
 from sgprep.datasets import open_dataset
 from sgprep.store.layout import read_scan
-from sgprep.viz.pictures import changes_picture, frame_picture, graph_picture, most_seen, object_sheet, save_png
+from sgprep.viz.pictures import (fit_height, frame_picture, object_sheet, patch_thumbnail, save_picture,
+                                 seen_objects)
+from sgprep.viz.plans import changes_picture, graph_picture
 from sgprep.viz.plots import pose_qa_picture, stats_plot
+from sgprep.viz.text import spans
 
-STYLE = ("body{font:14px system-ui,sans-serif;margin:24px;color:#222}img{max-width:100%;border:1px solid #ccc;"
-         "margin:6px 0}td,th{padding:2px 10px;text-align:left}.bad{background:#c00;color:#fff;padding:8px}")
+STRIP = 8  # frames in a scan page's strip
+SHEETS = 3  # object sheets on a scan page
+THUMB_H = 200  # pixels, a picture's thumbnail
+STYLE = ("body{font:14px system-ui,sans-serif;margin:24px;color:#222}img{border:1px solid #ccc}"
+         "td,th{padding:3px 10px;text-align:left;vertical-align:middle}th{cursor:pointer;background:#eee}"
+         "tr:nth-child(even){background:#f7f7f7}.bad{background:#c00;color:#fff;padding:2px 6px}"
+         "nav{margin-bottom:12px}nav a{margin-right:14px}figure{display:inline-block;margin:6px}"
+         "figcaption{font-size:12px;color:#555;max-width:420px}.strip img{margin-right:4px}")
 CHECK = ("<script>window.addEventListener('load',()=>{const i=[...document.images];const b=i.filter(x=>!x.complete"
          "||x.naturalWidth===0);document.body.dataset.images=i.length;document.body.dataset.broken=b.length;if(b.length)"
          "{const d=document.createElement('p');d.className='bad';d.textContent=b.length+' image(s) failed to load';"
          "document.body.prepend(d);}});</script>")
+# Sort by a header's column (numbers as numbers, a cell's data-v first), filter rows by their text.
+TABLE_JS = ("<script>const T=document.getElementById('scans'),F=document.getElementById('filter');"
+            "function filter(){const q=F.value.toLowerCase();for(const r of T.tBodies[0].rows)"
+            "r.hidden=!r.textContent.toLowerCase().includes(q);}F.addEventListener('input',filter);"
+            "const h=decodeURIComponent(location.hash);if(h.startsWith('#q=')){F.value=h.slice(3);filter();}"
+            "T.querySelectorAll('th').forEach((th,i)=>th.addEventListener('click',()=>{const b=T.tBodies[0],"
+            "d=th.dataset.d=th.dataset.d==='1'?'-1':'1',v=r=>r.cells[i].dataset.v??r.cells[i].textContent;"
+            "[...b.rows].sort((x,y)=>{const a=v(x),c=v(y);return(isNaN(a)||isNaN(c)?a.localeCompare(c):a-c)*d})"
+            ".forEach(r=>b.append(r));}));</script>")
+COLUMNS = ("dataset", "split", "room", "scan", "role", "frames projected", "frames skipped", "objects",
+           "failures and warnings", "pose-QA outliers", "thumbnail")
 
 
-def _page(title: str, body: str) -> str:
+def _page(title: str, body: str, nav: str = "") -> str:
     return (f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
-            f"<style>{STYLE}</style>{CHECK}</head><body><h1>{html.escape(title)}</h1>{body}</body></html>\n")
+            f"<style>{STYLE}</style>{CHECK}</head><body>{nav}<h1>{html.escape(title)}</h1>{body}</body></html>\n")
 
 
-def write_report(out: str | Path, threshold: float = 0.5) -> Path:
-    """Write ``OUT/report/index.html`` and one page per projected scan; returns the index path."""
+def _e(value) -> str:
+    return html.escape(str(value), quote=True)
+
+
+def _cell(value, sort=None, bad: bool = False) -> str:
+    key = "" if sort is None else f" data-v='{_e(sort)}'"
+    return f"<td{key}>" + (f"<span class='bad'>{_e(value)}</span>" if bad and value else _e(value)) + "</td>"
+
+
+def write_report(out: str | Path, threshold: float = 0.5,
+                 on_progress: Callable[[int, int], None] | None = None) -> Path:
+    """Write ``OUT/report/index.html`` and one page per projected scan; returns the index path.
+    ``on_progress(done, total)`` is called once before the first scan and after each."""
     out = Path(out)
     manifest = json.loads((out / "manifest.json").read_text())
     folder = out / "report"
-    items = []
-    for dataset, section in sorted(manifest["datasets"].items()):
-        if "project" not in section:
-            continue
+    sections = {d: s for d, s in sorted(manifest["datasets"].items()) if "project" in s}
+    total, done, rows, stats = sum(len(s["project"]["scans"]) for s in sections.values()), 0, [], []
+    if on_progress:
+        on_progress(0, total)
+    for dataset, section in sections.items():
         cfg = section["project"]["config"]
         data = open_dataset(dataset, cfg["root"])
-        save_png(stats_plot(out, dataset), folder / dataset / "stats.png")
-        links = []
+        save_picture(stats_plot(out, dataset), folder / dataset / "stats.png")
+        stats.append(f"<a href='{dataset}/stats.png'><img src='{dataset}/stats.png' height='{THUMB_H}' "
+                     f"alt='{dataset} statistics'></a>")
+        split_of = {s: name for name, ids in section.get("splits", {}).items() for s in ids}
+        pages = [s for s, e in sorted(section["project"]["scans"].items()) if not e["report"]["error"] and e["shards"]]
         for scan_id, entry in sorted(section["project"]["scans"].items()):
             if entry["report"]["error"] or not entry["shards"]:
-                continue
-            page = _scan_page(out, folder, dataset, data.scan(scan_id), entry, cfg, section, threshold)
-            links.append(f"<li><a href='{page.relative_to(folder)}'>{scan_id}</a></li>")
-        items.append(f"<h2>{dataset}</h2><img src='{dataset}/stats.png' alt='statistics'><ul>{''.join(links)}</ul>")
+                rows.append(_failed_row(dataset, split_of.get(scan_id, ""), scan_id, entry["report"]))
+            else:
+                rows.append(_scan_page(out, folder, dataset, data.scan(scan_id), entry, cfg, section, threshold,
+                                       pages, split_of.get(scan_id, "")))
+            done += 1
+            if on_progress:
+                on_progress(done, total)
     index = folder / "index.html"
-    index.write_text(_page("sgprep report", "".join(items)))
+    index.write_text(_page("sgprep report", _index_body(out, rows, stats)))
     return index
 
 
+def _index_body(out: Path, rows: list[str], stats: list[str]) -> str:
+    head = "".join(f"<th>{_e(c)}</th>" for c in COLUMNS)
+    return (f"<p>{len(rows)} scans in {_e(out.resolve())}. Click a column's header to sort by it; type to keep "
+            "the rows that contain the text.</p><p><input id='filter' placeholder='filter, e.g. a room, val, "
+            f"rescan' size='40'></p><table id='scans'><thead><tr>{head}</tr></thead><tbody>{''.join(rows)}"
+            f"</tbody></table>{TABLE_JS}<h2>statistics</h2>{''.join(stats)}")
+
+
+def _failed_row(dataset: str, split: str, scan_id: str, report: dict) -> str:
+    cells = [_cell(dataset), _cell(split), _cell(""), _cell(scan_id), _cell(""), _cell(report.get("projected", 0)),
+             _cell(report.get("frames", 0) - report.get("projected", 0)), _cell(""),
+             _cell(f"failed: {report['error']}", bad=True), _cell(""), _cell("")]
+    return f"<tr>{''.join(cells)}</tr>"
+
+
+def _role(scan) -> tuple[str, list]:
+    """('reference' | 'rescan' | '', the other scans of its room as (scan id, what it is))."""
+    ref = scan.reference()
+    if ref is None:
+        return "", []
+    room = scan.dataset.rooms().get(ref.scan_id, [ref.scan_id])
+    others = [(s, "reference" if s == ref.scan_id else "rescan") for s in room if s != scan.scan_id]
+    return ("reference" if ref.scan_id == scan.scan_id else "rescan"), others
+
+
 def _scan_page(out: Path, folder: Path, dataset: str, scan, entry: dict, cfg: dict, section: dict,
-               threshold: float) -> Path:
-    """One scan's page and its pictures under ``report/<dataset>/<scan>/``."""
+               threshold: float, pages: list[str], split: str) -> str:
+    """Write one scan's page and its pictures under ``report/<dataset>/<scan>/``; returns its index row."""
     here = folder / dataset / scan.scan_id
-    p = cfg["project"]
+    p, report = cfg["project"], entry["report"]
     frames = read_scan(out, dataset, "frames", scan.scan_id).to_pylist()
-    pictures = [("frame", frame_picture(out, dataset, scan, frames[0]["frame_idx"], p["resolution"], p["patch_grid"]))]
-    best = most_seen(out, dataset, scan.scan_id)
-    if best is not None:
-        pictures.append((f"object {best}: top views", object_sheet(out, dataset, scan, best, p["resolution"])))
+    low = [f["frame_idx"] for f in frames if f["depth_agreement"] is not None and f["depth_agreement"] < threshold]
+    role, others = _role(scan)
+    strip = _strip(out, dataset, scan, here, [f["frame_idx"] for f in frames], p["patch_grid"])
+    seen = seen_objects(out, dataset, scan)
+    body = [_facts(report, frames, low, threshold, role, others, pages), strip, _objects_table(out, dataset, scan, seen)]
+    body.append(_figures(here, _pictures(out, dataset, scan, frames, p, section, threshold, seen)))
+    path = here / "index.html"
+    path.write_text(_page(f"{dataset} scan {scan.scan_id}", "".join(body), _nav(scan.scan_id, pages)))
+    skipped = report.get("frames", 0) - report.get("projected", 0)
+    warnings = ([f"{skipped} frames skipped"] if skipped else []) + \
+        ([f"{len(report['never_visible'])} objects never visible"] if report.get("never_visible") else [])
+    link = f"{dataset}/{scan.scan_id}/index.html"
+    cells = [_cell(dataset), _cell(split), _cell(scan.room_id), f"<td><a href='{link}'>{_e(scan.scan_id)}</a></td>",
+             _cell(role), _cell(report.get("projected", 0)), _cell(skipped, bad=skipped > 0),
+             _cell(len(scan.objects())), _cell("; ".join(warnings), bad=True), _cell(len(low), bad=bool(low)),
+             f"<td><a href='{link}'><img src='{dataset}/{scan.scan_id}/strip-0.jpg' height='48' alt='frame'></a></td>"]
+    return f"<tr>{''.join(cells)}</tr>"
+
+
+def _nav(scan_id: str, pages: list[str]) -> str:
+    k = pages.index(scan_id)
+    prev = f"<a href='../{pages[k - 1]}/index.html'>&larr; previous scan</a>" if k else ""
+    nxt = f"<a href='../{pages[k + 1]}/index.html'>next scan &rarr;</a>" if k + 1 < len(pages) else ""
+    return f"<nav><a href='../../index.html'>all scans</a>{prev}{nxt}</nav>"
+
+
+def _link(scan_id: str, pages: list[str]) -> str:
+    return f"<a href='../{scan_id}/index.html'>{_e(scan_id)}</a>" if scan_id in pages else _e(scan_id)
+
+
+def _facts(report: dict, frames: list[dict], low: list[int], threshold: float, role: str, others: list,
+           pages: list[str]) -> str:
+    """The manifest report and the scan's room, as sentences."""
+    lines = [f"{report.get('projected', 0)} of {report.get('frames', 0)} frames projected."]
+    for reason, idx in report.get("skipped", {}).items():
+        lines.append(f"<span class='bad'>{len(idx)} frames {_e(reason)}</span>: {_e(spans(idx))}.")
+    never = report.get("never_visible", [])
+    lines.append(f"<span class='bad'>Never visible in any frame: objects {_e(', '.join(map(str, never)))}</span>."
+                 if never else "Every object of the mesh is visible in some frame.")
+    rated = sum(f["depth_agreement"] is not None for f in frames)
+    lines.append(f"<span class='bad'>Pose QA: frames {_e(spans(low))} agree with the sensor depth on less than "
+                 f"{threshold:.0%} of their pixels</span> (a wrong pose?)." if low else
+                 f"Pose QA: all {rated} rated frames agree with the sensor depth on at least {threshold:.0%} of "
+                 "their pixels.")
+    if role:
+        kin = ", ".join(f"{what} {_link(s, pages)}" for s, what in others) or "no other scan"
+        lines.append(f"This scan is a {role}; its room holds {kin}.")
+    return "<p>" + "<br>".join(lines) + "</p>"
+
+
+def _strip(out: Path, dataset: str, scan, here: Path, projected: list[int], grid) -> str:
+    """Up to :data:`STRIP` frames spread over the scan, tinted by patch label; each opens larger."""
+    chosen = {projected[int(k)] for k in np.linspace(0, len(projected) - 1, min(STRIP, len(projected)))}
+    images = []
+    for n, frame in enumerate(f for f in scan.frames() if f.index in chosen):
+        save_picture(patch_thumbnail(out, dataset, scan, frame, grid, 540), here / f"frame-{n}.jpg")
+        save_picture(patch_thumbnail(out, dataset, scan, frame, grid, 120), here / f"strip-{n}.jpg")
+        images.append(f"<a href='frame-{n}.jpg'><img src='strip-{n}.jpg' alt='frame {frame.index}'></a>")
+    return ("<h2>frames</h2><p>Each patch tinted by its label's object colour (the frame picture below explains "
+            f"the colours).</p><div class='strip'>{''.join(images)}</div>")
+
+
+def _objects_table(out: Path, dataset: str, scan, seen: list[int]) -> str:
+    """The most-seen non-structural objects: id, class, top views, best visibility."""
+    views = {r["object_id"]: r["views"] for r in read_scan(out, dataset, "object_views", scan.scan_id).to_pylist()}
+    objects, rows = scan.objects(), []
+    for i in seen[:10]:
+        rated = [v["visibility"] for v in views[i] if v["visibility"] is not None]  # None: too small to rate
+        rows.append(f"<tr><td>{i}</td><td>{_e(objects[i].label if i in objects else '?')}</td><td>{len(views[i])}</td>"
+                    f"<td>{f'{max(rated):.2f}' if rated else 'not rated'}</td></tr>")
+    rows = "".join(rows)
+    return ("<h2>most-seen objects</h2><table><thead><tr><th>id</th><th>class</th><th>top views</th>"
+            f"<th>best visibility</th></tr></thead><tbody>{rows}</tbody></table>")
+
+
+def _pictures(out: Path, dataset: str, scan, frames: list[dict], p: dict, section: dict, threshold: float,
+              seen: list[int]) -> list[tuple[str, str, np.ndarray]]:
+    """(file name, caption, picture) of a scan page."""
+    first = frames[0]["frame_idx"]
+    found = [("frame.jpg", f"frame {first}: objects per pixel, patch labels and coverage",
+              frame_picture(out, dataset, scan, first, p["resolution"], p["patch_grid"]))]
+    found += [(f"object-{i}.jpg", f"object {i}: its top views and crops",
+               object_sheet(out, dataset, scan, i, p["resolution"])) for i in seen[:SHEETS]]
     if "graphs" in section and scan.scan_id in section["graphs"].get("scans", {}):
-        pictures.append(("scene graph (top-down)", graph_picture(out, dataset, scan)))
+        found.append(("graph.png", "scene graph from above", graph_picture(out, dataset, scan)))
         change = changes_picture(out, dataset, scan)
         if change is not None:
-            pictures.append(("changes against the reference", change))
-    pictures.append(("pose QA (worst frame: rendered | sensor | error)",
-                     pose_qa_picture(out, dataset, scan, p["resolution"], p["depth_tolerance_m"], threshold)))
+            found.append(("changes.png", "changes against the reference", change))
+    found.append(("pose-qa.jpg", "pose QA: the worst frame (rendered | sensor | error) and every frame's agreement",
+                  pose_qa_picture(out, dataset, scan, p["resolution"], p["depth_tolerance_m"], threshold)))
+    return found
+
+
+def _figures(here: Path, pictures: list[tuple[str, str, np.ndarray]]) -> str:
+    """Save each picture and a thumbnail of it; the thumbnails, each opening its picture."""
     body = []
-    for n, (title, image) in enumerate(pictures):
-        save_png(image, here / f"{n}.png")
-        body.append(f"<h3>{html.escape(title)}</h3><img src='{n}.png' alt='{html.escape(title)}'>")
-    report = entry["report"]
-    low = [f["frame_idx"] for f in frames if f["depth_agreement"] is not None and f["depth_agreement"] < threshold]
-    facts = {"frames projected": report.get("projected"), "frames skipped": report.get("skipped"),
-             "objects never visible": report.get("never_visible"), f"pose-QA agreement < {threshold}": low}
-    rows = "".join(f"<tr><th>{html.escape(k)}</th><td>{html.escape(json.dumps(v))}</td></tr>" for k, v in facts.items())
-    path = here / "index.html"
-    path.write_text(_page(f"{dataset} scan {scan.scan_id}", f"<table>{rows}</table>{''.join(body)}"
-                          "<p><a href='../../index.html'>all scans</a></p>"))
-    return path
+    for name, title, image in pictures:
+        save_picture(image, here / name)
+        thumb = f"thumb-{Path(name).stem}.jpg"
+        save_picture(fit_height(image, min(THUMB_H, image.shape[0])), here / thumb)
+        body.append(f"<figure><a href='{name}'><img src='{thumb}' alt='{_e(title)}'></a>"
+                    f"<figcaption>{_e(title)}</figcaption></figure>")
+    return "<h2>pictures</h2><p>Click a picture to open it in full.</p>" + "".join(body)
