@@ -101,6 +101,7 @@ def draw_panel(out: Path, dataset: str, scan: Scan, nodes: dict, change: dict | 
         c = pix(n["xy"])
         color = CHANGE_COLORS[change.get(oid, "unchanged")] if change is not None else object_color(scan.room_id, oid)
         cv2.circle(img, c, NODE_R, color, -1, cv2.LINE_AA)
+        cv2.circle(img, c, NODE_R, (90, 90, 90), 1, cv2.LINE_AA)  # pale colours stay visible on the page
         layout.take((c[0] - NODE_R, c[1] - NODE_R, c[0] + NODE_R + 1, c[1] + NODE_R + 1))
     order = sorted(nodes, key=lambda i: (nodes[i]["label"] in STRUCTURE, i))
     hidden = sum(not place_node_label(img, layout, pix(nodes[i]["xy"]), f"{i} {nodes[i]['label']}",
