@@ -6,7 +6,7 @@ scan (reference or rescan of which), and the frame or object; :func:`save_pictur
   the patch grid with each patch's label and coverage, and a legend; upright for 3RScan, enlarged
   until a patch holds its two lines of text (ScanNet's 14-px patches: 3×).
 * :func:`object_sheet` — an object's top-K views, each with its crop levels, pixels and visibility.
-* :func:`patch_thumbnail` — a small frame with its patch labels as colours (the report's frame strip).
+* :func:`patch_tint` — a frame with its patch labels as colours (the report's frame strip).
 
 The top-down plans of scene graphs and changes are in :mod:`sgprep.viz.plans`.
 """
@@ -174,6 +174,14 @@ def fit_height(image: np.ndarray, height: int) -> np.ndarray:
     return cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
 
 
+def shrink(scan: Scan, image: np.ndarray, height: int) -> tuple[np.ndarray, float]:
+    """A stored-orientation image resized so that it is ``height`` px high once upright, and the
+    scale applied (to draw at before turning it, so strokes keep their width)."""
+    scale = height / image.shape[1 if scan.dataset.sideways else 0]
+    size = (max(1, round(image.shape[1] * scale)), max(1, round(image.shape[0] * scale)))
+    return cv2.resize(image, size, interpolation=cv2.INTER_AREA), scale
+
+
 def object_tiles(out: Path, dataset: str, scan: Scan, object_id: int, resolution, height: int = 320) -> list:
     """One tile per top-K view of an object: the upright frame (``height`` px high, its own aspect)
     with the crop levels in the object's colour (thin to thick = tight to wide) above a caption of
@@ -183,10 +191,12 @@ def object_tiles(out: Path, dataset: str, scan: Scan, object_id: int, resolution
     frames = {f.index: f for f in scan.frames()}
     tiles = []
     for view in rows.get(object_id, []):
-        rgb = cv2.resize(frames[view["frame_idx"]].color(), (cam.width, cam.height), interpolation=cv2.INTER_AREA)
-        for level, (x0, y0, x1, y1) in enumerate(view["crops"]):
-            cv2.rectangle(rgb, (x0, y0), (max(x0, x1 - 1), max(y0, y1 - 1)), color, 1 + 2 * level)
-        tile = fit_height(upright(scan, rgb), height)
+        rgb, _ = shrink(scan, frames[view["frame_idx"]].color(), height)
+        scale = rgb.shape[1] / cam.width  # crops are in the projection camera's pixels
+        for level, box in enumerate(view["crops"]):
+            x0, y0, x1, y1 = (int(round(v * scale)) for v in box)
+            cv2.rectangle(rgb, (x0, y0), (max(x0, x1 - 1), max(y0, y1 - 1)), color, 1 + level, cv2.LINE_AA)
+        tile = upright(scan, rgb)
         band = np.full((20, tile.shape[1], 3), 30, np.uint8)
         vis = "?" if view["visibility"] is None else f"{view['visibility']:.2f}"  # None: too small to rate
         label = f"frame {view['frame_idx']}  {view['pixels']} px  vis {vis}"
@@ -211,19 +221,13 @@ def object_sheet(out: Path, dataset: str, scan: Scan, object_id: int, resolution
                                                  "views by visible pixels, crops tight to wide (thin to thick)")
 
 
-def patch_thumbnail(out: Path, dataset: str, scan: Scan, frame, grid, height: int = 160) -> np.ndarray:
-    """A small upright frame (``height`` px high) with each patch tinted by its label's colour (0:
-    untinted) and the frame index on it."""
+def patch_tint(out: Path, dataset: str, scan: Scan, frame, grid, height: int) -> np.ndarray:
+    """The upright frame, ``height`` px high, each patch tinted by its label's colour (0: untinted)."""
     labels = np.asarray(patch_row(out, dataset, scan.scan_id, frame.index)["labels"], np.int64).reshape(grid)
-    rgb = frame.color()
-    scale = height / rgb.shape[1 if scan.dataset.sideways else 0]
-    size = (max(1, round(rgb.shape[1] * scale)), max(1, round(rgb.shape[0] * scale)))
-    rgb = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
-    ids = cv2.resize(labels.astype(np.uint16), size, interpolation=cv2.INTER_NEAREST).astype(np.int64)
+    rgb, _ = shrink(scan, frame.color(), height)
+    ids = cv2.resize(labels.astype(np.uint16), rgb.shape[1::-1], interpolation=cv2.INTER_NEAREST).astype(np.int64)
     tint = palette(scan.room_id, np.unique(labels))[ids]
-    img = upright(scan, np.where(ids[..., None] > 0, (0.5 * rgb + 0.5 * tint).astype(np.uint8), rgb))
-    text.draw(img, f"frame {frame.index}", (4, 14), 0.4)
-    return img
+    return upright(scan, np.where(ids[..., None] > 0, (0.5 * rgb + 0.5 * tint).astype(np.uint8), rgb))
 
 
 def _colour_depth(depth: np.ndarray, top: float) -> np.ndarray:

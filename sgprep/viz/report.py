@@ -24,11 +24,10 @@ import numpy as np
 
 from sgprep.datasets import open_dataset
 from sgprep.store.layout import read_scan
-from sgprep.viz.pictures import (fit_height, frame_picture, object_sheet, patch_thumbnail, save_picture,
-                                 seen_objects)
+from sgprep.viz import text
+from sgprep.viz.pictures import fit_height, frame_picture, object_sheet, patch_tint, save_picture, seen_objects
 from sgprep.viz.plans import changes_picture, graph_picture
 from sgprep.viz.plots import pose_qa_picture, stats_plot
-from sgprep.viz.text import spans
 
 STRIP = 8  # frames in a scan page's strip
 SHEETS = 3  # object sheets on a scan page
@@ -142,8 +141,8 @@ def _scan_page(out: Path, folder: Path, dataset: str, scan, entry: dict, cfg: di
     path = here / "index.html"
     path.write_text(_page(f"{dataset} scan {scan.scan_id}", "".join(body), _nav(scan.scan_id, pages)))
     skipped = report.get("frames", 0) - report.get("projected", 0)
-    warnings = ([f"{skipped} frames skipped"] if skipped else []) + \
-        ([f"{len(report['never_visible'])} objects never visible"] if report.get("never_visible") else [])
+    never = len(report.get("never_visible", []))
+    warnings = ([f"frames skipped: {skipped}"] if skipped else []) + ([f"objects never visible: {never}"] if never else [])
     link = f"{dataset}/{scan.scan_id}/index.html"
     cells = [_cell(dataset), _cell(split), _cell(scan.room_id), f"<td><a href='{link}'>{_e(scan.scan_id)}</a></td>",
              _cell(role), _cell(report.get("projected", 0)), _cell(skipped, bad=skipped > 0),
@@ -168,12 +167,12 @@ def _facts(report: dict, frames: list[dict], low: list[int], threshold: float, r
     """The manifest report and the scan's room, as sentences."""
     lines = [f"{report.get('projected', 0)} of {report.get('frames', 0)} frames projected."]
     for reason, idx in report.get("skipped", {}).items():
-        lines.append(f"<span class='bad'>{len(idx)} frames {_e(reason)}</span>: {_e(spans(idx))}.")
+        lines.append(f"<span class='bad'>{len(idx)} frames {_e(reason)}</span>: {_e(text.spans(idx))}.")
     never = report.get("never_visible", [])
     lines.append(f"<span class='bad'>Never visible in any frame: objects {_e(', '.join(map(str, never)))}</span>."
                  if never else "Every object of the mesh is visible in some frame.")
     rated = sum(f["depth_agreement"] is not None for f in frames)
-    lines.append(f"<span class='bad'>Pose QA: frames {_e(spans(low))} agree with the sensor depth on less than "
+    lines.append(f"<span class='bad'>Pose QA: frames {_e(text.spans(low))} agree with the sensor depth on less than "
                  f"{threshold:.0%} of their pixels</span> (a wrong pose?)." if low else
                  f"Pose QA: all {rated} rated frames agree with the sensor depth on at least {threshold:.0%} of "
                  "their pixels.")
@@ -188,8 +187,12 @@ def _strip(out: Path, dataset: str, scan, here: Path, projected: list[int], grid
     chosen = {projected[int(k)] for k in np.linspace(0, len(projected) - 1, min(STRIP, len(projected)))}
     images = []
     for n, frame in enumerate(f for f in scan.frames() if f.index in chosen):
-        save_picture(patch_thumbnail(out, dataset, scan, frame, grid, 540), here / f"frame-{n}.jpg")
-        save_picture(patch_thumbnail(out, dataset, scan, frame, grid, 120), here / f"strip-{n}.jpg")
+        big = patch_tint(out, dataset, scan, frame, grid, 540)
+        small = fit_height(big, 120)
+        text.draw(big, f"frame {frame.index}", (6, 20), 0.6)
+        text.draw(small, f"frame {frame.index}", (4, 14), 0.4)
+        save_picture(big, here / f"frame-{n}.jpg")
+        save_picture(small, here / f"strip-{n}.jpg")
         images.append(f"<a href='frame-{n}.jpg'><img src='strip-{n}.jpg' alt='frame {frame.index}'></a>")
     return ("<h2>frames</h2><p>Each patch tinted by its label's object colour (the frame picture below explains "
             f"the colours).</p><div class='strip'>{''.join(images)}</div>")
