@@ -470,10 +470,15 @@ def report(out: Path = typer.Argument(..., help="output root a stage wrote (hold
 
     if not (out / MANIFEST).is_file():
         raise DataError(out / MANIFEST, "is missing", "run `sgprep project` into that folder first")
+    def progress(done: int, total: int) -> None:
+        if not done:
+            console.print(f"writing the report of {total} scans into {out / 'report'}", highlight=False, soft_wrap=True)
+        bar.update(task, completed=done, total=total)
+
     with _progress() as bar:
-        task = bar.add_task("writing the report", total=None)
-        index = write_report(out, on_progress=lambda done, total: bar.update(task, completed=done, total=total))
-    console.print(f"wrote {index}")
+        task = bar.add_task("report", total=None)
+        index = write_report(out, on_progress=progress)
+    console.print(f"wrote {index}", highlight=False, soft_wrap=True)
 
 
 @app.command("train-minimal")

@@ -295,17 +295,29 @@ def _open(browser, page, fragment=""):
 
 @pytest.fixture(scope="module")
 def report(shards):
+    """``sgprep report OUT``: the index, the progress calls (done, total) and what it printed."""
+    import sgprep.viz.report as module
+
     out, _, _ = shards
     calls = []
-    index = write_report(out, on_progress=lambda done, total: calls.append((done, total)))
-    return index, calls
+
+    def recorded(folder, on_progress):
+        return write_report(folder, on_progress=lambda done, total: (calls.append((done, total)),
+                                                                    on_progress(done, total)))
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(module, "write_report", recorded)
+        result = CliRunner().invoke(app, ["report", str(out)])
+    assert result.exit_code == 0, result.output
+    return out / "report" / "index.html", calls, result.output
 
 
 def test_the_report_reports_progress_and_pages_read_as_sentences(shards, report):
     out, data, scan = shards
-    index, calls = report
+    index, calls, printed = report
     n = len(json.loads((out / "manifest.json").read_text())["datasets"]["3rscan"]["project"]["scans"])
     assert calls == [(k, n) for k in range(n + 1)]
+    assert printed.startswith(f"writing the report of {n} scans")  # said at once, not after the wait
     page = (index.parent / "3rscan" / scan.scan_id / "index.html").read_text()
     shown = re.sub(r"<(script|style)>.*?</\1>", "", page, flags=re.S)
     assert not re.search(r"[{}\[\]]", re.sub(r"<[^>]+>", "", shown))  # no raw JSON
@@ -321,7 +333,7 @@ def test_the_report_opens_in_a_real_browser(shards, report, tmp_path):
     if browser is None:
         pytest.skip("no Chromium on this machine: install Debian's 'chromium' package (.ci/run does)")
     out, data, scan = shards
-    index, _ = report
+    index = report[0]
     page = index.parent / "3rscan" / scan.scan_id / "index.html"
     for path, must_show in ((index, scan.scan_id), (page, scan.scan_id)):
         dom, console = _open(browser, path)
