@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import re
+import resource
 import subprocess
 import sys
 import tempfile
@@ -39,9 +40,10 @@ def main() -> None:
         for stage in (["project", "--dataset", "3rscan"], ["graphs", "--dataset", "3rscan"]):
             subprocess.run([sys.executable, "-m", "sgprep", *stage, "--root", str(tmp / "data"), "--out",
                             str(tmp / "out")], check=True, capture_output=True)
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), resource.getrusage(resource.RUSAGE_CHILDREN)
         subprocess.run([sys.executable, "-m", "sgprep", "report", str(tmp / "out")], check=True, capture_output=True)
-        seconds = time.perf_counter() - start
+        seconds, after = time.perf_counter() - start, resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu = after.ru_utime + after.ru_stime - cpu.ru_utime - cpu.ru_stime  # steady on a loaded machine
         folder = tmp / "out" / "report"
         files = [p for p in folder.rglob("*") if p.is_file()]
         total = sum(p.stat().st_size for p in files)
@@ -49,7 +51,7 @@ def main() -> None:
         page = sorted(loaded_bytes(p) for p in pages)[len(pages) // 2]
         full = sorted(sum(f.stat().st_size for f in p.parent.iterdir() if not f.name.startswith(("thumb-", "strip-"))
                           and f.suffix != ".html") for p in pages)[len(pages) // 2]
-        print(f"report of {len(pages)} scan pages: {seconds:.1f} s ({seconds / len(pages):.2f} s a scan), "
+        print(f"report of {len(pages)} scan pages: {seconds:.1f} s wall, {cpu:.1f} s CPU ({cpu / len(pages):.2f} s a scan), "
               f"{total / 1e6:.1f} MB in {len(files)} files ({total / 1e6 / len(pages):.2f} MB a scan)")
         print(f"opening the index loads {loaded_bytes(folder / 'index.html') / 1e6:.2f} MB")
         print(f"opening a scan page loads {page / 1e6:.2f} MB (median); its full pictures, opened on click, "

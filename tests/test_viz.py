@@ -174,9 +174,10 @@ def test_the_overlay_pixel_is_its_objects_colour(shards):
     assert 0 < band < 80 and image.shape[1] == cam.height + pictures.LEGEND_W  # a title, upright, a legend
 
 
-def test_small_patches_are_enlarged_until_their_text_fits(scannet_root, tmp_path):
-    cfg = load_config("scannet", root=str(scannet_root), out=str(tmp_path))
-    scan = open_dataset("scannet", scannet_root).scan(open_dataset("scannet", scannet_root).scan_ids()[0])
+def test_small_patches_are_enlarged_until_their_text_fits(tmp_path):
+    cfg = load_config("scannet", root=str(SAMPLE / "scannet"), out=str(tmp_path))
+    data = open_dataset("scannet", SAMPLE / "scannet")
+    scan = data.scan(data.scan_ids()[0])
     cam, grid = pictures.projection_camera(scan, cfg.project.resolution), cfg.project.patch_grid
     k = pictures.enlargement(cam, grid)
     assert min(cam.height / grid[0], cam.width / grid[1]) < pictures.MIN_CELL <= k * min(cam.height / grid[0],
@@ -275,9 +276,9 @@ def test_viz_without_its_extra_names_it(shards, tmp_path, monkeypatch):
     assert "trimesh" in one_line(viz("glb", "-d", "3rscan", "--scan", scan.scan_id, "--out", out, "--to", tmp_path))
 
 
-def test_viz_changes_on_a_dataset_without_rescans_says_so(scannet_root, tmp_path):
-    scan_id = open_dataset("scannet", scannet_root).scan_ids()[0]
-    line = one_line(viz("changes", "-d", "scannet", "--scan", scan_id, "--root", scannet_root, "--out", tmp_path))
+def test_viz_changes_on_a_dataset_without_rescans_says_so(tmp_path):
+    scan_id = open_dataset("scannet", SAMPLE / "scannet").scan_ids()[0]
+    line = one_line(viz("changes", "-d", "scannet", "--scan", scan_id, "--root", SAMPLE / "scannet", "--out", tmp_path))
     assert "scannet has no reference scans" in line
 
 

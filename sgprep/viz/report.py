@@ -187,7 +187,7 @@ def _strip(out: Path, dataset: str, scan, here: Path, projected: list[int], grid
     chosen = {projected[int(k)] for k in np.linspace(0, len(projected) - 1, min(STRIP, len(projected)))}
     images = []
     for n, frame in enumerate(f for f in scan.frames() if f.index in chosen):
-        big = patch_tint(out, dataset, scan, frame, grid, 540)
+        big = patch_tint(out, dataset, scan, frame, grid, 400)
         small = fit_height(big, 120)
         text.draw(big, f"frame {frame.index}", (6, 20), 0.6)
         text.draw(small, f"frame {frame.index}", (4, 14), 0.4)
