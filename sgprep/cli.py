@@ -470,6 +470,7 @@ def report(out: Path = typer.Argument(..., help="output root a stage wrote (hold
 
     if not (out / MANIFEST).is_file():
         raise DataError(out / MANIFEST, "is missing", "run `sgprep project` into that folder first")
+
     def progress(done: int, total: int) -> None:
         if not done:
             console.print(f"writing the report of {total} scans into {out / 'report'}", highlight=False, soft_wrap=True)
