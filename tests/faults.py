@@ -139,3 +139,39 @@ def edit_sens_frame(root: Path, frame: int, what: str, edit, scan: int = 0) -> N
     data = bytearray(path.read_bytes())
     data[offset:offset + length] = edit(bytes(data[offset:offset + length]))[:length].ljust(length, b"\0")
     path.write_bytes(bytes(data))
+
+
+# -- the output folder (--out) ------------------------------------------------------------------
+def victim(out: Path) -> Path:
+    """A file beside ``out`` that no sgprep run may read, write or remove."""
+    path = out.parent / "VICTIM"
+    path.write_text("not sgprep's\n")
+    return path
+
+
+def manifest_entry(out: Path, shard_path: str) -> None:
+    """Add a manifest entry, for a scan the dataset does not have, whose shard path is ``shard_path``."""
+    manifest = json.loads((out / "manifest.json").read_text())
+    section = next(iter(manifest["datasets"].values()))["project"]
+    section["scans"]["not-a-scan"] = {"shards": {"patches": {"path": shard_path, "rows": 1, "bytes": 9,
+                                                             "sha256": "0" * 64}},
+                                      "report": {"error": None, "skipped": {}}, "inputs": None}
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
+
+
+def symlink_out(out: Path, name: str) -> None:
+    """A symbolic link at ``OUT/name`` pointing at :func:`victim`."""
+    link = out / name
+    link.parent.mkdir(parents=True, exist_ok=True)
+    link.symlink_to(victim(out))
+
+
+def shard(out: Path, table: str, scan: int = 0) -> Path:
+    """The file of the ``scan``-th scan's shard of ``table`` that the manifest lists."""
+    manifest = json.loads((out / "manifest.json").read_text())
+    for section in manifest["datasets"].values():
+        for stage in section.values():
+            entries = [e for _, e in sorted(stage.get("scans", {}).items())] if isinstance(stage, dict) else []
+            if entries and table in entries[scan]["shards"]:
+                return out / entries[scan]["shards"][table]["path"]
+    raise KeyError(table)

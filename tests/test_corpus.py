@@ -56,6 +56,10 @@ class Case:
     layout: str = ""  # "export": a ScanNet scan with only SensReader folders, no .sens
     change: dict = field(default_factory=dict)  # object id → its expected change class
     ignored: list | int = field(default_factory=list)  # root folders the manifest says were not read (or how many)
+    setup: tuple = ()  # stages run first on the intact dataset, before ``out_fault`` breaks their OUT
+    out_fault: Callable[[Path, Path], object] | None = None  # (out, root): breaks OUT
+    report: int | None = None  # exit code of `sgprep report OUT` (run before the stages)
+    pack: int | None = None  # exit code of `sgprep pack OUT` (run after report, before the stages)
 
 
 def _frame(kind, edit, frame=2, scan=0):
@@ -163,6 +167,37 @@ SCANNET = [
 ]
 
 
+# the output folder: a manifest path outside OUT is a corrupt manifest (run-level, nothing removed);
+# a symbolic link where sgprep creates a file is refused (the lock) or never written through (temp
+# names are fresh); a damaged shard costs its scan only: its stage recomputes it, and the card,
+# `report` and `pack` name it and go on (docs/reliability.md, "The output folder")
+NO_FAULT = lambda root: None  # noqa: E731
+OUT = [
+    Case("manifest-path-absolute", "3rscan", NO_FAULT, check=None, project=2, graphs=2, setup=("project",),
+         out_fault=lambda o, r: F.manifest_entry(o, str(F.victim(o))), names="not-a-scan", report=2, pack=2),
+    Case("manifest-path-parent", "3rscan", NO_FAULT, check=None, project=2, setup=("project",),
+         out_fault=lambda o, r: (F.victim(o), F.manifest_entry(o, "../VICTIM")), names="not-a-scan"),
+    Case("manifest-path-parent-force", "3rscan", NO_FAULT, check=None, project=2, setup=("project",),
+         out_fault=lambda o, r: (F.victim(o), F.manifest_entry(o, "3rscan/../../VICTIM")), names="not-a-scan",
+         args=("--force", "--resolution", "480x270")),
+    Case("lock-symlink", "3rscan", NO_FAULT, check=None, project=2, graphs=2, names=".sgprep.lock",
+         out_fault=lambda o, r: F.symlink_out(o, ".sgprep.lock")),
+    Case("shard-temp-symlink", "3rscan", NO_FAULT, check=None,
+         out_fault=lambda o, r: F.symlink_out(o, f"3rscan/patches/.part-{F.rscan_ids(r)[0]}.parquet.tmp")),
+    Case("card-temp-symlink", "3rscan", NO_FAULT, check=None, graphs=0,
+         out_fault=lambda o, r: F.symlink_out(o, ".README.md.tmp")),
+    Case("manifest-temp-symlink", "3rscan", NO_FAULT, check=None,
+         out_fault=lambda o, r: F.symlink_out(o, ".manifest.json.tmp")),
+]
+
+
+def _shard_cases(tables: tuple[str, ...]) -> list[Case]:
+    """Every kind of damage to a listed shard, for a table of each stage."""
+    return [Case(f"shard-{table}-{kind}", "3rscan", NO_FAULT, check=None, graphs=0, setup=("project", "graphs"),
+                 out_fault=lambda o, r, table=table, fault=fault: fault(F.shard(o, table)), names=f"{table}/part-",
+                 report=1, pack=1) for table in tables for kind, fault in F.FILE_FAULTS.items()]
+
+
 def _jpeg(width: int, height: int) -> bytes:
     import numpy as np
 
@@ -251,7 +286,8 @@ def _file_cases(dataset: str, files: dict) -> list[Case]:
     return cases
 
 
-CASES = RSCAN + SCANNET + _file_cases("3rscan", RSCAN_FILES) + _file_cases("scannet", SCANNET_FILES)
+CASES = (RSCAN + SCANNET + _file_cases("3rscan", RSCAN_FILES) + _file_cases("scannet", SCANNET_FILES) + OUT
+         + _shard_cases(("patches", "nodes")))
 
 
 # -- running a case --------------------------------------------------------------------------
@@ -291,6 +327,10 @@ def test_bad_input(case: Case, samples: Path, tmp_path: Path):
     args = [a for a in case.args if a != "--out-file"]
     if "--out-file" in case.args:
         out.write_text("not a folder")
+    for stage in case.setup:
+        assert _sgprep(stage, "--dataset", case.dataset, "--root", root, "--out", out, cwd=work).returncode == 0
+    if case.out_fault:
+        case.out_fault(out, root)
     before = _tree(tmp_path, out)
     common = ["--dataset", case.dataset, "--root", root]
     if case.check is not None:
@@ -301,6 +341,12 @@ def test_bad_input(case: Case, samples: Path, tmp_path: Path):
             severity = "error" if case.check == 1 else "warning"
             found = [f for f in json.loads(result.stdout)["findings"] if f["severity"] == severity]
             assert any(case.names in f["path"] + f["problem"] for f in found), found
+    for command, expected in (("report", case.report), ("pack", case.pack)):
+        if expected is not None:
+            result = _sgprep(command, out, cwd=work)
+            _no_traceback(result)
+            assert result.returncode == expected, result.stdout[-2000:] + result.stderr[-3000:]
+            assert expected == 0 or case.names in result.stdout + result.stderr, result.stdout + result.stderr
     for stage, expected in (("project", case.project), ("graphs", case.graphs)):
         if expected is None:
             continue

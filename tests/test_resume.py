@@ -176,3 +176,51 @@ def test_kill_9_then_rerun_gives_the_uninterrupted_bytes(six_scans, tmp_path):
         assert rerun.returncode == 0, rerun.stderr
         assert _bytes(out) == reference, f"killed at {share:.0%} of a run"
         shutil.rmtree(out)
+
+
+# -- the output folder is sgprep's: nothing outside it is ever read, written or removed ------
+def _plant_entry(out: Path, shard_path: str) -> None:
+    """A manifest entry, for a scan the dataset does not have, whose shard path is ``shard_path``."""
+    F.edit_json(out / "manifest.json", lambda d: d["datasets"]["3rscan"]["project"]["scans"].__setitem__(
+        "not-a-scan", {"shards": {"patches": {"path": shard_path, "rows": 1, "bytes": 9, "sha256": "0" * 64}},
+                       "report": {"error": None, "skipped": {}}, "inputs": None}))
+
+
+@pytest.mark.parametrize("where", ["absolute", "parent"])
+@pytest.mark.parametrize("flags", [(), ("--force",), ("--force", "--resolution", "480x270")])
+def test_a_manifest_path_outside_out_is_a_corrupt_manifest_and_nothing_is_removed(rscan_copy, tmp_path, where, flags):
+    out = tmp_path / "out"
+    run(_cfg(rscan_copy, out))
+    victim = tmp_path / "VICTIM"
+    victim.write_text("not sgprep's")
+    _plant_entry(out, str(victim) if where == "absolute" else "../VICTIM")
+    before = _bytes(out)
+    result = _sgprep("project", "--dataset", "3rscan", "--root", rscan_copy, "--out", out, *flags, cwd=tmp_path)
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert "manifest.json" in result.stderr and "not-a-scan" in result.stderr and "outside" in result.stderr
+    assert victim.read_text() == "not sgprep's" and _bytes(out) == before  # nothing removed, nothing rewritten
+
+
+def test_a_symlinked_lock_is_refused_and_its_target_kept(rscan_copy, tmp_path):
+    out, victim = tmp_path / "out", tmp_path / "VICTIM"
+    out.mkdir()
+    victim.write_text("not sgprep's")
+    (out / ".sgprep.lock").symlink_to(victim)
+    result = _sgprep("project", "--dataset", "3rscan", "--root", rscan_copy, "--out", out, cwd=tmp_path)
+    assert result.returncode == 2 and ".sgprep.lock" in result.stderr and "symbolic link" in result.stderr
+    assert victim.read_text() == "not sgprep's" and not (out / "manifest.json").exists()
+
+
+def test_symlinks_at_temporary_names_are_never_written_through(rscan_copy, tmp_path):
+    out, victim = tmp_path / "out", tmp_path / "VICTIM"
+    victim.write_text("not sgprep's")
+    scan = F.rscan_ids(rscan_copy)[0]
+    links = [out / "3rscan" / "patches" / f".part-{scan}.parquet.tmp", out / ".README.md.tmp",
+             out / ".manifest.json.tmp", out / f".sgprep-write-test-{os.getpid()}"]
+    for link in links:
+        link.parent.mkdir(parents=True, exist_ok=True)
+        link.symlink_to(victim)
+    run(_cfg(rscan_copy, out))
+    assert victim.read_text() == "not sgprep's"
+    assert (out / "README.md").is_file() and not (out / "README.md").is_symlink()
+    assert not links[0].is_symlink()  # a stale file in a table folder: removed, the link only

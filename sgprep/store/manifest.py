@@ -152,12 +152,31 @@ class Manifest:
 
 
 def read_manifest(path: Path) -> dict:
-    """``OUT/manifest.json``; a corrupt one is a one-line error that says how to recover."""
+    """``OUT/manifest.json``; a corrupt one is a one-line error that says how to recover. So is one
+    that lists a shard outside ``OUT/<dataset>/`` (:func:`check_paths`): a manifest is never trusted
+    to name a file that sgprep will hash, read or remove."""
     try:
         data = json.loads(path.read_text())
         if not isinstance(data.get("datasets"), dict):
             raise ValueError("no 'datasets' object")
-        return data
     except (ValueError, AttributeError, UnicodeDecodeError) as err:
         raise DataError(path, f"is corrupt ({err})", "move it aside and rerun: the stages then recompute every scan "
                         "(pass --force to overwrite the shards in place)") from None
+    try:
+        check_paths(data, path.parent)
+    except (ValueError, AttributeError, TypeError, KeyError) as err:
+        raise DataError(path, f"is corrupt ({err})", "nothing was removed; move it aside and rerun: the stages then "
+                        "recompute every scan") from None
+    return data
+
+
+def check_paths(data: dict, out: Path) -> None:
+    """Raise ValueError naming the entry when a shard path of the manifest ``data`` is not a relative
+    ``.parquet`` path that resolves (symbolic links followed) to a file inside ``out/<dataset>/``
+    (an absolute path resolves to itself)."""
+    top = Path(out).resolve()
+    for dataset, scan_id, table, shard in shard_entries(data):
+        rel, folder = shard["path"], top / str(dataset)
+        if not isinstance(rel, str) or not rel.endswith(".parquet") or not (top / rel).resolve().is_relative_to(folder):
+            raise ValueError(f"{dataset} scan '{scan_id}' table '{table}' lists the shard {rel!r}, which resolves "
+                             f"outside {folder}")

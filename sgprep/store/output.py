@@ -6,11 +6,13 @@ from __future__ import annotations
 
 import fcntl
 import os
+import stat
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator
 
 from sgprep.errors import DataError
+from sgprep.store.shards import create_new, fresh_temp
 
 LOCK_FILE = ".sgprep.lock"
 
@@ -22,8 +24,8 @@ def prepare(out: Path) -> Path:
         raise DataError(out, "is a file, not a folder", "pass --out a folder (it is created if missing)")
     try:
         out.mkdir(parents=True, exist_ok=True)
-        probe = out / f".sgprep-write-test-{os.getpid()}"
-        probe.write_bytes(b"")
+        probe = fresh_temp(out / ".sgprep-write-test")
+        create_new(probe).close()
         probe.unlink()
     except OSError as err:
         raise DataError(out, f"is not writable ({err.strerror})", "pass --out a folder you can write to") from None
@@ -35,7 +37,7 @@ def locked(out: Path) -> Iterator[Path]:
     """Hold ``OUT/.sgprep.lock`` for the duration of a stage; a second run on the same ``out`` is
     refused at once (the lock dies with its process, so a crash never leaves it held)."""
     out = prepare(out)
-    with open(out / LOCK_FILE, "a+") as fh:
+    with _open_lock(out / LOCK_FILE) as fh:
         try:
             fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -53,3 +55,19 @@ def locked(out: Path) -> Iterator[Path]:
             fh.seek(0)
             fh.truncate()
             fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def _open_lock(path: Path):
+    """The lock file, opened without following a symbolic link (one left there would make sgprep
+    truncate its target) and only when it is a regular file (a FIFO would block)."""
+    flags = os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0)
+    try:
+        fd = os.open(path, flags, 0o666)
+    except OSError as err:
+        if path.is_symlink():
+            raise DataError(path, "is a symbolic link", "remove it: sgprep creates its lock file itself") from None
+        raise DataError(path, f"cannot be opened ({err.strerror})", "remove it, or pass another --out") from None
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise DataError(path, "is not a regular file", "remove it: sgprep creates its lock file itself")
+    return os.fdopen(fd, "r+")

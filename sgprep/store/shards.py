@@ -1,11 +1,19 @@
-"""Parquet shards (zstd, atomic writes, schema metadata) and atomic JSON files."""
+"""Parquet shards (zstd, atomic writes, schema metadata) and atomic JSON files.
+
+Every file is written under a fresh temporary name beside its target, created with ``O_EXCL`` and
+``O_NOFOLLOW`` (so never an existing file, nor the target of a symbolic link someone left there),
+then renamed over the target: readers see the old file or the new one, never half of one.
+"""
 
 from __future__ import annotations
 
 import hashlib
 import json
 import os
+import secrets
+from contextlib import contextmanager
 from pathlib import Path
+from typing import BinaryIO, Iterator
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -20,21 +28,43 @@ def sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+def fresh_temp(path: Path) -> Path:
+    """An unused temporary name beside ``path``: hidden (``.`` first, so pyarrow.dataset skips it)
+    and ending ``.tmp`` (so a stage run removes it as stale when a crash leaves it behind)."""
+    return path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp")
+
+
+def create_new(path: Path) -> BinaryIO:
+    """Open ``path`` for writing only if nothing, not even a symbolic link, is there yet."""
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | getattr(os, "O_CLOEXEC", 0)
+    return os.fdopen(os.open(path, flags, 0o666), "wb")  # 0o666: the user's umask decides, as for open()
+
+
+@contextmanager
+def replacing(path: Path) -> Iterator[BinaryIO]:
+    """A new file to write that replaces ``path`` when the block ends; nothing changes on an error."""
+    tmp = fresh_temp(path)
+    try:
+        with create_new(tmp) as fh:
+            yield fh
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
 def write_shard(table: pa.Table, path: Path, metadata: dict) -> dict:
     """Write ``table`` to ``path`` atomically (temp name + rename); returns its manifest entry."""
     path.parent.mkdir(parents=True, exist_ok=True)
     table = table.replace_schema_metadata({"sgprep": json.dumps(metadata, sort_keys=True)})
-    tmp = path.with_name(f".{path.name}.tmp")
-    pq.write_table(table, tmp, compression="zstd", row_group_size=50_000)
-    os.replace(tmp, path)
+    with replacing(path) as fh:
+        pq.write_table(table, fh, compression="zstd", row_group_size=50_000)
     return {"rows": table.num_rows, "bytes": path.stat().st_size, "sha256": sha256(path)}
 
 
 def write_text_atomic(path: Path, text: str) -> None:
     """Write ``text`` via a temporary file and a rename: readers see the old file or the new one."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    with replacing(path) as fh:
+        fh.write(text.encode())
 
 
 def write_json_atomic(path: Path, data) -> None:
