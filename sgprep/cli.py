@@ -354,8 +354,8 @@ def _datasets(dataset: str | None, out: Path | None, config: Path | None, sets) 
 def pack(out: Path = typer.Argument(..., help="output root to pack (holds manifest.json)"),
          target_mb: float = typer.Option(256.0, min=1, help="about how large each packed file grows")) -> None:
     """Merge each table's per-scan shards into a few Parquet files (one row group per scan, split by
-    train/val/test) and update the manifest; loaders, evaluate and reruns read both layouts."""
-    from sgprep.store.card import write_card
+    train/val/test) and update the manifest; loaders, evaluate and reruns read both layouts. A scan
+    whose shard is missing or damaged stays as it is (exit 1: rerun its stage, then pack again)."""
     from sgprep.store.layout import pack as pack_out
     from sgprep.store.manifest import MANIFEST
     from sgprep.store.output import locked
@@ -364,8 +364,11 @@ def pack(out: Path = typer.Argument(..., help="output root to pack (holds manife
         raise DataError(out / MANIFEST, "is missing", "pack the OUT folder a stage wrote")
     with locked(out):
         done = pack_out(out, target_mb)
-        write_card(out)
+    for why in done["left"]:
+        console.print(f"[yellow]not packed[/] {why}: rerun the stage that wrote it, then pack again", highlight=False,
+                      soft_wrap=True)
     console.print(f"packed {done['shards']} shards into {done['files']} files under {out}", highlight=False)
+    raise typer.Exit(1 if done["left"] else 0)
 
 
 @app.command()
@@ -420,12 +423,19 @@ def viz(kind: str = typer.Argument(..., help="frame, object, graph, changes, pos
 def report(out: Path = typer.Argument(..., help="output root a stage wrote (holds manifest.json)")) -> None:
     """Write a static HTML report into OUT/report/: an index of datasets and scans, and a page per
     scan with its pictures and manifest report. Opens from the file system (no server)."""
-    from sgprep.store.manifest import MANIFEST
+    from sgprep.store.manifest import MANIFEST, damaged_scans
+    from sgprep.store.output import locked
     from sgprep.viz.report import write_report
 
     if not (out / MANIFEST).is_file():
         raise DataError(out / MANIFEST, "is missing", "run `sgprep project` into that folder first")
-    console.print(f"wrote {write_report(out)}")
+    with locked(out):  # never while a stage or pack rewrites the shards
+        damaged = damaged_scans(out)
+        console.print(f"wrote {write_report(out)}")
+    for (dataset, scan_id), why in sorted(damaged.items()):
+        console.print(f"[yellow]left out[/] {dataset} scan {scan_id}: {why}; rerun its stage", highlight=False,
+                      soft_wrap=True)
+    raise typer.Exit(1 if damaged else 0)
 
 
 @app.command("train-minimal")

@@ -9,6 +9,7 @@ run from the manifest, so it always describes what is on disk.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Callable
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -58,22 +59,27 @@ def _dtype(t: pa.DataType) -> str:
     raise ValueError(f"no dataset-card dtype for Arrow type {t}")
 
 
-def write_card(out: str | Path) -> Path | None:
-    """(Re)write ``OUT/README.md`` from ``OUT/manifest.json``; None when there is no manifest yet."""
+def write_card(out: str | Path, on_note: Callable[[str], None] | None = None) -> Path | None:
+    """(Re)write ``OUT/README.md`` from ``OUT/manifest.json``; None when there is no manifest yet.
+    A shard that is missing or not of its recorded size is left out of the card, and ``on_note``
+    told which (one damaged scan never stops the card, nor the run that writes it)."""
     out = Path(out)
     if not (out / MANIFEST).is_file():
         return None
     data = read_manifest(out / MANIFEST)
     datasets = data["datasets"]
-    configs, infos = [], []
-    for (dataset, table), files in sorted(_shards(data).items()):
+    configs, infos, left = [], [], []
+    for (dataset, table), files in sorted(_shards(out, data, left).items()):
         name = table if len(datasets) == 1 else f"{dataset}-{table}"
-        splits = [{"split": s, "path": sorted(files[s])} for s in SPLITS if files.get(s)]
-        if not splits:
+        schema = _schema(out, sorted(set().union(*files.values())), left)  # unreadable ones go to left
+        splits = [{"split": s, "path": sorted(files[s] - set(left))} for s in SPLITS if files.get(s, set()) - set(left)]
+        if not splits or schema is None:
             continue
         configs.append({"config_name": name, "data_files": splits})
-        first = out / splits[0]["path"][0]
-        infos.append({"config_name": name, "features": hf_features(pq.read_schema(first).remove_metadata())})
+        infos.append({"config_name": name, "features": hf_features(schema.remove_metadata())})
+    if left and on_note:
+        on_note(f"the dataset card {out / CARD} leaves out {len(left)} damaged shard(s), rerun the stage that wrote "
+                f"them: {', '.join(left[:5])}{' …' if len(left) > 5 else ''}")
     head = yaml.safe_dump({"configs": configs, "dataset_info": infos}, sort_keys=False, width=120)
     body = ("# sgprep shards\n\nGround truth for cross-modal localization on 3D scene graphs, written by sgprep: "
             "one Parquet shard per scan and table. Configs: " + ", ".join(c["config_name"] for c in configs) +
@@ -85,13 +91,31 @@ def write_card(out: str | Path) -> Path | None:
     return path
 
 
-def _shards(data: dict) -> dict[tuple[str, str], dict[str, set[str]]]:
+def _shards(out: Path, data: dict, left: list[str]) -> dict[tuple[str, str], dict[str, set[str]]]:
     """(dataset, table) → split → the shard files (relative to OUT) holding its scans; a packed file
-    holds many scans and is named once."""
+    holds many scans and is named once. Files missing or not of their recorded size go to ``left``."""
     split_of = scan_splits(data)
-    out: dict[tuple[str, str], dict[str, set[str]]] = {}
+    out_files: dict[tuple[str, str], dict[str, set[str]]] = {}
+    sizes: dict[str, bool] = {}
     for dataset, scan_id, table, shard in shard_entries(data):
-        split = split_of.get((dataset, scan_id))
-        if split is not None:
-            out.setdefault((dataset, table), {}).setdefault(split, set()).add(shard["path"])
-    return out
+        split, rel = split_of.get((dataset, scan_id)), shard["path"]
+        if split is None:
+            continue
+        if rel not in sizes:
+            path = out / rel
+            sizes[rel] = path.is_file() and path.stat().st_size == shard["bytes"]
+            if not sizes[rel]:
+                left.append(rel)
+        if sizes[rel]:
+            out_files.setdefault((dataset, table), {}).setdefault(split, set()).add(rel)
+    return out_files
+
+
+def _schema(out: Path, paths: list[str], left: list[str]) -> pa.Schema | None:
+    """The schema of the first of ``paths`` whose footer reads; the unreadable ones go to ``left``."""
+    for rel in paths:
+        try:
+            return pq.read_schema(out / rel)
+        except (OSError, ValueError):
+            left.append(rel)
+    return None

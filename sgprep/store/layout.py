@@ -1,28 +1,29 @@
 """Where a scan's rows of a table live, in either layout, and ``sgprep pack``.
 
 * **Per scan** (what the stages write): ``OUT/<dataset>/<table>/part-<scan_id>.parquet``.
-* **Packed** (:func:`pack`): each table merged into ``packed-<split>-NNNNN.parquet`` files of about
-  ``target_mb`` each, one row group per scan, in scan order; the manifest entry of each scan names
-  its file and ``row_group``. Fewer files (a full 3RScan has ~9k shards) open faster on shared file
+* **Packed** (:func:`pack`): each table merged into ``packed-<split>-NNNNN-<sha256>.parquet`` files
+  of about ``target_mb`` each (the name ends with the first 16 hex digits of the file's sha256), one
+  row group per scan, in scan order; the manifest entry of each scan names its file and ``row_group``. Fewer files (a full 3RScan has ~9k shards) open faster on shared file
   systems and upload to the Hugging Face Hub as they are.
 
 Readers go through :func:`read_scan` / :func:`scan_rows`, which take a scan's own shard when there is
 one (a stage rerun after packing writes one) and its packed row group otherwise. Reruns keep packed
 scans (their entries still verify: size and sha256 of the packed file); a scan recomputed later gets
-its own shard again, and the next ``sgprep pack`` drops its old row group from the packed file.
+its own shard again, and the next ``sgprep pack`` rewrites its split without the old row group.
 """
 
 from __future__ import annotations
 
+import os
 from functools import lru_cache
 from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from sgprep.store.manifest import MANIFEST, read_manifest, scan_splits, shard_entries
-from sgprep.store.shards import sha256, write_json_atomic
-
+from sgprep.store.card import write_card
+from sgprep.store.manifest import MANIFEST, read_manifest, scan_splits, shard_entries, shard_problem
+from sgprep.store.shards import create_new, fresh_temp, sha256, write_json_atomic
 
 
 @lru_cache(maxsize=8)
@@ -78,77 +79,131 @@ def scan_rows(out: str | Path, dataset: str, table: str, scan_id: str) -> int:
     return meta.num_rows if where[1] is None else meta.row_group(where[1]).num_rows
 
 
-def pack(out: str | Path, target_mb: float = 256.0) -> dict[str, int]:
-    """Merge every table's per-scan shards under ``OUT`` into packed files (module docstring) and
-    update the manifest; returns {"shards": merged, "files": written}. Scans already packed stay."""
+def pack(out: str | Path, target_mb: float = 256.0) -> dict:
+    """Merge every table's per-scan shards under ``OUT`` into packed files (module docstring), update
+    the manifest and the dataset card; returns {"shards": merged, "files": written, "left": [why a
+    scan's shard was left as it is]}.
+
+    The packed files of a table and split are a function of its scans' rows alone: all its scans in
+    scan-id order, cut into files of about ``target_mb``, each named after its sha256. A split whose
+    scans are all packed, in files without unused row groups, is kept as it is; any other is
+    rewritten whole. Crash-safe: new files are written under hidden temporary names and renamed to
+    names no other content can have, the manifest is switched atomically, and only then are the files
+    it no longer lists removed. A rerun after an interruption at any moment, or after repairing a
+    shard that was left, gives the bytes of one uninterrupted pack."""
     out = Path(out)
     data = read_manifest(out / MANIFEST)
-    split_of = scan_splits(data)
-    unpacked: dict[tuple[str, str, str], list[tuple[str, dict]]] = {}  # (dataset, table, split) → scans
+    _settle(out, data)  # what an interrupted pack left
+    split_of, left, written = scan_splits(data), [], []
+    groups: dict[tuple[str, str, str], list[tuple[str, dict]]] = {}  # (dataset, table, split) → scans
     for dataset, scan_id, table, shard in shard_entries(data):
-        if shard.get("row_group") is None:
-            unpacked.setdefault((dataset, table, split_of.get((dataset, scan_id), "other")), []).append((scan_id, shard))
-    written = sum(_write_packed(out, dataset, table, split, sorted(shards, key=lambda item: item[0]), target_mb * 1e6)
-                  for (dataset, table, split), shards in sorted(unpacked.items()))
-    _compact(out, data)
+        groups.setdefault((dataset, table, split_of.get((dataset, scan_id), "other")), []).append((scan_id, shard))
+    merged = 0
+    try:
+        for (dataset, table, split), scans in sorted(groups.items()):
+            if not _packed(out, scans):
+                todo = _intact(out, scans, left)
+                merged += sum(shard.get("row_group") is None for _, shard in todo)
+                written += _write_packed(out / dataset / table, split, todo, target_mb * 1e6)
+        for tmp, path, *_ in written:
+            os.replace(tmp, path)
+    finally:
+        for tmp, *_ in written:
+            tmp.unlink(missing_ok=True)
+    for _, path, placed, size, digest in written:
+        for group, (shard, rows) in enumerate(placed):
+            shard.clear()
+            shard.update({"path": str(path.relative_to(out)), "row_group": group, "rows": rows, "bytes": size,
+                          "sha256": digest})
     write_json_atomic(out / MANIFEST, data)
-    listed = {shard["path"] for *_, shard in shard_entries(data)}
-    for path in sorted(out.glob("*/*/part-*.parquet")):
-        if str(path.relative_to(out)) not in listed:
-            path.unlink()  # merged into a packed file
-    return {"shards": sum(len(v) for v in unpacked.values()), "files": written}
+    _settle(out, data)
+    return {"shards": merged, "files": len(written), "left": left}
 
 
-def _write_packed(out: Path, dataset: str, table: str, split: str, shards: list[tuple[str, dict]],
-                  target: float) -> int:
-    """Write the (scan id, shard entry) pairs of one table and split into packed files, in that order,
-    and point the entries there; returns the files written."""
-    folder = out / dataset / table
-    first = len(list(folder.glob(f"packed-{split}-*.parquet")))
-    files, writer, size, placed = 0, None, 0.0, []
-    for _, shard in shards:
-        part = out / shard["path"]
-        rows = pq.read_table(part)
-        if writer is None or size > target:
-            if writer is not None:
-                writer.close()
-            path = folder / f"packed-{split}-{first + files:05d}.parquet"
-            files, size, group = files + 1, 0.0, 0
-            writer = pq.ParquetWriter(path, rows.schema, compression="zstd")
-        writer.write_table(rows, row_group_size=max(1, rows.num_rows))
-        placed.append((shard, path, group, rows.num_rows))
-        group += 1
-        size += part.stat().st_size
-    if writer is not None:
-        writer.close()
-    digests = {p: (p.stat().st_size, sha256(p)) for p in {p for _, p, _, _ in placed}}
-    for shard, path, group, rows in placed:
-        shard.clear()
-        shard.update({"path": str(path.relative_to(out)), "row_group": group, "rows": rows,
-                      "bytes": digests[path][0], "sha256": digests[path][1]})
-    return files
+def _settle(out: Path, data: dict) -> None:
+    """Write the card for the manifest ``data``, then remove the shards, packed files and temporary
+    files in its table folders that it does not list (merged by pack, or left by an interrupted one)."""
+    write_card(out)
+    listed = {out / shard["path"] for *_, shard in shard_entries(data)}
+    for dataset in data["datasets"]:
+        for path in sorted((out / dataset).glob("*/*")):
+            name = path.name
+            stray = name.startswith(("part-", "packed-")) and name.endswith(".parquet") or \
+                name.startswith(".") and name.endswith(".tmp")
+            if stray and path not in listed and (path.is_file() or path.is_symlink()):
+                path.unlink()  # a link itself, never its target
 
 
-def _compact(out: Path, data: dict) -> None:
-    """Rewrite packed files that hold row groups no entry points to any more (scans recomputed after
-    an earlier pack got their own shards), so no reader ever sees a scan's rows twice."""
-    users: dict[str, list[dict]] = {}
-    for *_, shard in shard_entries(data):
-        if shard.get("row_group") is not None:
-            users.setdefault(shard["path"], []).append(shard)
-    for rel, shards in users.items():
-        path = out / rel
-        source = pq.ParquetFile(path)
-        if source.metadata.num_row_groups == len(shards):
-            continue
-        shards.sort(key=lambda sh: sh["row_group"])
-        tmp = path.with_name(f".{path.name}.tmp")
-        with pq.ParquetWriter(tmp, source.schema_arrow, compression="zstd") as writer:
-            for new, shard in enumerate(shards):
-                group = source.read_row_group(shard["row_group"])
-                writer.write_table(group, row_group_size=max(1, group.num_rows))
-                shard["row_group"] = new
-        tmp.replace(path)
-        size, digest = path.stat().st_size, sha256(path)
-        for shard in shards:
-            shard["bytes"], shard["sha256"] = size, digest
+def _packed(out: Path, scans: list[tuple[str, dict]]) -> bool:
+    """Whether every scan of a table and split is in a packed file whose every row group is in use."""
+    users: dict[str, int] = {}
+    for _, shard in scans:
+        if shard.get("row_group") is None:
+            return False
+        users[shard["path"]] = users.get(shard["path"], 0) + 1
+    return all(_row_groups(out / rel) == n for rel, n in users.items())
+
+
+def _row_groups(path: Path) -> int:
+    try:
+        return pq.ParquetFile(path).metadata.num_row_groups
+    except (OSError, ValueError):  # missing or unreadable: the split is rewritten, and the file named then
+        return -1
+
+
+def _intact(out: Path, scans: list[tuple[str, dict]], left: list[str]) -> list[tuple[str, dict]]:
+    """The scans, in scan-id order, whose source (own shard or packed file) is as the manifest records
+    it; the others stay as they are, and ``left`` says why."""
+    problems: dict[str, str | None] = {}
+    todo = []
+    for scan_id, shard in sorted(scans, key=lambda item: item[0]):
+        if shard["path"] not in problems:
+            problems[shard["path"]] = shard_problem(out, shard)
+        if problems[shard["path"]]:
+            left.append(f"{scan_id}: {problems[shard['path']]}")
+        else:
+            todo.append((scan_id, shard))
+    return todo
+
+
+def _write_packed(folder: Path, split: str, scans: list[tuple[str, dict]], target: float) -> list[tuple]:
+    """Write the scans' rows, in order, into packed files of about ``target`` bytes, each under a
+    temporary name; returns (temporary name, final name, [(entry, rows)] in row-group order, bytes,
+    sha256) per file. On an error no temporary file is left."""
+    files: list[list] = []
+    try:
+        for _, shard in scans:
+            rows = _source_rows(folder.parent.parent, shard)
+            if not files or files[-1][3].tell() > target:
+                _close(files)
+                tmp = fresh_temp(folder / f"packed-{split}.parquet")
+                sink = create_new(tmp)
+                files.append([tmp, [], pq.ParquetWriter(sink, rows.schema, compression="zstd"), sink])
+            files[-1][2].write_table(rows, row_group_size=max(1, rows.num_rows))
+            files[-1][1].append((shard, rows.num_rows))
+        _close(files)
+    except BaseException:
+        for tmp, _, writer, sink in files:
+            writer.close()
+            sink.close()
+            tmp.unlink(missing_ok=True)
+        raise
+    done = []
+    for n, (tmp, placed, _, _) in enumerate(files):
+        digest = sha256(tmp)
+        done.append((tmp, folder / f"packed-{split}-{n:05d}-{digest[:16]}.parquet", placed, tmp.stat().st_size, digest))
+    return done
+
+
+def _close(files: list[list]) -> None:
+    """Finish the last packed file being written (its footer), so its bytes are final."""
+    if files and not files[-1][3].closed:
+        files[-1][2].close()
+        files[-1][3].close()
+
+
+def _source_rows(out: Path, shard: dict) -> pa.Table:
+    """One scan's rows, from its own shard or its packed row group."""
+    if shard.get("row_group") is None:
+        return pq.read_table(out / shard["path"])
+    return pq.ParquetFile(out / shard["path"]).read_row_group(shard["row_group"])

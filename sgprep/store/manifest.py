@@ -15,6 +15,7 @@ from __future__ import annotations
 import hashlib
 import json
 from collections import defaultdict
+from functools import lru_cache
 from pathlib import Path
 from typing import Iterator
 
@@ -68,6 +69,38 @@ def shard_entries(data: dict) -> Iterator[tuple[str, str, str, dict]]:
                         yield dataset, scan_id, table, shard
 
 
+def shard_problem(out: Path, shard: dict) -> str | None:
+    """Why a listed shard is not as the manifest records it (missing, another size, another sha256),
+    in words naming its path under ``out``; None when it is intact."""
+    path = Path(out) / shard["path"]
+    try:
+        stat = path.stat()
+    except OSError:
+        return f"{shard['path']} is missing"
+    if stat.st_size != shard["bytes"]:
+        return f"{shard['path']} has {stat.st_size} bytes, the manifest records {shard['bytes']}"
+    if _sha256(path, stat.st_size, stat.st_mtime_ns) != shard["sha256"]:
+        return f"{shard['path']} does not match the sha256 the manifest records"
+    return None
+
+
+@lru_cache(maxsize=1 << 16)
+def _sha256(path: Path, size: int, mtime: int) -> str:
+    """sha256 of a shard, once per file version (a packed file holds many scans)."""
+    return sha256(path)
+
+
+def damaged_scans(out: Path) -> dict[tuple[str, str], str]:
+    """(dataset, scan id) → what is wrong with the first of its shards (of any stage) that is not as
+    ``OUT/manifest.json`` records it (:func:`shard_problem`); scans whose shards are all intact are absent."""
+    damaged: dict[tuple[str, str], str] = {}
+    for dataset, scan_id, table, shard in shard_entries(read_manifest(Path(out) / MANIFEST)):
+        problem = None if (dataset, scan_id) in damaged else shard_problem(out, shard)
+        if problem:
+            damaged[dataset, scan_id] = f"its '{table}' shard {problem}"
+    return damaged
+
+
 def scan_splits(data: dict) -> dict[tuple[str, str], str]:
     """(dataset, scan id) → its split (train, val or test), from the splits the manifest ``data`` records."""
     return {(dataset, scan_id): split for dataset, section in data["datasets"].items() for split in SPLITS
@@ -84,7 +117,6 @@ class Manifest:
         self.section: dict = self.data["datasets"].setdefault(dataset, {}).get(stage, {})
         # shards of another sgprep version may differ in their bytes: recompute them, never reuse
         self.same_version = self.data.get("sgprep_version", __version__) == __version__
-        self._digests: dict[tuple, str] = {}
 
     def begin(self, cfg: Config, settings: str, splits: dict, extra: dict | None, force: bool) -> list[str]:
         """Start a run under settings hash ``settings``. Outputs of other settings are refused, or
@@ -112,19 +144,7 @@ class Manifest:
         entry = self.section["scans"].get(scan_id)
         if entry is None or inputs is None or not self.same_version or entry.get("inputs") != inputs or entry["report"].get("error"):
             return None
-        for shard in entry["shards"].values():
-            path = self.out / shard["path"]
-            if not path.is_file() or path.stat().st_size != shard["bytes"] or self._sha256(path) != shard["sha256"]:
-                return None
-        return entry
-
-    def _sha256(self, path: Path) -> str:
-        """sha256 of a shard, once per run and file version (a packed file holds many scans)."""
-        stat = path.stat()
-        key = (path, stat.st_size, stat.st_mtime_ns)
-        if key not in self._digests:
-            self._digests[key] = sha256(path)
-        return self._digests[key]
+        return None if any(shard_problem(self.out, shard) for shard in entry["shards"].values()) else entry
 
     def record(self, result: dict, inputs: str | None) -> None:
         """Merge one scan's entry and write the manifest (atomically)."""

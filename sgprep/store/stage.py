@@ -103,7 +103,7 @@ def run_stage(cfg: Config, stage: Stage, splits: dict, scans: list[str], on_scan
                 "longer in the dataset, or left by an interrupted run)")
     order = {s: n for n, s in enumerate(scans)}
     path = manifest.write()
-    write_card(cfg.out)  # the Hugging Face card follows what is on disk
+    write_card(cfg.out, on_note)  # the Hugging Face card follows what is on disk
     return path, sorted(results, key=lambda r: order[r["scan_id"]])
 
 

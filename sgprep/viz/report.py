@@ -14,6 +14,7 @@ from pathlib import Path
 
 from sgprep.datasets import open_dataset
 from sgprep.store.layout import read_scan
+from sgprep.store.manifest import damaged_scans
 from sgprep.viz.pictures import changes_picture, frame_picture, graph_picture, most_seen, object_sheet, save_png
 from sgprep.viz.plots import pose_qa_picture, stats_plot
 
@@ -34,6 +35,7 @@ def write_report(out: str | Path, threshold: float = 0.5) -> Path:
     """Write ``OUT/report/index.html`` and one page per projected scan; returns the index path."""
     out = Path(out)
     manifest = json.loads((out / "manifest.json").read_text())
+    damaged = damaged_scans(out)
     folder = out / "report"
     items = []
     for dataset, section in sorted(manifest["datasets"].items()):
@@ -41,14 +43,18 @@ def write_report(out: str | Path, threshold: float = 0.5) -> Path:
             continue
         cfg = section["project"]["config"]
         data = open_dataset(dataset, cfg["root"])
-        save_png(stats_plot(out, dataset), folder / dataset / "stats.png")
-        links = []
+        bad = {s: why for (d, s), why in damaged.items() if d == dataset}  # reported, the rest goes on
+        links = [f"<li>{html.escape(s)}: left out, {html.escape(why)} (rerun its stage)</li>" for s, why in sorted(bad.items())]
+        stats = f"<p>statistics left out: {len(bad)} scan(s) with a damaged shard</p>"
+        if not bad:  # the statistics read every shard of the dataset
+            save_png(stats_plot(out, dataset), folder / dataset / "stats.png")
+            stats = f"<img src='{dataset}/stats.png' alt='statistics'>"
         for scan_id, entry in sorted(section["project"]["scans"].items()):
-            if entry["report"]["error"] or not entry["shards"]:
+            if entry["report"]["error"] or not entry["shards"] or scan_id in bad:
                 continue
             page = _scan_page(out, folder, dataset, data.scan(scan_id), entry, cfg, section, threshold)
             links.append(f"<li><a href='{page.relative_to(folder)}'>{scan_id}</a></li>")
-        items.append(f"<h2>{dataset}</h2><img src='{dataset}/stats.png' alt='statistics'><ul>{''.join(links)}</ul>")
+        items.append(f"<h2>{dataset}</h2>{stats}<ul>{''.join(links)}</ul>")
     index = folder / "index.html"
     index.write_text(_page("sgprep report", "".join(items)))
     return index
