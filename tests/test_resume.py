@@ -224,3 +224,25 @@ def test_symlinks_at_temporary_names_are_never_written_through(rscan_copy, tmp_p
     assert victim.read_text() == "not sgprep's"
     assert (out / "README.md").is_file() and not (out / "README.md").is_symlink()
     assert not links[0].is_symlink()  # a stale file in a table folder: removed, the link only
+
+
+# -- one scan's damaged shard costs that scan only ----------------------------------------------
+def test_a_damaged_shard_leaves_the_card_and_the_report_and_is_named(rscan_copy, tmp_path):
+    from sgprep.graphs.build import run as build_graphs
+
+    out = tmp_path / "out"
+    run(_cfg(rscan_copy, out))
+    build_graphs(_cfg(rscan_copy, out))
+    scan = F.rscan_ids(rscan_copy)[1]
+    nodes = out / "3rscan" / "nodes" / f"part-{scan}.parquet"
+    F.truncated(nodes)
+    result = _sgprep("project", "--dataset", "3rscan", "--root", rscan_copy, "--out", out, cwd=tmp_path)
+    assert result.returncode == 0, result.stderr  # the card reads every table: it leaves this shard out
+    assert "leaves out 1 damaged shard" in result.stderr and f"nodes/part-{scan}.parquet" in result.stderr
+    card = (out / "README.md").read_text()
+    assert f"nodes/part-{scan}.parquet" not in card and f"patches/part-{scan}.parquet" in card
+    report = _sgprep("report", out, cwd=tmp_path)
+    assert report.returncode == 1 and "Traceback" not in report.stderr
+    assert f"{scan}: its 'nodes' shard 3rscan/nodes/part-{scan}.parquet has" in report.stderr
+    index = (out / "report" / "index.html").read_text()
+    assert f"{scan}: left out" in index and f"3rscan/{F.rscan_ids(rscan_copy)[0]}/index.html" in index

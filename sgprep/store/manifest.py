@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from collections import defaultdict
 from functools import lru_cache
 from pathlib import Path
@@ -194,9 +195,16 @@ def check_paths(data: dict, out: Path) -> None:
     """Raise ValueError naming the entry when a shard path of the manifest ``data`` is not a relative
     ``.parquet`` path that resolves (symbolic links followed) to a file inside ``out/<dataset>/``
     (an absolute path resolves to itself)."""
-    top = Path(out).resolve()
+    top, folders = Path(out).resolve(), {}
     for dataset, scan_id, table, shard in shard_entries(data):
-        rel, folder = shard["path"], top / str(dataset)
-        if not isinstance(rel, str) or not rel.endswith(".parquet") or not (top / rel).resolve().is_relative_to(folder):
+        rel = shard["path"]
+        inside = isinstance(rel, str) and rel.endswith(".parquet") and ".." not in rel.split(os.sep)
+        if inside:  # os.path, not pathlib: 9k shards are checked at every manifest read
+            path = os.path.join(top, rel)
+            folder = os.path.dirname(path)  # resolved once per folder (a few); a shard itself is no link
+            if folder not in folders:
+                folders[folder] = Path(folder).resolve().is_relative_to(top / str(dataset))
+            inside = folders[folder] and not os.path.islink(path)
+        if not inside:
             raise ValueError(f"{dataset} scan '{scan_id}' table '{table}' lists the shard {rel!r}, which resolves "
-                             f"outside {folder}")
+                             f"outside {top / str(dataset)}")
