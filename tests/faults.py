@@ -175,3 +175,13 @@ def shard(out: Path, table: str, scan: int = 0) -> Path:
             if entries and table in entries[scan]["shards"]:
                 return out / entries[scan]["shards"][table]["path"]
     raise KeyError(table)
+
+
+def linked_folder(out: Path, name: str) -> None:
+    """``OUT/name`` a symbolic link to a folder beside ``out`` holding files named like sgprep's."""
+    target = out.parent / "VICTIM-FOLDER"
+    target.mkdir()
+    for stray in ("part-x.parquet", "packed-train-00000.parquet", ".part-x.parquet.tmp"):
+        (target / stray).write_text("not sgprep's\n")
+    (out / name).parent.mkdir(parents=True, exist_ok=True)
+    (out / name).symlink_to(target, target_is_directory=True)

@@ -22,7 +22,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from sgprep.store.card import write_card
-from sgprep.store.manifest import MANIFEST, read_manifest, scan_splits, shard_entries, shard_problem
+from sgprep.store.manifest import MANIFEST, inside, read_manifest, scan_splits, shard_entries, shard_problem
 from sgprep.store.shards import create_new, fresh_temp, sha256, write_json_atomic
 
 
@@ -128,6 +128,8 @@ def _settle(out: Path, data: dict) -> None:
     for dataset in data["datasets"]:
         for path in sorted((out / dataset).glob("*/*")):
             name = path.name
+            if not inside(out, path.parent):
+                continue  # a linked folder: nothing in it is sgprep's to remove
             stray = name.startswith(("part-", "packed-")) and name.endswith(".parquet") or \
                 name.startswith(".") and name.endswith(".tmp")
             if stray and path not in listed and (path.is_file() or path.is_symlink()):

@@ -191,6 +191,12 @@ def read_manifest(path: Path) -> dict:
     return data
 
 
+def inside(out: Path, folder: Path) -> bool:
+    """Whether ``folder`` resolves (symbolic links followed) to ``out`` or a folder inside it: the
+    only folders sgprep writes files into or removes files from."""
+    return Path(folder).resolve().is_relative_to(Path(out).resolve())
+
+
 def check_paths(data: dict, out: Path) -> None:
     """Raise ValueError naming the entry when a shard path of the manifest ``data`` is not a relative
     ``.parquet`` path that resolves (symbolic links followed) to a file inside ``out/<dataset>/``
