@@ -85,5 +85,5 @@ def test_after_pack_the_card_describes_packed_files_and_still_loads(both, tmp_pa
     assert result.exit_code == 0, result.output
     card = (out / "README.md").read_text()
     assert "one Parquet shard per scan" not in card and "packed by `sgprep pack`" in card
-    assert "part-" not in card and "packed-train-00000.parquet" in card
+    assert "part-" not in card and re.search(r"packed-train-00000-[0-9a-f]{16}\.parquet", card)
     assert {c: sum(d.num_rows for d in load(out, c, tmp_path).values()) for c in rows} == rows

@@ -302,9 +302,9 @@ def report(shards):
     out, _, _ = shards
     calls = []
 
-    def recorded(folder, on_progress):
-        return write_report(folder, on_progress=lambda done, total: (calls.append((done, total)),
-                                                                    on_progress(done, total)))
+    def recorded(folder, on_progress, damaged):
+        return write_report(folder, damaged=damaged, on_progress=lambda done, total: (calls.append((done, total)),
+                                                                                      on_progress(done, total)))
 
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(module, "write_report", recorded)

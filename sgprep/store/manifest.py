@@ -14,7 +14,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from collections import defaultdict
+from functools import lru_cache
 from pathlib import Path
 from typing import Iterator
 
@@ -68,6 +70,38 @@ def shard_entries(data: dict) -> Iterator[tuple[str, str, str, dict]]:
                         yield dataset, scan_id, table, shard
 
 
+def shard_problem(out: Path, shard: dict) -> str | None:
+    """Why a listed shard is not as the manifest records it (missing, another size, another sha256),
+    in words naming its path under ``out``; None when it is intact."""
+    path = Path(out) / shard["path"]
+    try:
+        stat = path.stat()
+    except OSError:
+        return f"{shard['path']} is missing"
+    if stat.st_size != shard["bytes"]:
+        return f"{shard['path']} has {stat.st_size} bytes, the manifest records {shard['bytes']}"
+    if _sha256(path, stat.st_size, stat.st_mtime_ns) != shard["sha256"]:
+        return f"{shard['path']} does not match the sha256 the manifest records"
+    return None
+
+
+@lru_cache(maxsize=1 << 16)
+def _sha256(path: Path, size: int, mtime: int) -> str:
+    """sha256 of a shard, once per file version (a packed file holds many scans)."""
+    return sha256(path)
+
+
+def damaged_scans(out: Path) -> dict[tuple[str, str], str]:
+    """(dataset, scan id) → what is wrong with the first of its shards (of any stage) that is not as
+    ``OUT/manifest.json`` records it (:func:`shard_problem`); scans whose shards are all intact are absent."""
+    damaged: dict[tuple[str, str], str] = {}
+    for dataset, scan_id, table, shard in shard_entries(read_manifest(Path(out) / MANIFEST)):
+        problem = None if (dataset, scan_id) in damaged else shard_problem(out, shard)
+        if problem:
+            damaged[dataset, scan_id] = f"its '{table}' shard {problem}"
+    return damaged
+
+
 def scan_splits(data: dict) -> dict[tuple[str, str], str]:
     """(dataset, scan id) → its split (train, val or test), from the splits the manifest ``data`` records."""
     return {(dataset, scan_id): split for dataset, section in data["datasets"].items() for split in SPLITS
@@ -84,7 +118,6 @@ class Manifest:
         self.section: dict = self.data["datasets"].setdefault(dataset, {}).get(stage, {})
         # shards of another sgprep version may differ in their bytes: recompute them, never reuse
         self.same_version = self.data.get("sgprep_version", __version__) == __version__
-        self._digests: dict[tuple, str] = {}
 
     def begin(self, cfg: Config, settings: str, splits: dict, extra: dict | None, force: bool) -> list[str]:
         """Start a run under settings hash ``settings``. Outputs of other settings are refused, or
@@ -112,19 +145,7 @@ class Manifest:
         entry = self.section["scans"].get(scan_id)
         if entry is None or inputs is None or not self.same_version or entry.get("inputs") != inputs or entry["report"].get("error"):
             return None
-        for shard in entry["shards"].values():
-            path = self.out / shard["path"]
-            if not path.is_file() or path.stat().st_size != shard["bytes"] or self._sha256(path) != shard["sha256"]:
-                return None
-        return entry
-
-    def _sha256(self, path: Path) -> str:
-        """sha256 of a shard, once per run and file version (a packed file holds many scans)."""
-        stat = path.stat()
-        key = (path, stat.st_size, stat.st_mtime_ns)
-        if key not in self._digests:
-            self._digests[key] = sha256(path)
-        return self._digests[key]
+        return None if any(shard_problem(self.out, shard) for shard in entry["shards"].values()) else entry
 
     def record(self, result: dict, inputs: str | None) -> None:
         """Merge one scan's entry and write the manifest (atomically)."""
@@ -152,12 +173,44 @@ class Manifest:
 
 
 def read_manifest(path: Path) -> dict:
-    """``OUT/manifest.json``; a corrupt one is a one-line error that says how to recover."""
+    """``OUT/manifest.json``; a corrupt one is a one-line error that says how to recover. So is one
+    that lists a shard outside ``OUT/<dataset>/`` (:func:`check_paths`): a manifest is never trusted
+    to name a file that sgprep will hash, read or remove."""
     try:
         data = json.loads(path.read_text())
         if not isinstance(data.get("datasets"), dict):
             raise ValueError("no 'datasets' object")
-        return data
     except (ValueError, AttributeError, UnicodeDecodeError) as err:
         raise DataError(path, f"is corrupt ({err})", "move it aside and rerun: the stages then recompute every scan "
                         "(pass --force to overwrite the shards in place)") from None
+    try:
+        check_paths(data, path.parent)
+    except (ValueError, AttributeError, TypeError, KeyError) as err:
+        raise DataError(path, f"is corrupt ({err})", "nothing was removed; move it aside and rerun: the stages then "
+                        "recompute every scan") from None
+    return data
+
+
+def inside(out: Path, folder: Path) -> bool:
+    """Whether ``folder`` resolves (symbolic links followed) to ``out`` or a folder inside it: the
+    only folders sgprep writes files into or removes files from."""
+    return Path(folder).resolve().is_relative_to(Path(out).resolve())
+
+
+def check_paths(data: dict, out: Path) -> None:
+    """Raise ValueError naming the entry when a shard path of the manifest ``data`` is not a relative
+    ``.parquet`` path that resolves (symbolic links followed) to a file inside ``out/<dataset>/``
+    (an absolute path resolves to itself)."""
+    top, folders = Path(out).resolve(), {}
+    for dataset, scan_id, table, shard in shard_entries(data):
+        rel = shard["path"]
+        inside = isinstance(rel, str) and rel.endswith(".parquet") and ".." not in rel.split(os.sep)
+        if inside:  # os.path, not pathlib: 9k shards are checked at every manifest read
+            path = os.path.join(top, rel)
+            folder = os.path.dirname(path)  # resolved once per folder (a few); a shard itself is no link
+            if folder not in folders:
+                folders[folder] = Path(folder).resolve().is_relative_to(top / str(dataset))
+            inside = folders[folder] and not os.path.islink(path)
+        if not inside:
+            raise ValueError(f"{dataset} scan '{scan_id}' table '{table}' lists the shard {rel!r}, which resolves "
+                             f"outside {top / str(dataset)}")

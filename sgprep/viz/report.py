@@ -24,6 +24,7 @@ import numpy as np
 
 from sgprep.datasets import open_dataset
 from sgprep.store.layout import read_scan
+from sgprep.store.manifest import damaged_scans
 from sgprep.viz import text
 from sgprep.viz.pictures import fit_height, frame_picture, object_sheet, patch_tint, save_picture, seen_objects
 from sgprep.viz.plans import changes_picture, graph_picture
@@ -69,11 +70,15 @@ def _cell(value, sort=None, bad: bool = False) -> str:
 
 
 def write_report(out: str | Path, threshold: float = 0.5,
-                 on_progress: Callable[[int, int], None] | None = None) -> Path:
+                 on_progress: Callable[[int, int], None] | None = None,
+                 damaged: dict[tuple[str, str], str] | None = None) -> Path:
     """Write ``OUT/report/index.html`` and one page per projected scan; returns the index path.
-    ``on_progress(done, total)`` is called once before the first scan and after each."""
+    ``on_progress(done, total)`` is called once before the first scan and after each. A scan with a
+    damaged shard (``damaged``, as :func:`sgprep.store.manifest.damaged_scans` gives it, computed when
+    None) gets a row saying so instead of a page."""
     out = Path(out)
     manifest = json.loads((out / "manifest.json").read_text())
+    damaged = damaged_scans(out) if damaged is None else damaged
     folder = out / "report"
     sections = {d: s for d, s in sorted(manifest["datasets"].items()) if "project" in s}
     total, done, rows, stats = sum(len(s["project"]["scans"]) for s in sections.values()), 0, [], []
@@ -82,14 +87,22 @@ def write_report(out: str | Path, threshold: float = 0.5,
     for dataset, section in sections.items():
         cfg = section["project"]["config"]
         data = open_dataset(dataset, cfg["root"])
-        save_picture(stats_plot(out, dataset), folder / dataset / "stats.png")
-        stats.append(f"<a href='{dataset}/stats.png'><img src='{dataset}/stats.png' height='{THUMB_H}' "
-                     f"alt='{dataset} statistics'></a>")
+        bad = {s: why for (d, s), why in damaged.items() if d == dataset}  # reported, the rest goes on
+        if bad:  # the statistics read every shard of the dataset
+            stats.append(f"<p>{_e(dataset)} statistics left out: {len(bad)} scan(s) with a damaged shard</p>")
+        else:
+            save_picture(stats_plot(out, dataset), folder / dataset / "stats.png")
+            stats.append(f"<a href='{dataset}/stats.png'><img src='{dataset}/stats.png' height='{THUMB_H}' "
+                         f"alt='{dataset} statistics'></a>")
         split_of = {s: name for name, ids in section.get("splits", {}).items() for s in ids}
-        pages = [s for s, e in sorted(section["project"]["scans"].items()) if not e["report"]["error"] and e["shards"]]
-        for scan_id, entry in sorted(section["project"]["scans"].items()):
-            if entry["report"]["error"] or not entry["shards"]:
-                rows.append(_failed_row(dataset, split_of.get(scan_id, ""), scan_id, entry["report"]))
+        scans = sorted(section["project"]["scans"].items())
+        pages = [s for s, e in scans if not e["report"]["error"] and e["shards"] and s not in bad]
+        shown = set(pages)
+        for scan_id, entry in scans:
+            if scan_id not in shown:
+                report = entry["report"] if scan_id not in bad else \
+                    {**entry["report"], "error": f"left out, {bad[scan_id]} (rerun its stage)"}
+                rows.append(_failed_row(dataset, split_of.get(scan_id, ""), scan_id, report))
             else:
                 rows.append(_scan_page(out, folder, dataset, data.scan(scan_id), entry, cfg, section, threshold,
                                        pages, split_of.get(scan_id, "")))
