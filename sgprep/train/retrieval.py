@@ -5,10 +5,19 @@
   nearest node of G (``1 − δ(e_q, NN(q, V_G))`` with δ = 1 − cos).
 * **Candidates.** The target plus N − 1 other scenes drawn with a seed from the query's own split,
   never from the query's room; N = 10 and N = 50, or "all" when the split has fewer scenes.
-* **Static**: the target is the query's own scan. **Temporal**: another scan of the same room (a
-  rescan's reference; for a reference, or a ScanNet scan, a seeded pick among the room's others).
+  ``all`` is every scene of the split, reported for every split size (the paper's ScanNet column
+  "all scenes (210)"); its candidate count varies from query to query (rooms have different numbers
+  of scans), so its row states the range and its chance is the mean of the per-query chance.
+* **Static**: the target is the query's own scan. **Temporal**: another scan of the same room;
+  ``temporal="reference"`` (default): a rescan's reference, and for a reference (or a ScanNet scan)
+  a seeded pick among the room's others; ``temporal="any"``: a seeded pick among all the room's
+  other scans, as the original code draws (rescan↔rescan pairs included).
 * **Ranking is pessimistic**: a candidate that ties the target ranks above it, so a model whose
-  scores do not separate scenes (a constant encoder) scores R@k = 0, never 1.
+  scores do not separate scenes (a constant encoder) scores R@k = 0, never 1; a score that is not
+  finite ranks below every finite one, and a non-finite target ranks last.
+* **Per split**: rows are kept apart per split of the query (val serves ablations, test the tables).
+* **Timing**: scene scoring per candidate count, with BLAS pinned to one thread (threadpoolctl), so
+  the numbers do not depend on the machine's load or its BLAS thread pool.
 
 Queries are the frames given; a frame is a query when at least one of its patches carries an object
 label (an unlabelled frame cannot be told from any room, and is counted as ``unlabelled``).
@@ -26,11 +35,14 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from sgprep.train.candidates import negatives, stable_seed
 
 KS = (1, 3, 5)
 SIZES = (10, 50)
+TEMPORAL_PAIRS = ("reference", "any")
+SCENARIOS = ("static", "temporal")
 
 
 @dataclass(frozen=True)
@@ -46,10 +58,16 @@ class Query:
 
 
 def normalized(x: np.ndarray) -> np.ndarray:
-    """Rows scaled to unit length (zero rows stay zero: they match nothing)."""
-    x = np.asarray(x, np.float32)
+    """(…, D) rows scaled to unit length, computed in float64 (each row divided by its largest
+    magnitude first, so no finite value overflows the norm), returned as float32; zero rows stay
+    zero (they match nothing). Non-finite input is refused (ValueError): it has no direction."""
+    x = np.asarray(x, np.float64)
+    if not np.isfinite(x).all():
+        raise ValueError("embeddings hold NaN or inf")
+    top = np.abs(x).max(-1, keepdims=True) if x.shape[-1] else np.zeros(x.shape[:-1] + (1,))
+    x = np.divide(x, top, out=np.zeros_like(x), where=top > 0)
     norm = np.linalg.norm(x, axis=-1, keepdims=True)
-    return np.divide(x, norm, out=np.zeros_like(x), where=norm > 0)
+    return np.divide(x, norm, out=np.zeros_like(x), where=norm > 0).astype(np.float32)
 
 
 def scene_score(patches: np.ndarray, nodes: np.ndarray, patch_classes: np.ndarray | None = None,
@@ -67,87 +85,127 @@ def scene_score(patches: np.ndarray, nodes: np.ndarray, patch_classes: np.ndarra
 
 
 def rank_of_target(scores: np.ndarray) -> int:
-    """0-based rank of ``scores[0]`` (the target) when ties rank above it (pessimistic)."""
+    """0-based rank of ``scores[0]`` (the target) when ties rank above it (pessimistic); a non-finite
+    score counts as −∞, so a non-finite target ranks last and a non-finite candidate below it."""
+    scores = np.where(np.isfinite(scores), scores, -np.inf)
     return int((scores[1:] >= scores[0]).sum())
 
 
 def temporal_target(scan_id: str, room_of: dict[str, str], rooms: dict[str, list[str]], references: set[str],
-                    seed: int) -> str | None:
-    """The other scan of the query's room it is localized against: a rescan's reference; for a
-    reference (or a dataset without references) a seeded pick among the room's other scans."""
+                    seed: int, pairs: str = "reference") -> str | None:
+    """The other scan of the query's room it is localized against. ``pairs="reference"``: a
+    rescan's reference; for a reference (or a dataset without references) a seeded pick among the
+    room's other scans. ``pairs="any"``: a seeded pick among all the room's other scans."""
+    if pairs not in TEMPORAL_PAIRS:
+        raise ValueError(f"temporal pairs must be one of {TEMPORAL_PAIRS}, not {pairs!r}")
     others = [s for s in rooms[room_of[scan_id]] if s != scan_id]
     if not others:
         return None
     reference = [s for s in others if s in references]
-    if scan_id not in references and reference:
+    if pairs == "reference" and scan_id not in references and reference:
         return reference[0]
     return others[stable_seed(seed, "temporal", scan_id) % len(others)]
 
 
-def retrieval(queries: list[Query], nodes: dict[str, np.ndarray], split_of: dict[str, str],
-              room_of: dict[str, str], references: set[str] = frozenset(), seed: int = 0,
-              sizes: tuple[int, ...] = SIZES, node_classes: dict[str, np.ndarray] | None = None) -> dict:
-    """R@1/3/5 with chance levels for static and temporal retrieval at each candidate count.
+@dataclass(frozen=True)
+class Protocol:
+    """What a query is ranked against: scan id → split / room, the reference scans, the seed, the
+    candidate counts, the temporal pairing (:func:`temporal_target`) and the scenarios scored."""
+
+    split_of: dict[str, str]
+    room_of: dict[str, str]
+    references: frozenset = frozenset()
+    seed: int = 0
+    sizes: tuple[int, ...] = SIZES
+    temporal: str = "reference"
+    scenarios: tuple[str, ...] = SCENARIOS
+
+    def rooms(self) -> dict[str, list[str]]:
+        """Room → its scans, sorted."""
+        rooms: dict[str, list[str]] = {}
+        for s in sorted(self.room_of):
+            rooms.setdefault(self.room_of[s], []).append(s)
+        return rooms
+
+    def targets(self, scan_id: str, rooms: dict[str, list[str]]) -> dict[str, str | None]:
+        """Scenario → the target scan of a query of ``scan_id`` (None: the room has no other scan)."""
+        picks = {"static": scan_id,
+                 "temporal": temporal_target(scan_id, self.room_of, rooms, set(self.references), self.seed,
+                                             self.temporal)}
+        return {k: picks[k] for k in self.scenarios}
+
+
+def retrieval(queries: list[Query], nodes: dict[str, np.ndarray], protocol: Protocol,
+              node_classes: dict[str, np.ndarray] | None = None) -> dict:
+    """R@1/3/5 with chance levels per split, scenario and candidate count.
 
     Args:
         queries: the query frames (any split; each is evaluated against its own split's scenes).
-        nodes: scan id → (M, D) node embeddings (unit length or not: cosine is taken).
-        split_of, room_of: scan id → split / room; ``references``: scan ids of reference scans.
+        nodes: scan id → (M, D) finite node embeddings (unit length or not: cosine is taken).
+        protocol: splits, rooms, seed, candidate counts, temporal pairing, scenarios.
         node_classes: scan id → (M,) node classes; with queries carrying ``classes``, scores are the
             semantic oracle's.
     Returns:
-        ``{"static"|"temporal": {"N10"|"N50"|"all": {R@k, chance_R@k, queries, candidates}}, …}``
-        plus ``unlabelled`` (frames with no labelled patch) and ``retrieval_ms_per_query``.
+        ``{"splits": {split: {scenario: {"N10"|"N50"|"all": row}}}, "unlabelled": int,
+        "ms_per_query": {"N10"|…: ms}, "threads": 1}``; a row holds ``R@k``, ``chance_R@k`` (the
+        mean over its queries of min(k, n)/n), ``queries``, ``candidates_min``, ``candidates_max``.
     """
     unit = {s: normalized(e) for s, e in nodes.items()}
-    rooms: dict[str, list[str]] = {}
-    for s in sorted(room_of):
-        rooms.setdefault(room_of[s], []).append(s)
-    hits: dict = {}
-    counted = {"queries": 0, "seconds": 0.0}
+    rooms = protocol.rooms()
+    pools: dict[str, list[str]] = {}
+    for s in sorted(unit):
+        pools.setdefault(protocol.split_of.get(s), []).append(s)
+    rows: dict = {}
+    timing: dict[str, list[float]] = {}
     labelled = [q for q in queries if np.any(q.labels > 0)]
-    for q in labelled:
-        pool = [s for s in sorted(unit) if split_of.get(s) == split_of.get(q.scan_id)]
-        targets = {"static": q.scan_id, "temporal": temporal_target(q.scan_id, room_of, rooms, references, seed)}
-        patches = normalized(q.patches)
-        for scenario, target in targets.items():
-            if target is None or target not in unit:
-                continue
-            others = negatives(pool, room_of, room_of[q.scan_id], len(pool), stable_seed(seed, scenario, q.scan_id,
-                                                                                       q.frame_idx))
-            start = time.perf_counter()
-            for name, n in _settings(len(others) + 1, sizes):
-                scores = np.array([scene_score(patches, unit[c], q.classes,
-                                               None if node_classes is None else node_classes[c])
-                                   for c in [target] + others[:n - 1]])
-                rank = rank_of_target(scores)
-                row = hits.setdefault(scenario, {}).setdefault(name, {"n": n, "queries": 0, "hits": np.zeros(len(KS))})
-                row["queries"] += 1
-                row["hits"] += [rank < k for k in KS]
-            counted["seconds"] += time.perf_counter() - start
-            counted["queries"] += 1
-    out: dict = {scenario: {name: _row(r) for name, r in sorted(rows.items())} for scenario, rows in hits.items()}
-    out["unlabelled"] = len(queries) - len(labelled)
-    out["retrieval_ms_per_query"] = 1000 * counted["seconds"] / max(1, counted["queries"])
-    return out
+    with threadpool_limits(limits=1, user_api="blas"):
+        for q in labelled:
+            split = protocol.split_of.get(q.scan_id)
+            patches = normalized(q.patches)
+            for scenario, target in protocol.targets(q.scan_id, rooms).items():
+                if target is None or target not in unit:
+                    continue
+                others = negatives(pools[split], protocol.room_of, protocol.room_of[q.scan_id], len(pools[split]),
+                                   stable_seed(protocol.seed, scenario, q.scan_id, q.frame_idx))
+                for name, n in _settings(len(others) + 1, protocol.sizes):
+                    start = time.perf_counter()
+                    scores = np.array([scene_score(patches, unit[c], q.classes,
+                                                   None if node_classes is None else node_classes[c])
+                                       for c in [target] + others[:n - 1]])
+                    rank = rank_of_target(scores)
+                    clock = timing.setdefault(name, [0.0, 0])
+                    clock[0] += time.perf_counter() - start
+                    clock[1] += 1
+                    _count(rows.setdefault(split, {}).setdefault(scenario, {}).setdefault(name, {}), rank, n)
+    return {"splits": {split: {scenario: {name: _row(r) for name, r in sorted(by_name.items())}
+                               for scenario, by_name in by_scenario.items()} for split, by_scenario in sorted(rows.items())},
+            "unlabelled": len(queries) - len(labelled),
+            "ms_per_query": {name: 1000 * t / n for name, (t, n) in sorted(timing.items())}, "threads": 1}
 
 
 def _settings(available: int, sizes: tuple[int, ...]) -> list[tuple[str, int]]:
-    """(name, N) of each candidate count the split allows; "all" when it is smaller than the largest;
-    nothing when the target has no other scene to be told from."""
+    """(name, N) of each candidate count the split allows, and "all" (every scene of the split)
+    always; nothing when the target has no other scene to be told from."""
     if available < 2:
         return []
-    out = [(f"N{n}", n) for n in sizes if n <= available]
-    if available < max(sizes):
-        out.append(("all", available))
-    return out
+    return [(f"N{n}", n) for n in sizes if n <= available] + [("all", available)]
+
+
+def _count(row: dict, rank: int, n: int) -> None:
+    """Add one query ranked ``rank`` among ``n`` candidates to a row's running sums."""
+    if not row:
+        row.update(queries=0, hits=np.zeros(len(KS)), chance=np.zeros(len(KS)), low=n, high=n)
+    row["queries"] += 1
+    row["hits"] += [rank < k for k in KS]
+    row["chance"] += [min(k, n) / n for k in KS]
+    row["low"], row["high"] = min(row["low"], n), max(row["high"], n)
 
 
 def _row(r: dict) -> dict:
-    n, queries = r["n"], r["queries"]
+    queries = r["queries"]
     out = {f"R@{k}": float(h / queries) for k, h in zip(KS, r["hits"])}
-    out.update({f"chance_R@{k}": min(k, n) / n for k in KS})
-    out.update(queries=queries, candidates=n)
+    out.update({f"chance_R@{k}": float(c / queries) for k, c in zip(KS, r["chance"])})
+    out.update(queries=queries, candidates_min=r["low"], candidates_max=r["high"])
     return out
 
 
