@@ -434,7 +434,9 @@ def train_minimal(dataset: str = typer.Option("3rscan", "--dataset", "-d", help=
                   root: Optional[Path] = RootOpt, out: Optional[Path] = OutOpt,
                   epochs: int = typer.Option(40, help="training epochs"),
                   modalities: str = typer.Option("PIASR", help="node modalities: any of P, I, A, S, R"),
-                  seed: int = typer.Option(0, help="random seed (same seed → same metrics)"),
+                  seed: int = typer.Option(0, help="random seed (same seed and thread count → same metrics; "
+                                           "docs/data.md)"),
+                  loss: str = typer.Option("paper", help="loss form: 'paper' (its equations) or 'v1' (sgprep's first)"),
                   frame: str = typer.Option("reference", help="rescan graphs in their reference's frame, or 'scan'"),
                   report: Optional[Path] = typer.Option(None, help="JSON report path (default OUT/<dataset>/train/report.json)"),
                   force: bool = ForceOpt, sets: Optional[list[str]] = SetOpt, config: Optional[Path] = ConfigOpt) -> None:
@@ -454,6 +456,8 @@ def train_minimal(dataset: str = typer.Option("3rscan", "--dataset", "-d", help=
 
     if frame not in ("reference", "scan"):
         raise DataError("--frame", f"'{frame}' is not 'reference' or 'scan'", "see --help")
+    if loss not in ("paper", "v1"):
+        raise DataError("--loss", f"'{loss}' is not 'paper' or 'v1'", "see --help")
     if not modalities or set(modalities) - set(MODALITIES):
         raise DataError("--modalities", f"'{modalities}' is not a combination of {''.join(MODALITIES)}", "e.g. PASR")
     if root is None and config is None and "root" not in parse_sets(sets):
@@ -463,7 +467,8 @@ def train_minimal(dataset: str = typer.Option("3rscan", "--dataset", "-d", help=
     _run_stage("scene graphs", graphs_stage.run, cfg=cfg, force=force)
     _run_stage("features", features_stage.run, cfg=cfg, force=force)
     report_path = report or cfg.out / dataset / "train" / "report.json"
-    result = train(cfg.out, dataset, TrainSettings(epochs=epochs, modalities=modalities, seed=seed, frame=frame), report_path)
+    result = train(cfg.out, dataset, TrainSettings(epochs=epochs, modalities=modalities, seed=seed, frame=frame,
+                                                         loss=loss), report_path)
     _retrieval_table(result, f"room retrieval ({dataset}, modalities {modalities})")
     console.print(f"report {report_path}, checkpoint {report_path.with_suffix('.pt')}")
 
@@ -488,26 +493,35 @@ def _training_set(dataset: str) -> Path:
 
 
 def _retrieval_table(report: dict, title: str) -> None:
-    """The paper's layout: R@1/3/5 per scenario and candidate count, with the reference rows."""
-    if not any(report["retrieval"].values()):
-        console.print("[yellow]no held-out query has a scene of another room in its split to be told from[/]: "
+    """The paper's layout for the headline split (test): R@1/3/5 per scenario and candidate count,
+    with chance and the reference rows; the other splits are in the JSON report."""
+    for warning in report["warnings"]:
+        console.print(f"[yellow]warning:[/] {warning}", highlight=False, soft_wrap=True)
+    split = report["headline"]
+    if not any(report["retrieval"].get(split, {}).values()):
+        console.print(f"[yellow]no {split} query has a scene of another room in its split to be told from[/]: "
                       "nothing to rank (generate more rooms)", highlight=False)
         return
-    table = Table(title=title)
+    table = Table(title=f"{title}, {split} split")
     for col in ("method", "scenario", "scenes", "queries", "R@1", "R@3", "R@5"):
         table.add_column(col)
     rows = [("model", report["retrieval"]), *((name, r) for name, r in report["reference"].items())]
     for method, section in rows:
-        for scenario, settings in section.items():
+        for scenario, settings in section.get(split, {}).items():
             for name, r in settings.items():
-                table.add_row(method, scenario, f"{name} ({r['candidates']})", str(r["queries"]),
-                              *(f"{r[f'R@{k}']:.3f}" for k in (1, 3, 5)))
+                low, high = r["candidates_min"], r["candidates_max"]
+                scenes = f"{name} ({low})" if low == high else f"{name} ({low}–{high})"
+                table.add_row(method, scenario, scenes, str(r["queries"]), *(f"{r[f'R@{k}']:.3f}" for k in (1, 3, 5)))
                 if method == "model":
-                    table.add_row("chance", scenario, f"{name} ({r['candidates']})", str(r["queries"]),
+                    table.add_row("chance", scenario, scenes, str(r["queries"]),
                                   *(f"{r[f'chance_R@{k}']:.3f}" for k in (1, 3, 5)))
     console.print(table)
-    console.print(f"{report['storage_mb_per_scene']:.4f} MB per scene, {report['retrieval_ms_per_query']:.2f} ms per "
-                  f"query, {report['unlabelled']} frames without a labelled patch not scored", highlight=False)
+    if "static_omitted" in report:
+        console.print(f"no static rows: {report['static_omitted']}", highlight=False)
+    times = ", ".join(f"{name} {ms:.2f} ms" for name, ms in report["retrieval_ms_per_query"].items())
+    console.print(f"{report['storage_mb_per_scene']:.4f} MB per scene; retrieval per query ({times}, BLAS on "
+                  f"{report['retrieval_threads']} thread); {report['unlabelled']} frames without a labelled patch "
+                  "not scored", highlight=False)
 
 
 @app.command()
@@ -516,17 +530,27 @@ def evaluate(dataset: str = DatasetOpt, out: Optional[Path] = OutOpt,
              patches: Path = typer.Option(..., help="Parquet (file or folder): scan_id, frame_idx, embeddings"),
              nodes: Path = typer.Option(..., help="Parquet (file or folder): scan_id, node_id, embedding"),
              seed: int = typer.Option(0, help="seed of the candidate draws"),
+             temporal: str = typer.Option("reference", help="temporal target: a rescan's 'reference', or 'any' "
+                                          "other scan of the room (as the original code)"),
+             map_images: bool = typer.Option(True, help="the node embeddings used images of the scans (modality I): "
+                                             "static rows are then not reported (they would see their own queries)"),
+             partial: bool = typer.Option(False, help="score what is embedded when val/test scans or frames lack "
+                                          "embeddings (warns with the coverage) instead of refusing"),
              report: Optional[Path] = typer.Option(None, help="write the JSON report here"),
              sets: Optional[list[str]] = SetOpt, config: Optional[Path] = ConfigOpt) -> None:
     """Room retrieval on any model's embeddings, as SceneGraphLoc defines it: static and temporal
-    R@1/3/5 among 10, 50 (or all) scenes of the query's split, pessimistic ties, with chance, the
-    semantic oracle and a constant-encoder control. Queries: the val and test frames embedded."""
+    R@1/3/5 among 10, 50 and all scenes of the query's split, per split (test shown, val in the
+    report), pessimistic ties, with chance, the semantic oracle and a tie-rule control."""
     import json
 
-    from sgprep.train.benchmark import evaluate_embeddings, read_node_embeddings, read_patch_embeddings
+    from sgprep.train.benchmark import Options, evaluate_embeddings
+    from sgprep.train.inputs import read_node_embeddings, read_patch_embeddings
 
+    if temporal not in ("reference", "any"):
+        raise DataError("--temporal", f"'{temporal}' is not 'reference' or 'any'", "see --help")
     cfg = load_config(dataset, config, parse_sets(sets), out=str(out) if out else None)
-    result = evaluate_embeddings(cfg.out, dataset, read_patch_embeddings(patches), read_node_embeddings(nodes), seed)
+    options = Options(seed, temporal, map_images, partial, (str(patches), str(nodes)))
+    result = evaluate_embeddings(cfg.out, dataset, read_patch_embeddings(patches), read_node_embeddings(nodes), options)
     _retrieval_table(result, f"room retrieval ({dataset})")
     if report:
         report.parent.mkdir(parents=True, exist_ok=True)

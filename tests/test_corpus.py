@@ -330,3 +330,96 @@ def test_bad_input(case: Case, samples: Path, tmp_path: Path):
             rows = pq.read_table(out / case.dataset / "correspondences").to_pylist()
             assert {r["object_id"]: r["change"] for r in rows}.items() >= case.change.items()
     assert _tree(tmp_path, out) == before, "files written or changed outside --out"
+
+
+# -- bad embedding files for `sgprep evaluate` -----------------------------------------------
+# The rule (docs/reliability.md, "embedding files"): a wrong row (a repeated key, an id or scan OUT
+# lacks, a width that differs, NaN or inf) is one line naming the file and the rows, exit 2; missing
+# rows (val/test scans or frames without embeddings) too, unless --partial, which scores what is
+# there and warns with each split's coverage (exit 0).
+@dataclass
+class EmbeddingCase:
+    """One corruption of valid embedding files: ``edit(patches, nodes, held_out)`` edits the row
+    lists in place; ``names``: the file the one-line error must name ("patches" or "nodes") and
+    ``says``: a phrase of it; ``partial``: the exit code with --partial (None: not run)."""
+
+    id: str
+    edit: Callable[[list, list, dict], object]
+    names: str
+    says: str
+    partial: int | None = None
+
+
+def _poison(rows: list, key: str, value: float) -> None:
+    rows[len(rows) // 2][key][0] = value
+
+
+EMBEDDING_CASES = [
+    EmbeddingCase("nodes-missing-half-the-test-scans", lambda p, n, h: n.__setitem__(
+        slice(None), [r for r in n if r["scan_id"] not in h["test"][::2]]), "nodes", "scans have node embeddings", partial=0),
+    EmbeddingCase("no-test-frames", lambda p, n, h: p.__setitem__(
+        slice(None), [r for r in p if r["scan_id"] not in h["test"]]), "patches", "frames patch embeddings", partial=0),
+    EmbeddingCase("repeated-frame-rows", lambda p, n, h: p.append(dict(p[0])), "patches", "repeated"),
+    EmbeddingCase("repeated-node-rows", lambda p, n, h: n.append(dict(n[0])), "nodes", "repeated"),
+    EmbeddingCase("unknown-node-id", lambda p, n, h: n[0].update(node_id=4321), "nodes", "4321"),
+    EmbeddingCase("patch-width-differs", lambda p, n, h: [r.update(embeddings=r["embeddings"] * 2) for r in p],
+                  "patches", "width 4"),
+    EmbeddingCase("scan-out-lacks", lambda p, n, h: n.append({**n[0], "scan_id": "not-a-scan"}), "nodes",
+                  "not-a-scan"),
+    EmbeddingCase("inf-in-a-patch", lambda p, n, h: _poison(p, "embeddings", float("inf")), "patches", "NaN or inf"),
+    EmbeddingCase("nan-in-a-node", lambda p, n, h: _poison(n, "embedding", float("nan")), "nodes", "NaN or inf"),
+]
+
+
+@pytest.fixture(scope="module")
+def embedded(tmp_path_factory) -> tuple[Path, list, list, dict]:
+    """A projected, graphed 3RScan set of 6 rooms (4 held out), with valid random embeddings."""
+    import numpy as np
+
+    from sgprep.config import load_config
+    from sgprep.graphs.build import run as build_graphs
+    from sgprep.products.project import run as project
+    from sgprep.train.index import ShardIndex
+
+    base = tmp_path_factory.mktemp("corpus-embeddings")
+    write_rscan(base / "root", rooms=6, rescans=1, frames=2, seed=3, detail=2.0, validation=4)
+    cfg = load_config("3rscan", root=str(base / "root"), out=str(base / "out"))
+    project(cfg)
+    build_graphs(cfg)
+    rng = np.random.default_rng(0)
+    nodes = [{"scan_id": r["scan_id"], "node_id": r["node_id"], "embedding": rng.normal(size=4).tolist()}
+             for r in pq.read_table(base / "out" / "3rscan" / "nodes", columns=["scan_id", "node_id"]).to_pylist()]
+    patches = [{"scan_id": r["scan_id"], "frame_idx": r["frame_idx"],
+                "embeddings": rng.normal(size=4 * len(r["labels"])).tolist()}
+               for r in pq.read_table(base / "out" / "3rscan" / "patches",
+                                      columns=["scan_id", "frame_idx", "labels"]).to_pylist()]
+    index = ShardIndex(base / "out", "3rscan")
+    return base / "out", patches, nodes, {s: index.split_scans(s) for s in ("val", "test")}
+
+
+@pytest.mark.parametrize("case", EMBEDDING_CASES, ids=[c.id for c in EMBEDDING_CASES])
+def test_bad_embeddings(case: EmbeddingCase, embedded, tmp_path: Path):
+    import copy
+
+    import pyarrow as pa
+
+    from sgprep.store.schemas import node_embedding_schema, patch_embedding_schema
+
+    out, patches, nodes, held_out = embedded
+    patches, nodes = copy.deepcopy(patches), copy.deepcopy(nodes)
+    case.edit(patches, nodes, held_out)
+    files = {"patches": tmp_path / "patch-emb.parquet", "nodes": tmp_path / "node-emb.parquet"}
+    pq.write_table(pa.Table.from_pylist(patches, patch_embedding_schema()), files["patches"])
+    pq.write_table(pa.Table.from_pylist(nodes, node_embedding_schema()), files["nodes"])
+    args = ["evaluate", "--dataset", "3rscan", "--out", out, "--patches", files["patches"], "--nodes", files["nodes"]]
+    result = _sgprep(*args, cwd=tmp_path)
+    _no_traceback(result)
+    assert result.returncode == 2, result.stdout[-2000:] + result.stderr[-2000:]
+    lines = [line for line in (result.stdout + result.stderr).splitlines() if line.startswith("error:")]
+    assert len(lines) == 1 and str(files[case.names]) in lines[0] and case.says in lines[0], lines
+    if case.partial is not None:
+        result = _sgprep(*args, "--partial", cwd=tmp_path)
+        _no_traceback(result)
+        assert result.returncode == case.partial, result.stdout[-2000:] + result.stderr[-2000:]
+        text = result.stdout + result.stderr
+        assert "warning: partial evaluation" in text and "scans have node embeddings" in text, text

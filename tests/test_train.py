@@ -24,17 +24,24 @@ def trained(tmp_path_factory):
     return tmp, env, json.loads((tmp / "out" / "3rscan" / "train" / "report.json").read_text())
 
 
-def test_first_run_learns_well_above_chance(trained):
+#: How far the trained model's test R@1 at N = 10 must beat the better untrained reference row.
+MARGIN = 0.15
+
+
+def test_first_run_learns_beyond_the_untrained_references(trained):
     _, _, report = trained
-    for scenario in ("static", "temporal"):
-        rows = report["retrieval"][scenario]
-        assert "N10" in rows and rows["N10"]["queries"] >= 80, rows  # 5 test rooms × 3 scans × 6 frames
-        for name, row in rows.items():
-            constant = report["reference"]["constant"][scenario][name]
-            assert all(constant[f"R@{k}"] <= constant[f"chance_R@{k}"] for k in (1, 3, 5))  # the control fails
-        row, oracle = rows["N10"], report["reference"]["semantic_oracle"][scenario]["N10"]
-        assert row["R@1"] >= 2 * row["chance_R@1"], (scenario, row)
-        assert oracle["chance_R@1"] < oracle["R@1"] < 1.0, (scenario, oracle)
+    # the default maps use images (I): static rows would see their own query frames, so none
+    assert "static_omitted" in report and report["scenarios"] == ["temporal"]
+    rows = report["retrieval"]["test"]["temporal"]
+    assert "N10" in rows and rows["N10"]["queries"] >= 80, rows  # 5 test rooms × 3 scans × 6 frames
+    for name, row in rows.items():
+        tie = report["reference"]["tie_rule_control"]["test"]["temporal"][name]
+        assert all(tie[f"R@{k}"] <= tie[f"chance_R@{k}"] for k in (1, 3, 5))  # the control fails
+    row, oracle = rows["N10"], report["reference"]["semantic_oracle"]["test"]["temporal"]["N10"]
+    untrained = {name: report["reference"][name]["test"]["temporal"]["N10"]["R@1"]
+                 for name in ("untrained_model", "raw_descriptor_matcher")}
+    assert row["R@1"] >= max(untrained.values()) + MARGIN, (row, untrained)
+    assert oracle["chance_R@1"] < oracle["R@1"] < 1.0, oracle
     assert report["loss"][-1] < report["loss"][0]
 
 
@@ -46,16 +53,23 @@ def test_a_second_run_reuses_the_generated_set(trained):
     assert "generated on an earlier run" in result.output and "first use" not in result.output
 
 
-def test_seeded_runs_reproduce_and_modalities_switch(trained):
+def test_seeded_runs_reproduce_on_any_thread_count_and_modalities_switch(trained):
+    import torch
+
     tmp, _, _ = trained
-    a = train(tmp / "out", "3rscan", TrainSettings(epochs=2, seed=4))
-    b = train(tmp / "out", "3rscan", TrainSettings(epochs=2, seed=4))
     timing = "retrieval_ms_per_query"  # a measurement, not a result
-    assert {k: v for k, v in a.items() if k != timing} == {k: v for k, v in b.items() if k != timing}
+    reports = []
+    for threads, seed in ((1, 4), (2, 4), (2, 5)):
+        torch.set_num_threads(threads)  # the caller's thread count must not matter
+        report = train(tmp / "out", "3rscan", TrainSettings(epochs=2, seed=seed))
+        reports.append({k: v for k, v in report.items() if k != timing})
+    assert reports[0] == reports[1]
+    assert reports[2]["loss"] != reports[0]["loss"]  # a control: another seed is another run
     only_points = train(tmp / "out", "3rscan", TrainSettings(epochs=1, modalities="P"))
-    assert only_points["retrieval"]["static"].keys() == a["retrieval"]["static"].keys()
-    assert [r["queries"] for r in only_points["retrieval"]["static"].values()] == \
-        [r["queries"] for r in a["retrieval"]["static"].values()]
+    a = reports[0]
+    assert "static" in only_points["retrieval"]["test"] and "static" not in a["retrieval"]["test"]  # P: no images
+    assert [r["queries"] for r in only_points["retrieval"]["test"]["temporal"].values()] == \
+        [r["queries"] for r in a["retrieval"]["test"]["temporal"].values()]
 
 
 def test_view_features_feed_the_image_modality(trained):

@@ -1,108 +1,105 @@
 """The paper's retrieval protocol on the shards, for any model: patch embeddings of the held-out
-frames and node embeddings of the scene graphs in, the Table 1/2 layout out, with its reference rows
-(chance, the semantic oracle, a constant-encoder control). ``sgprep evaluate`` and
-``sgprep train-minimal`` both report through :func:`evaluate_embeddings`. Torch-free.
-
-Input Parquet (``store.schemas``): ``patch_embedding_schema`` (scan_id, frame_idx, embeddings:
-list<float32> of patches × dims, row-major) and ``node_embedding_schema`` (scan_id, node_id,
-embedding: list<float32>), as files or folders of files.
+frames and node embeddings of the scene graphs in, the Table 1/2 layout out per split (test is the
+headline, val serves ablations), with its reference rows (chance, the semantic oracle, a tie-rule
+control, and any baselines the caller adds). ``sgprep evaluate`` and ``sgprep train-minimal`` both
+report through :func:`evaluate_embeddings`. Torch-free. Reading and checking the inputs:
+:mod:`sgprep.train.inputs`.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import pyarrow.dataset as pds
 
-from sgprep.errors import DataError
 from sgprep.graphs.io import read_rows
 from sgprep.train.index import ShardIndex
-from sgprep.train.retrieval import Query, retrieval, with_classes
+from sgprep.train.inputs import HELD_OUT, check_nodes, coverage_of, queries_of
+from sgprep.train.retrieval import Protocol, Query, retrieval, with_classes
 
-HELD_OUT = ("val", "test")
-
-
-def read_patch_embeddings(path: str | Path) -> dict[tuple[str, int], np.ndarray]:
-    """(scan id, frame) → flat float32 patch embeddings, from a Parquet file or folder."""
-    table = _table(path, ("scan_id", "frame_idx", "embeddings"))
-    return {(s, int(f)): np.asarray(e, np.float32) for s, f, e in zip(*(table.column(c).to_pylist()
-                                                                        for c in ("scan_id", "frame_idx", "embeddings")))}
+HEADLINE = "test"
+#: Why a report has no static rows, by cause.
+NO_STATIC = {"map_images": "the maps use images of the query scans (the I modality): a static target would hold "
+                           "its own query frames, so, as in the paper, static rows are not reported",
+             "no_references": "the dataset has no reference scans (ScanNet): as in the paper, temporal only"}
 
 
-def read_node_embeddings(path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """scan id → ((M,) node ids, (M, D) embeddings), from a Parquet file or folder."""
-    table = _table(path, ("scan_id", "node_id", "embedding"))
-    rows: dict[str, list] = {}
-    for s, n, e in zip(*(table.column(c).to_pylist() for c in ("scan_id", "node_id", "embedding"))):
-        rows.setdefault(s, []).append((n, e))
-    out = {}
-    for s, items in rows.items():
-        dims = {len(e) for _, e in items}
-        if len(dims) != 1:
-            raise DataError(path, f"scan {s}: node embeddings of different lengths {sorted(dims)}", "use one width")
-        out[s] = (np.array([n for n, _ in items]), np.asarray([e for _, e in items], np.float32))
-    return out
+@dataclass(frozen=True)
+class Options:
+    """How embeddings are evaluated.
+
+    seed: seeds the candidate draws and temporal picks. temporal: ``"reference"`` or ``"any"``
+    (:func:`sgprep.train.retrieval.temporal_target`). map_images: the node embeddings used images
+    of the scans (the I modality), so static retrieval would see its own query frames and is not
+    reported. partial: score what is embedded when val/test scans or frames lack embeddings
+    (warned, with the coverage) instead of refusing. sources: the patch and node inputs' names
+    for messages (their files).
+    """
+
+    seed: int = 0
+    temporal: str = "reference"
+    map_images: bool = True
+    partial: bool = False
+    sources: tuple[str, str] = ("patch embeddings", "node embeddings")
 
 
-def _table(path: str | Path, columns: tuple[str, ...]):
-    path = Path(path)
-    if not path.exists():
-        raise DataError(path, "is missing", "pass a Parquet file or folder of embeddings")
-    try:
-        table = pds.dataset(path, format="parquet").to_table()
-    except (OSError, ValueError) as err:
-        raise DataError(path, f"is not readable Parquet ({err})", "write it with pyarrow") from None
-    missing = [c for c in columns if c not in table.column_names]
-    if missing:
-        raise DataError(path, f"lacks the column(s) {missing}", f"the columns are {list(columns)} (docs/data.md)")
-    return table
+Patches = dict[tuple[str, int], np.ndarray]
+Nodes = dict[str, tuple[np.ndarray, np.ndarray]]
 
 
-def queries_of(out: Path, dataset: str, index: ShardIndex, patches: dict[tuple[str, int], np.ndarray]) -> list[Query]:
-    """The held-out frames that have patch embeddings, with their ground-truth patch labels."""
-    queries = []
-    for split in HELD_OUT:
-        for scan_id in index.split_scans(split):
-            for row in index.read("patches", scan_id, ["frame_idx", "labels"]).to_pylist():
-                flat = patches.get((scan_id, row["frame_idx"]))
-                if flat is None:
-                    continue
-                cells = len(row["labels"])
-                if flat.size % cells:
-                    raise DataError(f"{scan_id} frame {row['frame_idx']}", f"has {flat.size} numbers, not a multiple "
-                                    f"of its {cells} patches", "flatten patches × dims row-major")
-                queries.append(Query(scan_id, row["frame_idx"], flat.reshape(cells, -1), np.asarray(row["labels"])))
-    if not queries:
-        raise DataError(index.out / "manifest.json", "has no val/test frame with patch embeddings",
-                        "embed the frames of the val and test splits")
-    return queries
+def evaluate_embeddings(out: str | Path, dataset: str, patches: Patches, nodes: Nodes, options: Options = Options(),
+                        baselines: dict[str, tuple[Patches, Nodes]] | None = None) -> dict:
+    """The report (docs/data.md § ``sgprep evaluate``).
 
-
-def evaluate_embeddings(out: str | Path, dataset: str, patches: dict[tuple[str, int], np.ndarray],
-                        nodes: dict[str, tuple[np.ndarray, np.ndarray]], seed: int = 0) -> dict:
-    """The report: ``retrieval.<static|temporal>.<N10|N50|all>`` (R@1/3/5, chance, queries,
-    candidates), ``reference.<semantic_oracle|constant>`` in the same layout, ``unlabelled``,
-    ``storage_mb_per_scene`` and ``retrieval_ms_per_query``."""
-    out = Path(out)
+    Args:
+        patches: (scan id, frame) → flat (P·D,) patch embeddings of held-out frames.
+        nodes: scan id → ((M,) node ids, (M, D) node embeddings).
+        baselines: name → (patches, nodes) of reference models (e.g. an untrained one), reported
+            under ``reference.<name>`` through the same protocol and checks.
+    Returns:
+        ``retrieval.<split>.<static|temporal>.<N10|N50|all>`` (R@1/3/5, chance_R@k, queries,
+        candidates_min/max), ``headline`` (the split of the paper's tables: test),
+        ``reference.<semantic_oracle|tie_rule_control|baseline>`` in the same layout, ``scenarios``,
+        ``static_omitted`` (why, when), ``protocol``, ``coverage``, ``warnings``, ``unlabelled``,
+        ``storage_mb_per_scene``, ``retrieval_ms_per_query`` (per candidate count) and
+        ``retrieval_threads``.
+    """
     index = ShardIndex(out, dataset)
-    queries = queries_of(out, dataset, index, patches)
-    split_of = {s: split for split in ("train", *HELD_OUT) for s in index.splits[split]}
-    references = {s for s in index.scans if index.room_of.get(s) == s}  # 3RScan: a room is its reference scan
+    classes = {s: {int(r["node_id"]): int(r["nyu40"]) for r in read_rows(out, dataset, "nodes", s)}
+               for s in set(nodes) & set(index.scans)}
+    width = check_nodes(index, nodes, {s: set(m) for s, m in classes.items()}, options.sources[1])
+    queries, coverage = queries_of(index, patches, width, options.sources[0])
+    warnings = coverage_of(index, nodes, coverage, options.sources, options.partial)
+    protocol, omitted = protocol_of(index, options)
     embeddings = {s: e for s, (_, e) in nodes.items()}
-    result = retrieval(queries, embeddings, split_of, index.room_of, references, seed)
-    classes = {s: {int(r["node_id"]): int(r["nyu40"]) for r in read_rows(out, dataset, "nodes", s)} for s in nodes}
-    node_classes = {s: np.array([classes[s].get(int(i), 0) for i in ids]) for s, (ids, _) in nodes.items()}
+    result = retrieval(queries, embeddings, protocol)
+    node_classes = {s: np.array([classes[s][int(i)] for i in ids]) for s, (ids, _) in nodes.items()}
     class_of = {(s, n): c for s, m in classes.items() for n, c in m.items()}
-    constant_queries = [Query(q.scan_id, q.frame_idx, np.ones_like(q.patches), q.labels) for q in queries]
-    reference = {"semantic_oracle": retrieval(with_classes(queries, class_of), embeddings, split_of, index.room_of,
-                                              references, seed, node_classes=node_classes),
-                 "constant": retrieval(constant_queries, {s: np.ones_like(e) for s, e in embeddings.items()},
-                                       split_of, index.room_of, references, seed)}
-    storage = np.mean([e.nbytes for e in embeddings.values()]) / 1e6
-    # as in the paper, datasets without reference scans (ScanNet) are evaluated temporally only
-    scenarios = ("static", "temporal") if index.has_reference else ("temporal",)
-    return {"retrieval": {k: v for k, v in result.items() if k in scenarios},
-            "reference": {name: {k: v for k, v in r.items() if k in scenarios} for name, r in reference.items()},
-            "unlabelled": result["unlabelled"], "storage_mb_per_scene": float(storage),
-            "retrieval_ms_per_query": result["retrieval_ms_per_query"]}
+    constant = [Query(q.scan_id, q.frame_idx, np.ones_like(q.patches), q.labels) for q in queries]
+    reference = {"semantic_oracle": retrieval(with_classes(queries, class_of), embeddings, protocol, node_classes),
+                 "tie_rule_control": retrieval(constant, {s: np.ones_like(e) for s, e in embeddings.items()}, protocol)}
+    for name, (p, n) in (baselines or {}).items():
+        sources = (f"{name} patch embeddings", f"{name} node embeddings")
+        reference[name] = retrieval(queries_of(index, p, check_nodes(index, n, {s: set(m) for s, m in classes.items()},
+                                                                     sources[1]), sources[0])[0],
+                                    {s: e for s, (_, e) in n.items()}, protocol)
+    report = {"retrieval": result["splits"], "headline": HEADLINE,
+              "reference": {name: r["splits"] for name, r in reference.items()},
+              "scenarios": list(protocol.scenarios), "protocol": {"seed": options.seed, "temporal": options.temporal,
+                                                                  "map_images": options.map_images},
+              "coverage": coverage, "warnings": warnings, "unlabelled": result["unlabelled"],
+              "storage_mb_per_scene": float(np.mean([e.nbytes for e in embeddings.values()]) / 1e6),
+              "retrieval_ms_per_query": result["ms_per_query"], "retrieval_threads": result["threads"]}
+    return report | ({"static_omitted": omitted} if omitted else {})
+
+
+def protocol_of(index: ShardIndex, options: Options) -> tuple[Protocol, str | None]:
+    """The protocol on OUT's splits and rooms, and why static rows are left out (None: they are not)."""
+    split_of = {s: split for split in ("train", *HELD_OUT) for s in index.splits[split]}
+    references = frozenset(s for s in index.scans if index.room_of.get(s) == s)  # 3RScan: a room is its reference
+    omitted = None if index.has_reference and not options.map_images else \
+        NO_STATIC["no_references" if not index.has_reference else "map_images"]
+    scenarios = ("temporal",) if omitted else ("static", "temporal")
+    return Protocol(split_of, index.room_of, references, options.seed, temporal=options.temporal,
+                    scenarios=scenarios), omitted

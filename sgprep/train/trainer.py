@@ -6,7 +6,7 @@ paper in small: a patch MLP; a node encoder fusing point cloud (PointNet), image
 descriptor of the top-K view crops), attribute and relationship bags of words and structure
 (relative translation to the root) with learned softmax
 modality weights and a fusion MLP; cosine similarity; the bi-directional N-pair loss, static +
-temporal (α = 0.5), temperature τ, negatives from each image's N candidate graphs (:mod:`.loss`).
+temporal (α = 0.5), temperature τ, the paper's form or sgprep's first (``loss``), negatives from each image's N candidate graphs (:mod:`.loss`).
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import torch
 
 from sgprep.train.data import FrameDataset
 from sgprep.train.index import ShardIndex, load_graphs
-from sgprep.train.evaluate import evaluate
+from sgprep.train.evaluate import embed, evaluate, held_out_features
 from sgprep.train.loss import batch_loss
 from sgprep.train.model import build_models
 from sgprep.train.settings import MODALITIES, TrainSettings
@@ -27,7 +27,21 @@ from sgprep.train.settings import MODALITIES, TrainSettings
 
 def train(out: Path, dataset: str, s: TrainSettings, report_path: Path | None = None) -> dict:
     """Train on the ``train`` split, evaluate room retrieval on the rest; returns the report (and
-    writes it, with a checkpoint beside it, to ``report_path``)."""
+    writes it, with a checkpoint beside it, to ``report_path``).
+
+    torch runs on one thread here, whatever the machine: a multi-threaded sum adds in an order that
+    depends on the thread count, and the trained model with it (one seed gave R@1 0.600 on 2
+    threads, 0.633 on 1). So the same seed, torch build and CPU give the same report on any
+    machine's thread count; the models are small enough that one thread costs little."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _train(out, dataset, s, report_path)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train(out: Path, dataset: str, s: TrainSettings, report_path: Path | None) -> dict:
     torch.manual_seed(s.seed)
     torch.use_deterministic_algorithms(True)
     out = Path(out)
@@ -40,6 +54,8 @@ def train(out: Path, dataset: str, s: TrainSettings, report_path: Path | None = 
     patch_enc, node_enc = build_models(train_set.feature_dims(), dims, s)
     opt = torch.optim.Adam(list(patch_enc.parameters()) + list(node_enc.parameters()), lr=s.lr)
     tensors = {k: {m: torch.from_numpy(g[m]) for m in mods} for k, g in graphs.items()}
+    features = held_out_features(out, dataset, index, s)
+    untrained = embed(features, graphs, patch_enc, node_enc)  # the model at 0 epochs: a reference row
     history = []
     for epoch in range(s.epochs):
         train_set.set_epoch(epoch)
@@ -53,7 +69,8 @@ def train(out: Path, dataset: str, s: TrainSettings, report_path: Path | None = 
             opt.step()
             total += float(loss.detach())
         history.append(round(total, 6))
-    report = {"settings": s.__dict__, "loss": history, **evaluate(out, dataset, index, graphs, patch_enc, node_enc, s)}
+    trained = embed(features, graphs, patch_enc, node_enc)
+    report = {"settings": s.__dict__, "loss": history, **evaluate(out, dataset, features, graphs, trained, untrained, s)}
     if report_path is not None:
         report_path.parent.mkdir(parents=True, exist_ok=True)
         report_path.write_text(json.dumps(report, indent=1) + "\n")
@@ -70,4 +87,4 @@ def _batch_loss(items: list[dict], graphs: dict, tensors: dict, patch_enc, node_
     node_emb = {scan: node_enc(tensors[scan]) for scan in sorted(wanted)}
     node_ids = {scan: torch.as_tensor(graphs[scan]["ids"], dtype=torch.int64) for scan in node_emb}
     patch_emb = patch_enc(torch.cat([it["patch_features"] for it in items]))
-    return batch_loss(items, patch_emb, node_emb, node_ids, s.alpha, s.tau)
+    return batch_loss(items, patch_emb, node_emb, node_ids, s.alpha, s.tau, s.loss)
