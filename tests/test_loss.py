@@ -41,24 +41,12 @@ def test_the_paper_form_matches_the_equations_written_out():
     assert not math.isclose(float(image_loss(patches, labels, target, ids, negatives, tau, "v1")), got, rel_tol=1e-3)
 
 
-def test_alpha_weights_the_static_term():
-    patches = _unit(4, 8, seed=14)
-    ids = {s: torch.tensor([1, 2, 3]) for s in ("ref", "rescan", "other")}
-    emb = {"ref": _unit(3, 8, seed=15), "rescan": _unit(3, 8, seed=16), "other": _unit(3, 8, seed=17)}
-    item = _item("ref", "rescan", ["other"])
-    static_only = batch_loss([item], patches, emb, ids, alpha=1.0, tau=0.1)
-    moved = {**emb, "rescan": _unit(3, 8, seed=18)}  # the temporal target changes
-    assert torch.allclose(static_only, batch_loss([item], patches, moved, ids, alpha=1.0, tau=0.1))
-    assert not torch.allclose(batch_loss([item], patches, emb, ids, alpha=0.0, tau=0.1),
-                              batch_loss([item], patches, moved, ids, alpha=0.0, tau=0.1))
-
-
 def test_the_v1_form_matches_its_equations_on_a_small_case():
     patches, target, negatives = _unit(3, 4, seed=1), _unit(2, 4, seed=2), _unit(1, 4, seed=3)
-    labels, ids, tau = torch.tensor([5, 0, 7]), torch.tensor([5, 7]), 0.5
+    labels, ids, tau = torch.tensor([5, 0, 7]), torch.tensor([5, 7]), 0.25  # f = exp(cos/(2τ)) = exp(2 cos)
     nodes = torch.cat([target, negatives])
-    p2n = -(torch.log_softmax(patches[0] @ nodes.T / tau, 0)[0] + torch.log_softmax(patches[2] @ nodes.T / tau, 0)[1]) / 2
-    n2p = -(torch.log_softmax(target[0] @ patches.T / tau, 0)[0] + torch.log_softmax(target[1] @ patches.T / tau, 0)[2]) / 2
+    p2n = -(torch.log_softmax(patches[0] @ nodes.T * 2, 0)[0] + torch.log_softmax(patches[2] @ nodes.T * 2, 0)[1]) / 2
+    n2p = -(torch.log_softmax(target[0] @ patches.T * 2, 0)[0] + torch.log_softmax(target[1] @ patches.T * 2, 0)[2]) / 2
     assert math.isclose(float(image_loss(patches, labels, target, ids, negatives, tau, "v1")),
                         float((p2n + n2p) / 2), rel_tol=1e-6)
     assert image_loss(patches, torch.tensor([0, 0, 9]), target, ids, negatives, tau) is None
@@ -75,9 +63,12 @@ def test_the_static_term_does_not_see_the_temporal_scan():
     ids = {s: torch.tensor([1, 2, 3]) for s in ("ref", "rescan", "other")}
     emb = {"ref": _unit(3, 8, seed=5), "rescan": _unit(3, 8, seed=6), "other": _unit(3, 8, seed=7)}
     item = _item("ref", "rescan", ["other"])
-    static = batch_loss([item], patches, emb, ids, alpha=1.0, tau=0.1)
+    static = batch_loss([item], patches, emb, ids, alpha=1.0, tau=0.1)  # α weights the static term
     moved = {**emb, "rescan": patches[:3].clone()}  # the rescan's nodes now match the patches exactly
     assert torch.allclose(static, batch_loss([item], patches, moved, ids, alpha=1.0, tau=0.1))
+    # α = 0: the temporal term alone, which the rescan's nodes do change
+    assert not torch.allclose(batch_loss([item], patches, emb, ids, alpha=0.0, tau=0.1),
+                              batch_loss([item], patches, moved, ids, alpha=0.0, tau=0.1))
     # a control: had the rescan's nodes been static negatives, the static term would change
     leaky = image_loss(patches, item["patch_labels"], emb["ref"], ids["ref"], torch.cat([emb["other"], moved["rescan"]]),
                        0.1)

@@ -16,7 +16,9 @@ share no instance ids (ScanNet) have no temporal term. L = α·static + (1 − �
 
 ``form="paper"`` (default) is the above. ``form="v1"``, sgprep's first form, is kept to compare
 (docs/data.md): the mean of two cross-entropies, −½ log p₁ − ½ log p₂, where p₁ is patch → node
-against the nodes only, p₂ node → patch against all the image's patches, f = exp(cos/τ).
+against the nodes only, p₂ node → patch against all the image's patches, f = exp(cos/(2τ)): the
+same effective temperature on cosine as the paper's f at the same τ (its first default, τ = 0.07 on
+cosine, is τ = 0.035 here).
 """
 
 from __future__ import annotations
@@ -65,9 +67,10 @@ def image_loss(patches: torch.Tensor, labels: torch.Tensor, target: torch.Tensor
 
 def _v1(patches, rows, cols, match, target, nodes, tau):
     """sgprep's first form (module docstring)."""
-    p2n = torch.nn.functional.cross_entropy(patches[rows] @ nodes.T / tau, cols)
+    scale = 1 / (2 * tau)
+    p2n = torch.nn.functional.cross_entropy(patches[rows] @ nodes.T * scale, cols)
     shown = torch.unique(cols)
-    logp = torch.log_softmax(target[shown] @ patches.T / tau, dim=1)  # each node over all the image's patches
+    logp = torch.log_softmax(target[shown] @ patches.T * scale, dim=1)  # each node over all the image's patches
     positive = match[:, shown].T
     n2p = -(logp * positive).sum(1).div(positive.sum(1)).mean()
     return (p2n + n2p) / 2

@@ -16,7 +16,7 @@ class TrainSettings:
     dim: int = 128
     batch: int = 8
     lr: float = 3e-3
-    tau: float = 0.07  # the paper's τ in f = exp(−δ/τ), δ = (1 − cos)/2 (form "v1": f = exp(cos/τ))
+    tau: float = 0.035  # the paper's τ in f = exp(−δ/τ), δ = (1 − cos)/2: exp(cos/0.07) up to a constant
     alpha: float = 0.5  # weight of the static loss: L = α·static + (1 − α)·temporal
     loss: str = "paper"  # the loss form, "paper" or "v1" (sgprep.train.loss)
     modalities: str = "PIASR"
