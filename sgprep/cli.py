@@ -434,8 +434,8 @@ def train_minimal(dataset: str = typer.Option("3rscan", "--dataset", "-d", help=
                   root: Optional[Path] = RootOpt, out: Optional[Path] = OutOpt,
                   epochs: int = typer.Option(40, help="training epochs"),
                   modalities: str = typer.Option("PIASR", help="node modalities: any of P, I, A, S, R"),
-                  seed: int = typer.Option(0, help="random seed (same seed and thread count → same metrics; "
-                                           "docs/data.md)"),
+                  seed: int = typer.Option(0, help="random seed (same seed, torch build and CPU → same "
+                                           "metrics, on any thread count: docs/data.md)"),
                   loss: str = typer.Option("paper", help="loss form: 'paper' (its equations) or 'v1' (sgprep's first)"),
                   frame: str = typer.Option("reference", help="rescan graphs in their reference's frame, or 'scan'"),
                   report: Optional[Path] = typer.Option(None, help="JSON report path (default OUT/<dataset>/train/report.json)"),

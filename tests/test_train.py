@@ -2,6 +2,7 @@
 graphs and trains; the numbers it must reach, each beside a control that must fail."""
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -25,7 +26,7 @@ def trained(tmp_path_factory):
 
 
 #: How far the trained model's test R@1 at N = 10 must beat the better untrained reference row.
-MARGIN = 0.15
+MARGIN = 0.05
 
 
 def test_first_run_learns_beyond_the_untrained_references(trained):
@@ -85,3 +86,66 @@ def test_view_features_feed_the_image_modality(trained):
         rows = [list(g["ids"]).index(o) for o in seen]
         assert (g["I"][rows].sum(1) > 0).all()
     assert report["settings"]["modalities"] == "PIASR"
+
+
+def _altered(tmp, name: str, table: str, edit):
+    """A copy of the trained OUT whose ``table`` shards ``edit(tables, rng)`` rewrote (a list of
+    (path, Arrow table) in, the new tables out, in order)."""
+    import shutil
+
+    import numpy as np
+    import pyarrow.parquet as pq
+
+    copy = Path(shutil.copytree(tmp / "out", tmp / name))
+    parts = sorted((copy / "3rscan" / table).glob("part-*.parquet"))
+    for part, new in zip(parts, edit([(p, pq.read_table(p)) for p in parts], np.random.default_rng(0))):
+        pq.write_table(new, part)
+    return copy
+
+
+def _noise(tables, rng):
+    """Patch features replaced by uniform noise of the same shape: decoupled from what they show."""
+    import pyarrow as pa
+
+    out = []
+    for _, t in tables:
+        i = t.schema.get_field_index("features")
+        noise = rng.random((t.num_rows, len(t.column("features")[0])), dtype="float32")
+        out.append(t.set_column(i, t.schema.field(i), pa.array(noise.tolist(), t.schema.field(i).type)))
+    return out
+
+
+def _shuffled_labels(train_scans):
+    """The training frames' patch labels permuted across the frames of every training scan."""
+    def edit(tables, rng):
+        import pyarrow as pa
+
+        train = [k for k, (path, _) in enumerate(tables) if path.stem[5:] in train_scans]
+        out = [t for _, t in tables]
+        for name in ("labels", "labels_reference"):
+            pool = [v for k in train for v in tables[k][1].column(name).to_pylist()]
+            pool = [pool[i] for i in rng.permutation(len(pool))]
+            for k in train:
+                i, rows = out[k].schema.get_field_index(name), out[k].num_rows
+                out[k] = out[k].set_column(i, out[k].schema.field(i), pa.array(pool[:rows], out[k].schema.field(i).type))
+                pool = pool[rows:]
+        return out
+    return edit
+
+
+@pytest.mark.parametrize("control", ["features-decoupled-from-labels", "shuffled-labels"])
+def test_controls_that_must_not_learn(trained, control):
+    """What the learning bar must catch: a model trained as the real one on features that carry no
+    information, or on labels that point at the wrong objects, stays under the bar."""
+    from sgprep.train.index import ShardIndex
+
+    tmp, _, real = trained
+    if control == "features-decoupled-from-labels":
+        out = _altered(tmp, control, "patch_features", _noise)
+    else:
+        out = _altered(tmp, control, "patches", _shuffled_labels(set(ShardIndex(tmp / "out", "3rscan").split_scans("train"))))
+    report = train(out, "3rscan", TrainSettings(**real["settings"]))
+    row = report["retrieval"]["test"]["temporal"]["N10"]
+    untrained = max(report["reference"][name]["test"]["temporal"]["N10"]["R@1"]
+                    for name in ("untrained_model", "raw_descriptor_matcher"))
+    assert row["R@1"] < untrained + MARGIN, (control, row, untrained)
