@@ -26,7 +26,7 @@ def trained(tmp_path_factory):
 
 
 #: How far the trained model's test R@1 at N = 10 must beat the better untrained reference row.
-MARGIN = 0.05
+MARGIN = 0.10
 
 
 def test_first_run_learns_beyond_the_untrained_references(trained):

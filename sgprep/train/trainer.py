@@ -30,7 +30,7 @@ def train(out: Path, dataset: str, s: TrainSettings, report_path: Path | None = 
     writes it, with a checkpoint beside it, to ``report_path``).
 
     torch runs on one thread here, whatever the machine: a multi-threaded sum adds in an order that
-    depends on the thread count, and the trained model with it (one seed gave R@1 0.600 on 2
+    depends on the thread count, and the trained model with it (issue 23: one seed gave R@1 0.600 on 2
     threads, 0.633 on 1). So the same seed, torch build and CPU give the same report on any
     machine's thread count; the models are small enough that one thread costs little."""
     threads = torch.get_num_threads()
