@@ -45,7 +45,8 @@ def main() -> None:
                         [n10(report["reference"][r], split, scenario) for r in ("untrained_model", "raw_descriptor_matcher")
                          if r in report["reference"]]
                     results.setdefault((form, scenario, split), []).append(row)
-                    print(f"[{time.perf_counter() - start:.0f} s] {form:5} seed {seed} {scenario:8} {split:4} R@1 N10 model {row[0]:.3f}  untrained "
+                    print(f"[{time.perf_counter() - start:.0f} s] {form:5} seed {seed} {scenario:8} {split:4} "
+                          f"R@1 N10 model {row[0]:.3f}  untrained "
                           + " ".join(f"{v:.3f}" for v in row[1:] if v is not None), flush=True)
     print("\nform  scenario split  model R@1 at N10: mean [min, max] over seeds", args.seeds)
     for (form, scenario, split), rows in sorted(results.items()):

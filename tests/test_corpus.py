@@ -356,7 +356,8 @@ def _poison(rows: list, key: str, value: float) -> None:
 
 EMBEDDING_CASES = [
     EmbeddingCase("nodes-missing-half-the-test-scans", lambda p, n, h: n.__setitem__(
-        slice(None), [r for r in n if r["scan_id"] not in h["test"][::2]]), "nodes", "scans have node embeddings", partial=0),
+        slice(None), [r for r in n if r["scan_id"] not in h["test"][::2]]), "nodes", "scans have node embeddings",
+        partial=0),
     EmbeddingCase("no-test-frames", lambda p, n, h: p.__setitem__(
         slice(None), [r for r in p if r["scan_id"] not in h["test"]]), "patches", "frames patch embeddings", partial=0),
     EmbeddingCase("repeated-frame-rows", lambda p, n, h: p.append(dict(p[0])), "patches", "repeated"),

@@ -143,7 +143,8 @@ def test_controls_that_must_not_learn(trained, control):
     if control == "features-decoupled-from-labels":
         out = _altered(tmp, control, "patch_features", _noise)
     else:
-        out = _altered(tmp, control, "patches", _shuffled_labels(set(ShardIndex(tmp / "out", "3rscan").split_scans("train"))))
+        train_scans = set(ShardIndex(tmp / "out", "3rscan").split_scans("train"))
+        out = _altered(tmp, control, "patches", _shuffled_labels(train_scans))
     report = train(out, "3rscan", TrainSettings(**real["settings"]))
     row = report["retrieval"]["test"]["temporal"]["N10"]
     untrained = max(report["reference"][name]["test"]["temporal"]["N10"]["R@1"]

@@ -177,8 +177,9 @@ def retrieval(queries: list[Query], nodes: dict[str, np.ndarray], protocol: Prot
                     clock[0] += time.perf_counter() - start
                     clock[1] += 1
                     _count(rows.setdefault(split, {}).setdefault(scenario, {}).setdefault(name, {}), rank, n)
-    return {"splits": {split: {scenario: {name: _row(r) for name, r in sorted(by_name.items())}
-                               for scenario, by_name in by_scenario.items()} for split, by_scenario in sorted(rows.items())},
+    splits = {split: {scenario: {name: _row(r) for name, r in sorted(by_name.items())}
+                      for scenario, by_name in by_scenario.items()} for split, by_scenario in sorted(rows.items())}
+    return {"splits": splits,
             "unlabelled": len(queries) - len(labelled),
             "ms_per_query": {name: 1000 * t / n for name, (t, n) in sorted(timing.items())}, "threads": 1}
 

@@ -6,7 +6,8 @@ paper in small: a patch MLP; a node encoder fusing point cloud (PointNet), image
 descriptor of the top-K view crops), attribute and relationship bags of words and structure
 (relative translation to the root) with learned softmax
 modality weights and a fusion MLP; cosine similarity; the bi-directional N-pair loss, static +
-temporal (α = 0.5), temperature τ, the paper's form or sgprep's first (``loss``), negatives from each image's N candidate graphs (:mod:`.loss`).
+temporal (α = 0.5), temperature τ, the paper's form or sgprep's first (``loss``), negatives from
+each image's N candidate graphs (:mod:`.loss`).
 """
 
 from __future__ import annotations
