@@ -38,3 +38,19 @@ graphs:
   predicate_map: null
   close_by_m: 0.5
   contact_m: 0.05
+features:
+  backbone: vitg14          # vits14 | vitb14 | vitl14 | vitg14
+  weights: null             # .pth / .safetensors; null: torch-hub or HF cache (docs/features.md)
+  block: null               # null: 31 for vitg14, else int(depth*31/40)
+  facet: value
+  resize: [224, 126]   # as SceneGraphLoc: 9x16 tokens of 14 px, raw orientation
+  upright: true         # the model sees the frame upright (as the original); tokens are stored in patches order
+  mean: [0.485, 0.456, 0.406]
+  std: [0.229, 0.224, 0.225]
+  drop_cls: true
+  l2_norm: true
+  crop_size: 224
+  keep_levels: false
+  dtype: float16
+  device: auto
+  batch_size: 16

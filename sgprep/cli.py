@@ -334,6 +334,33 @@ def graphs(dataset: Optional[str] = AnyDatasetOpt,
     raise typer.Exit(code)
 
 
+@app.command()
+@_data_errors
+def features(dataset: str = DatasetOpt, root: Optional[Path] = RootOpt, out: Optional[Path] = OutOpt,
+             weights: Optional[Path] = typer.Option(None, help="DINOv2 checkpoint: official .pth or timm/HF "
+                                                    ".safetensors (default: the torch-hub / HF cache; never downloaded)"),
+             backbone: Optional[str] = _cfg_opt("features.backbone", "--backbone", help="DINOv2 size"),
+             device: Optional[str] = _cfg_opt("features.device", "--device", help="where the model runs"),
+             dtype: Optional[str] = _cfg_opt("features.dtype", "--dtype", help="storage type of the tokens"),
+             split: Optional[str] = SplitOpt, split_scheme: Optional[str] = SchemeOpt,
+             jobs: Optional[int] = JobsOpt, executor: Optional[str] = ExecutorOpt, address: Optional[str] = AddressOpt,
+             force: bool = ForceOpt, sets: Optional[list[str]] = SetOpt, config: Optional[Path] = ConfigOpt) -> None:
+    """Frozen DINOv2 features of every projected scan (docs/features.md): patch tokens per frame in
+    patch-label order, and top-K multi-level object embeddings. Resumes and exits like ``project``."""
+    from sgprep.features.extract import run
+
+    cfg = _config(dataset, config, sets, root=str(root) if root else None, **{
+        "out": str(out) if out else None, "split": split, "split_scheme": split_scheme, "jobs": jobs,
+        "executor": executor, "address": address, "features.weights": str(weights) if weights else None,
+        "features.backbone": backbone, "features.device": device, "features.dtype": dtype})
+    manifest, results, failed = _run_stage(f"features ({dataset})", run, cfg=cfg, force=force)
+    frames = sum(r["report"]["frames"] for r in results)
+    objects = sum(r["report"]["objects"] for r in results)
+    console.print(f"{dataset}: {len(results) - len(failed)} scans, {frames} frames with tokens, {objects} objects "
+                  f"with embeddings, {len(failed)} scans failed → {cfg.out / cfg.dataset}; manifest {manifest}")
+    raise typer.Exit(1 if failed else 0)
+
+
 def _datasets(dataset: str | None, out: Path | None, config: Path | None, sets) -> list[str]:
     """``[dataset]`` when given, else every dataset ``project`` wrote into OUT, else ``["3rscan"]``."""
     if dataset is not None:

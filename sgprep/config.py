@@ -72,6 +72,30 @@ class GraphsConfig(_Strict):
     contact_m: float = Field(gt=0, description="ScanNet relation extractor: support / wall contact tolerance (metres)")
 
 
+class FeaturesConfig(_Strict):
+    """``sgprep features``: frozen DINOv2 patch tokens per frame and object embeddings (docs/features.md)."""
+
+    backbone: Literal["vits14", "vitb14", "vitl14", "vitg14"] = Field(description="DINOv2 ViT size (/14 patches)")
+    weights: Optional[Path] = Field(None, description="checkpoint: the official .pth, or a timm/HF .safetensors; "
+                                    "null: the torch-hub / HF cache (never downloaded)")
+    block: Optional[int] = Field(description="0-based block whose facet is read; null: 31 for vitg14 (the "
+                                 "original's), else the block at the same relative depth, int(depth·31/40)")
+    facet: Literal["value", "key", "query", "token"] = Field(
+        description="what of the block: its attention value/key/query projection, or its output token")
+    resize: tuple[PositiveInt, PositiveInt] = Field(
+        description="(width, height) frames are resized to (bicubic), stored orientation; multiples of 14")
+    upright: bool = Field(description="feed sideways frames (3RScan) to the model turned 90° clockwise, as the original")
+    mean: tuple[float, float, float] = Field(description="RGB mean subtracted from [0, 1] pixels")
+    std: tuple[float, float, float] = Field(description="RGB standard deviation divided by")
+    drop_cls: bool = Field(description="patch_tokens keep only the patch tokens (no CLS)")
+    l2_norm: bool = Field(description="L2-normalise every token (before the level mean of objects)")
+    crop_size: PositiveInt = Field(description="object crops are resized to crop_size × crop_size (bicubic)")
+    keep_levels: bool = Field(description="object_embeddings also keep each crop level's CLS token")
+    dtype: Literal["float16", "float32"] = Field(description="storage type of the tokens (the model runs in float32)")
+    device: Literal["auto", "cpu", "cuda"] = Field(description="auto: CUDA when available")
+    batch_size: PositiveInt = Field(description="images per forward pass")
+
+
 class Config(_Strict):
     """Everything one dataset's run needs."""
 
@@ -89,6 +113,7 @@ class Config(_Strict):
     sample: SampleConfig
     project: ProjectConfig
     graphs: GraphsConfig
+    features: FeaturesConfig
 
 
 def flag_name(key: str) -> str:

@@ -64,7 +64,7 @@ EXECUTORS = ("local", "dask", "ray")
 
 
 def run_scans(fn: Callable, jobs: list, processes: int, on_scan: Callable[[dict], None] | None = None,
-              executor: str = "local", address: str | None = None, **serial_kwargs) -> list[dict]:
+              executor: str = "local", address: str | None = None, gpus: float = 0.0, **serial_kwargs) -> list[dict]:
     """Run ``fn(job, threads=…)`` for every job, one task per job, calling ``on_scan`` with each
     result as it finishes (so the manifest is merged scan by scan, whoever ran it).
 
@@ -73,8 +73,8 @@ def run_scans(fn: Callable, jobs: list, processes: int, on_scan: Callable[[dict]
     ``address`` (``tcp://host:8786``), or on a ``LocalCluster`` of ``processes`` single-threaded
     worker processes started for the run; ``ray`` — on the Ray cluster at ``address``
     (``ray://host:10001`` or ``auto``), or on a local Ray runtime with ``processes`` CPUs. Every
-    worker caps numba/BLAS threads first; the job's inputs and ``OUT`` must be on a file system
-    all workers share (docs/cluster.md).
+    worker caps numba/BLAS threads first; a Ray task asks for ``gpus`` GPUs. The job's inputs and
+    ``OUT`` must be on a file system all workers share (docs/cluster.md).
     """
     if executor not in EXECUTORS:
         raise ValueError(f"unknown executor '{executor}', use one of {EXECUTORS}")
@@ -95,7 +95,8 @@ def run_scans(fn: Callable, jobs: list, processes: int, on_scan: Callable[[dict]
         return results
     # a remote worker's cores are its own business: one frame thread per task there
     threads = 1 if address else max(1, cores // processes)
-    finished = {"local": _loky, "dask": _dask, "ray": _ray}[executor](fn, jobs, processes, threads, address)
+    ray = lambda *args: _ray(*args, gpus=gpus)  # noqa: E731 - only Ray schedules GPUs per task
+    finished = {"local": _loky, "dask": _dask, "ray": ray}[executor](fn, jobs, processes, threads, address)
     results = []
     for result in finished:
         results.append(result)
@@ -132,7 +133,8 @@ def _dask(fn: Callable, jobs: list, processes: int, threads: int, address: str |
             cluster.close()
 
 
-def _ray(fn: Callable, jobs: list, processes: int, threads: int, address: str | None) -> Iterator[dict]:
+def _ray(fn: Callable, jobs: list, processes: int, threads: int, address: str | None,
+         gpus: float = 0.0) -> Iterator[dict]:
     try:
         import ray
     except ImportError as err:
@@ -142,7 +144,7 @@ def _ray(fn: Callable, jobs: list, processes: int, threads: int, address: str | 
         ray.init(address=address, num_cpus=None if address else processes, include_dashboard=False,
                  log_to_driver=False)
     try:
-        task = ray.remote(num_cpus=1)(_in_worker)
+        task = ray.remote(num_cpus=1, num_gpus=gpus)(_in_worker)
         pending = [task.remote(fn, job, threads) for job in jobs]
         while pending:
             ready, pending = ray.wait(pending, num_returns=1)

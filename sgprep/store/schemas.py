@@ -105,3 +105,21 @@ def patch_embedding_schema() -> pa.Schema:
 def node_embedding_schema() -> pa.Schema:
     """``sgprep evaluate`` input: per scene-graph node (``nodes.node_id``), its embedding."""
     return pa.schema([("scan_id", pa.string()), ("node_id", pa.uint16()), ("embedding", pa.list_(pa.float32()))])
+
+
+#: Tables of ``sgprep features`` (docs/features.md).
+DINOV2_TABLES = ("patch_tokens", "object_embeddings")
+
+
+def feature_schemas(cells: int, dims: int, levels: int, dtype: str, keep_levels: bool) -> dict[str, pa.Schema]:
+    """``patch_tokens`` (per frame, ``cells × dims`` tokens flattened in ``patches`` order) and
+    ``object_embeddings`` (per object, per top-K view, a ``dims`` embedding; ``levels × dims``
+    per-level CLS tokens with ``keep_levels``), stored as ``dtype``."""
+    value = pa.float16() if dtype == "float16" else pa.float32()
+    objects = [("scan_id", pa.string()), ("object_id", pa.uint16()), ("frame_idx", pa.list_(pa.int32())),
+               ("embeddings", pa.list_(pa.list_(value, dims)))]
+    if keep_levels:
+        objects.append(("levels", pa.list_(pa.list_(value, levels * dims))))
+    return {"patch_tokens": pa.schema([("scan_id", pa.string()), ("frame_idx", pa.int32()),
+                                       ("tokens", pa.list_(value, cells * dims))]),
+            "object_embeddings": pa.schema(objects)}

@@ -34,6 +34,7 @@ class Stage:
         job: scan id → the job ``unit`` takes.
         inputs: scan id → extra input fingerprint text (e.g. the shards a stage reads), or None.
         extra: extra fields of the manifest section.
+        gpus: GPUs each task asks a Ray cluster for (``sgprep features --device cuda``: 1).
     """
 
     name: str
@@ -43,6 +44,7 @@ class Stage:
     job: Callable[[str], object]
     inputs: Callable[[str], str] | None = None
     extra: dict = field(default_factory=dict)
+    gpus: float = 0.0
 
 
 def fingerprint(paths: list[Path], root: Path) -> str:
@@ -95,7 +97,8 @@ def run_stage(cfg: Config, stage: Stage, splits: dict, scans: list[str], on_scan
         if on_scan:
             on_scan(result)
 
-    run_scans(stage.unit, [stage.job(s) for s in todo], cfg.jobs, done, cfg.executor, cfg.address, **serial_kwargs)
+    run_scans(stage.unit, [stage.job(s) for s in todo], cfg.jobs, done, cfg.executor, cfg.address, gpus=stage.gpus,
+              **serial_kwargs)
     stale += _unlisted(Path(cfg.out) / cfg.dataset, stage.tables, manifest.listed())
     removed = _remove(stale, manifest.listed())
     if removed and on_note:

@@ -1,0 +1,1 @@
+"""Frozen DINOv2 features (`sgprep features`): backbone, image preparation, the per-scan stage."""

@@ -1,0 +1,224 @@
+"""``sgprep features`` on a randomly initialised small DINOv2 (2 blocks of ViT-S/14 width), whose
+official-format state dict is saved and loaded back through the real weights path: key mapping,
+facet, token order, batch and dtype invariance, byte-identical reruns, crops."""
+
+from __future__ import annotations
+
+import hashlib
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("transformers")
+
+from dinov2_files import official_state, save_official  # noqa: E402
+from sgprep.config import load_config  # noqa: E402
+from sgprep.datasets import open_dataset  # noqa: E402
+from sgprep.errors import DataError  # noqa: E402
+from sgprep.features import extract  # noqa: E402
+from sgprep.features.backbone import Backbone, Spec, check_state, hf_config, to_transformers  # noqa: E402
+from sgprep.features.images import crop_inputs, frame_input, normalise, resize_bicubic, scale_box, \
+    to_patch_order  # noqa: E402
+from sgprep.products import project  # noqa: E402
+from sgprep.sample import write_rscan, write_scannet  # noqa: E402
+
+FAST = {"features.backbone": "vits14", "features.block": 1, "features.crop_size": 28, "features.device": "cpu"}
+
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory) -> Path:
+    return save_official(tmp_path_factory.mktemp("w") / "dinov2_vits14_pretrain.pth")
+
+
+def _spec(path: Path, block: int = 1, facet: str = "value") -> Spec:
+    return Spec("vits14", str(path), "test", block, facet, "cpu")
+
+
+@pytest.fixture(scope="module")
+def projected(tmp_path_factory) -> dict:
+    """Both datasets, 1 room × 1 scan × 3 frames, projected once."""
+    top, out = tmp_path_factory.mktemp("data"), {}
+    for name, writer in (("3rscan", write_rscan), ("scannet", write_scannet)):
+        writer(top / name, rooms=1, rescans=0, frames=3, seed=5, detail=2.0)
+        cfg = load_config(name, root=str(top / name), out=str(top / "out"))
+        project.run(cfg)
+        out[name] = cfg
+    return out
+
+
+def _run(cfg, weights: Path, out: Path, **sets):
+    """Run the stage into ``out``, a copy of the projected OUT (shards and manifest)."""
+    shutil.copytree(cfg.out, out)
+    cfg = load_config(cfg.dataset, root=str(cfg.root), out=str(out),
+                      **{**FAST, "features.weights": str(weights), **sets})
+    extract.run(cfg)
+    return cfg
+
+
+def _values(path: Path, column: str) -> np.ndarray:
+    """Every number of a list column of one shard, float32."""
+    col = pq.read_table(path).column(column).combine_chunks()
+    while hasattr(col, "flatten"):
+        col = col.flatten()
+    return np.asarray(col, np.float32)
+
+
+def _shards(out: Path, dataset: str) -> dict[str, str]:
+    return {p.relative_to(out).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+            for t in ("patch_tokens", "object_embeddings") for p in sorted((out / dataset / t).glob("*.parquet"))}
+
+
+# -- weights ----------------------------------------------------------------------------------------
+def test_official_names_map_onto_transformers():
+    from transformers import Dinov2Model
+
+    for swiglu, width in ((False, 384), (True, 1536)):
+        state = official_state(width=width, depth=1, swiglu=swiglu)
+        mapped = to_transformers(state, swiglu)
+        model = Dinov2Model(hf_config("vitg14" if swiglu else "vits14", 1))
+        missing, unexpected = model.load_state_dict(mapped, strict=False)
+        assert missing == [] and unexpected == []
+        qkv = state["blocks.0.attn.qkv.weight"]
+        assert torch.equal(model.encoder.layer[0].attention.v_proj.weight, qkv[2 * width:])
+        assert torch.equal(model.encoder.layer[0].attention.q_proj.weight, qkv[:width])
+        x = torch.randn(2, 5, width)
+        mlp = model.encoder.layer[0].mlp
+        if swiglu:  # DINOv2's SwiGLUFFN: x1, x2 = w12(x).chunk(2); w3(silu(x1) * x2)
+            x1, x2 = (x @ state["blocks.0.mlp.w12.weight"].T + state["blocks.0.mlp.w12.bias"]).chunk(2, -1)
+            ref = (torch.nn.functional.silu(x1) * x2) @ state["blocks.0.mlp.w3.weight"].T + state["blocks.0.mlp.w3.bias"]
+        else:
+            h = torch.nn.functional.gelu(x @ state["blocks.0.mlp.fc1.weight"].T + state["blocks.0.mlp.fc1.bias"])
+            ref = h @ state["blocks.0.mlp.fc2.weight"].T + state["blocks.0.mlp.fc2.bias"]
+        assert torch.allclose(mlp(x), ref, atol=1e-5)
+
+
+def test_hf_safetensors_names_load_the_same_model(weights, tmp_path):
+    from safetensors.torch import save_file
+
+    current = to_transformers(torch.load(weights, weights_only=True), False)
+    old = {k.replace("attention.q_proj", "attention.attention.query").replace("attention.k_proj", "attention.attention.key")
+           .replace("attention.v_proj", "attention.attention.value").replace("attention.o_proj", "attention.output.dense"): v
+           for k, v in current.items()}
+    save_file({"dinov2." + k: v.contiguous() for k, v in old.items()}, tmp_path / "model.safetensors")
+    x = np.random.default_rng(0).standard_normal((1, 3, 28, 42)).astype(np.float32)
+    assert np.array_equal(Backbone(_spec(weights))(x), Backbone(_spec(tmp_path / "model.safetensors"))(x))
+
+
+def test_wrong_backbone_names_the_backbone_the_file_holds(weights):
+    from transformers import Dinov2Model
+
+    expected = Dinov2Model(hf_config("vitb14", 2)).state_dict()
+    with pytest.raises(DataError, match="holds DINOv2 vits14 weights"):
+        check_state(weights, to_transformers(torch.load(weights, weights_only=True), False), expected, "vitb14")
+
+
+# -- the model --------------------------------------------------------------------------------------
+def test_value_facet_is_the_blocks_own_value_projection(weights):
+    state = torch.load(weights, weights_only=True)
+    x = np.random.default_rng(1).standard_normal((2, 3, 42, 28)).astype(np.float32)
+    model = Backbone(_spec(weights, block=1))
+    seen = []
+    model.model.encoder.layer[1].register_forward_pre_hook(lambda m, args: seen.append(args[0]))
+    value = model(x, l2_norm=False)
+    h = torch.nn.functional.layer_norm(seen[0], (384,), state["blocks.1.norm1.weight"], state["blocks.1.norm1.bias"], 1e-6)
+    w, b = state["blocks.1.attn.qkv.weight"], state["blocks.1.attn.qkv.bias"]
+    ref_v = (h @ w[768:].T + b[768:]).numpy()
+    assert np.allclose(value, ref_v, atol=1e-5)
+    key = Backbone(_spec(weights, block=1, facet="key"))(x, l2_norm=False)
+    assert not np.allclose(key, ref_v, atol=1e-2)  # control: another facet is not the value
+    assert np.allclose(key, (h @ w[384:768].T + b[384:768]).numpy(), atol=1e-5)
+
+
+def test_batch_size_does_not_change_tokens(weights):
+    x = np.random.default_rng(2).standard_normal((7, 3, 126, 224)).astype(np.float32)
+    model = Backbone(_spec(weights))
+    one = np.concatenate([model(x[i:i + 1]) for i in range(7)])
+    assert np.abs(model(x) - one).max() < 1e-5  # float32 sums in another order, nothing more
+
+
+@pytest.mark.parametrize("dataset,size,grid,turn", [("3rscan", (960, 540), (9, 16), True),
+                                                    ("3rscan", (960, 540), (9, 16), False),
+                                                    ("scannet", (1296, 968), (24, 32), False)])
+def test_token_order_is_patch_label_order(weights, dataset, size, grid, turn):
+    """A frame black except inside one patch: the token that changes most is that patch's."""
+    cfg = load_config(dataset).features
+    rows, cols = grid
+    w, h = size
+    model = Backbone(_spec(weights, block=0))
+    black = np.zeros((h, w, 3), np.uint8)
+    base = model(frame_input(black, cfg.resize, turn, cfg.mean, cfg.std)[None])[0, 1:]
+    for r, c in ((1, 2), (rows - 1, 0), (rows // 2, cols - 2)):
+        lit = black.copy()
+        lit[round(r * h / rows):round((r + 1) * h / rows), round(c * w / cols):round((c + 1) * w / cols)] = 255
+        tokens = model(frame_input(lit, cfg.resize, turn, cfg.mean, cfg.std)[None])[0, 1:]
+        change = np.linalg.norm(to_patch_order(tokens - base, rows, cols, turn), axis=1)
+        assert change.argmax() == r * cols + c
+        if turn:  # control: the model's own (upright) order is not the label order
+            assert np.linalg.norm(tokens - base, axis=1).argmax() != r * cols + c
+
+
+# -- the stage --------------------------------------------------------------------------------------
+def test_stage_tokens_are_the_model_on_the_frame_and_rerun_byte_identical(projected, weights, tmp_path):
+    cfg = _run(projected["3rscan"], weights, tmp_path / "a")
+    first = _shards(tmp_path / "a", "3rscan")
+    _run(projected["3rscan"], weights, tmp_path / "c")
+    assert _shards(tmp_path / "c", "3rscan") == first  # byte-identical rerun on CPU
+    _run(projected["3rscan"], weights, tmp_path / "b", **{"features.batch_size": 1})
+    for name in first:  # batch size 1: the same tokens, up to one float16 step (unit-norm values)
+        assert np.abs(_values(tmp_path / "a" / name, name.split("/")[1] == "patch_tokens" and "tokens" or "embeddings")
+                      - _values(tmp_path / "b" / name, name.split("/")[1] == "patch_tokens" and "tokens" or "embeddings")
+                      ).max() <= 4.9e-4
+    table = pq.read_table(next((tmp_path / "a" / "3rscan" / "patch_tokens").glob("*.parquet")))
+    scan = open_dataset("3rscan", cfg.root).scan(table.column("scan_id")[0].as_py())
+    frame = next(f for f in scan.frames() if f.index == table.column("frame_idx")[0].as_py())
+    f = cfg.features
+    ref = Backbone(_spec(weights))(frame_input(frame.color(), f.resize, True, f.mean, f.std)[None])[0, 1:]
+    stored = np.asarray(table.column("tokens")[0].values, np.float32).reshape(144, 384)
+    assert np.abs(stored - to_patch_order(ref, 9, 16, True)).max() <= 4.9e-4
+
+
+def test_float16_is_float32_within_half_precision(projected, weights, tmp_path):
+    _run(projected["scannet"], weights, tmp_path / "h")
+    _run(projected["scannet"], weights, tmp_path / "f", **{"features.dtype": "float32"})
+    for name in _shards(tmp_path / "h", "scannet"):
+        column = "tokens" if "patch_tokens" in name else "embeddings"
+        x, y = _values(tmp_path / "h" / name, column), _values(tmp_path / "f" / name, column)
+        # unit-norm tokens: |x| <= 1, so float16's relative 2^-11 is at most 4.9e-4 absolute
+        assert x.shape == y.shape and 0 < np.abs(x - y).max() <= 4.9e-4
+
+
+def test_crops_are_the_object_views_boxes(projected, weights, tmp_path):
+    cfg = _run(projected["3rscan"], weights, tmp_path / "o", **{"features.keep_levels": True})
+    views = pq.read_table(next((tmp_path / "o" / "3rscan" / "object_views").glob("*.parquet"))).to_pylist()
+    emb = {r["object_id"]: r for r in pq.read_table(next((tmp_path / "o" / "3rscan" / "object_embeddings")
+                                                         .glob("*.parquet"))).to_pylist()}
+    row = max(views, key=lambda r: (r["views"][0]["crops"][0] != r["views"][0]["crops"][1], len(r["views"])))
+    view = row["views"][0]
+    assert view["crops"][0] != view["crops"][1]
+    scan = open_dataset("3rscan", cfg.root).scan(row["scan_id"])
+    rgb = next(f for f in scan.frames() if f.index == view["frame_idx"]).color()
+    upright = np.ascontiguousarray(np.rot90(rgb, -1))
+    f = cfg.features
+    got = crop_inputs(rgb, view["crops"], (1.0, 1.0), True, f.crop_size, f.mean, f.std)
+    for level, (x0, y0, x1, y1) in enumerate(view["crops_upright"]):
+        ref = normalise(resize_bicubic(np.ascontiguousarray(upright[y0:y1, x0:x1]), f.crop_size, f.crop_size), f.mean, f.std)
+        assert np.array_equal(got[level], ref)
+    # control: the box shifted by one level is another crop
+    assert not np.array_equal(got[0], crop_inputs(rgb, view["crops"][1:2], (1.0, 1.0), True, f.crop_size, f.mean, f.std)[0])
+    cls = Backbone(_spec(weights))(got)[:, 0]
+    stored = emb[row["object_id"]]
+    assert stored["frame_idx"] == [v["frame_idx"] for v in row["views"]]
+    assert np.abs(np.asarray(stored["embeddings"][0], np.float32) - cls.mean(0)).max() <= 1e-3
+    assert np.abs(np.asarray(stored["levels"][0], np.float32) - cls.reshape(-1)).max() <= 1e-3
+
+
+def test_scaled_boxes_cover_the_same_region():
+    """ScanNet boxes are at project's 448×336: scaled to the 1296×968 colour, not used as they are."""
+    sx, sy = 1296 / 448, 968 / 336
+    box = scale_box((10, 20, 30, 41), sx, sy, 1296, 968)
+    assert box[0] <= 10 * sx < box[0] + 1 and box[3] - 1 < 41 * sy <= box[3]
+    assert scale_box((447, 335, 448, 336), sx, sy, 1296, 968)[2:] == (1296, 968)
