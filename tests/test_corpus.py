@@ -330,3 +330,41 @@ def test_bad_input(case: Case, samples: Path, tmp_path: Path):
             rows = pq.read_table(out / case.dataset / "correspondences").to_pylist()
             assert {r["object_id"]: r["change"] for r in rows}.items() >= case.change.items()
     assert _tree(tmp_path, out) == before, "files written or changed outside --out"
+
+
+# -- `sgprep features` weights: a run-level fault (docs/reliability.md), one line, exit 2 ------------
+def _pickled_list(path: Path) -> None:
+    import torch
+
+    torch.save([1, 2, 3], path)
+
+
+WEIGHT_CASES = {  # case → (fault applied to a good vits14 checkpoint, extra args, text stderr must hold)
+    **{kind: (fault, (), "dinov2_vits14_pretrain.pth") for kind, fault in F.FILE_FAULTS.items()},
+    "garbage": (lambda p: p.write_bytes(GARBAGE(b"")), (), "not a readable checkpoint"),
+    "not-a-state-dict": (_pickled_list, (), "holds no state dict"),
+    "wrong-backbone": (lambda p: None, ("--backbone", "vitb14"), "holds DINOv2 vits14 weights"),
+    "block-beyond-file": (lambda p: None, ("--set", "features.block=5"), "has 2 blocks"),
+    "none-found": (lambda p: None, ("--no-weights",), "hub/checkpoints/dinov2_vits14_pretrain.pth"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(WEIGHT_CASES))
+def test_bad_weights(case: str, samples: Path, tmp_path: Path):
+    pytest.importorskip("transformers")
+    from dinov2_files import save_official
+
+    fault, args, text = WEIGHT_CASES[case]
+    weights = save_official(tmp_path / "w" / "dinov2_vits14_pretrain.pth")
+    fault(weights)
+    given = () if "--no-weights" in args else ("--weights", weights)
+    env_cache = {"TORCH_HOME": str(tmp_path / "torch"), "HF_HUB_CACHE": str(tmp_path / "hf")}
+    result = subprocess.run([sys.executable, "-m", "sgprep", "features", "--dataset", "3rscan", "--root",
+                             str(samples / "3rscan"), "--out", str(tmp_path / "out"), "--backbone", "vits14",
+                             "--device", "cpu", *map(str, given), *(a for a in args if a != "--no-weights")],
+                            cwd=tmp_path, capture_output=True, text=True, timeout=300,
+                            env={**os.environ, **env_cache, "COLUMNS": "400", "NO_COLOR": "1"})
+    _no_traceback(result)
+    assert result.returncode == 2, result.stderr[-2000:]
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and text in lines[0], result.stderr

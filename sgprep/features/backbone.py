@@ -13,7 +13,6 @@ torch and transformers are imported only when a model is built (``pip install 's
 
 from __future__ import annotations
 
-import hashlib
 import math
 import os
 import re
@@ -147,6 +146,9 @@ def check_state(path: Path, state: dict, expected: dict, backbone: str) -> None:
         other = next((n for n, b in BACKBONES.items() if b[0] == width), f"a {width}-wide ViT")
         raise DataError(path, f"holds DINOv2 {other} weights ({width}-dim tokens, {found} blocks), not {backbone}",
                         f"pass --backbone {other}" if other in BACKBONES else f"pass {backbone} weights")
+    if 0 < found < _depth(expected):
+        raise DataError(path, f"has {found} blocks, block {_depth(expected) - 1} is asked for",
+                        "set --set features.block lower, or pass the full checkpoint")
     missing = [k for k in expected if k not in state and not k.endswith("mask_token")]
     if missing:
         raise DataError(path, f"is not a DINOv2 {backbone} checkpoint: it lacks {missing[0]} "
@@ -195,15 +197,6 @@ def find_weights(backbone: str, weights: Path | None) -> Path:
     raise DataError("--weights", f"not given, and no {backbone} checkpoint in {', '.join(map(str, looked))}",
                     f"download https://dl.fbaipublicfiles.com/dinov2/{hub}/{hub}_pretrain.pth (or `hf download "
                     f"{repo} model.safetensors`) and pass --weights PATH; sgprep never downloads")
-
-
-def file_sha256(path: Path) -> str:
-    """sha256 of a weights file: the settings hash depends on the weights, not on their name."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 24), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 # -- the model --------------------------------------------------------------------------------------
@@ -257,8 +250,6 @@ class Backbone:
             raise DataError("features.block", f"block {spec.block} is not in {spec.backbone}'s 0…"
                             f"{BACKBONES[spec.backbone][1] - 1}", "set --set features.block=N")
         depth = _depth(state)
-        if depth and depth <= spec.block:
-            raise DataError(path, f"has {depth} blocks, block {spec.block} is asked for", "set features.block lower")
         model = Dinov2Model(hf_config(spec.backbone, spec.block + 1))  # later blocks are never needed
         expected = model.state_dict()
         check_state(path, state, expected, spec.backbone)

@@ -21,7 +21,7 @@ from sgprep import __version__
 from sgprep.config import Config, FeaturesConfig
 from sgprep.datasets import open_dataset, select_scans
 from sgprep.errors import DataError
-from sgprep.features.backbone import (BACKBONES, Spec, default_block, file_sha256, find_weights, load_backbone,
+from sgprep.features.backbone import (BACKBONES, Spec, default_block, find_weights, load_backbone,
                                       resolve_device)
 from sgprep.features.images import crop_inputs, frame_input, to_patch_order, token_grid
 from sgprep.store.layout import read_scan
@@ -29,7 +29,7 @@ from sgprep.store.manifest import Manifest, settings_hash
 from sgprep.store.output import locked
 from sgprep.store.runner import ordered_map, scan_errors
 from sgprep.store.schemas import DINOV2_TABLES, feature_schemas
-from sgprep.store.shards import write_shard
+from sgprep.store.shards import sha256, write_shard
 from sgprep.store.stage import Stage, run_stage
 
 DECODERS = 2  # threads decoding and resizing frames ahead of the model
@@ -199,7 +199,7 @@ def spec_of(cfg: Config) -> Spec:
     weights = find_weights(f.backbone, f.weights)
     if not weights.is_file():
         raise DataError(weights, "is missing", "pass --weights an existing checkpoint (docs/features.md)")
-    return Spec(f.backbone, str(weights.resolve()), file_sha256(weights), default_block(f.backbone, f.block),
+    return Spec(f.backbone, str(weights.resolve()), sha256(weights), default_block(f.backbone, f.block),
                 f.facet, resolve_device(f.device))
 
 

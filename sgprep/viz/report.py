@@ -79,6 +79,10 @@ def _scan_page(out: Path, folder: Path, dataset: str, scan, entry: dict, cfg: di
     low = [f["frame_idx"] for f in frames if f["depth_agreement"] is not None and f["depth_agreement"] < threshold]
     facts = {"frames projected": report.get("projected"), "frames skipped": report.get("skipped"),
              "objects never visible": report.get("never_visible"), f"pose-QA agreement < {threshold}": low}
+    features = section.get("dinov2", {}).get("scans", {}).get(scan.scan_id)  # `sgprep features`
+    if features:
+        facts |= {"frames with tokens": features["report"]["frames"],
+                  "objects with embeddings": features["report"]["objects"]}
     rows = "".join(f"<tr><th>{html.escape(k)}</th><td>{html.escape(json.dumps(v))}</td></tr>" for k, v in facts.items())
     path = here / "index.html"
     path.write_text(_page(f"{dataset} scan {scan.scan_id}", f"<table>{rows}</table>{''.join(body)}"
