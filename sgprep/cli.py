@@ -559,3 +559,46 @@ def evaluate(dataset: str = DatasetOpt, out: Optional[Path] = OutOpt,
         report.parent.mkdir(parents=True, exist_ok=True)
         report.write_text(json.dumps(result, indent=1) + "\n")
         console.print(f"report {report}")
+
+
+def _baseline_table(report: dict, title: str) -> None:
+    """The paper's Table 1 layout: methods × (scenario, candidates) R@1/3/5, storage and time."""
+    table = Table(title=title)
+    for col in ("method", "scenario", "scenes", "queries", "R@1", "R@3", "R@5", "MB/scene", "ms/query"):
+        table.add_column(col)
+    for method, r in report["methods"].items():
+        for scenario, settings in r["retrieval"].items():
+            for name, row in settings.items():
+                table.add_row(method, scenario, f"{name} ({row['candidates']})", str(row["queries"]),
+                              *(f"{row[f'R@{k}']:.3f}" for k in (1, 3, 5)), f"{r['storage_mb_per_scene']:.3f}",
+                              f"{r['retrieval_ms_per_query']:.2f}")
+    console.print(table)
+
+
+@app.command()
+@_data_errors
+def baseline(methods: list[str] = typer.Argument(..., help="image-db and/or object-retrieval"),
+             dataset: str = DatasetOpt, out: Optional[Path] = OutOpt,
+             k: int = typer.Option(32, "--k", help="VLAD clusters (AnyLoc: 8, 16 or 32)"),
+             exclude_window: int = typer.Option(10, help="static image-db: frames within ± this many of the query "
+                                                "in its own scan never match it (itself included at 0)"),
+             vocabulary_split: str = typer.Option("train", help="split the VLAD vocabulary is fitted on (held-out "
+                                                  "splits are refused: leakage)"),
+             seed: int = typer.Option(0, help="seed of the candidate draws, as `sgprep evaluate --seed`"),
+             report: Optional[Path] = typer.Option(None, help="write the JSON report here"),
+             sets: Optional[list[str]] = SetOpt, config: Optional[Path] = ConfigOpt) -> None:
+    """The paper's Table 1 baselines from sgprep's frozen features, on evaluate's protocol
+    (docs/baselines.md): image-db (AnyLoc-style VLAD image database) and object-retrieval
+    (OpenMask3D-style nearest object per patch). Run `sgprep features` first."""
+    import json
+
+    from sgprep.baselines.run import BaselineSettings, run
+
+    cfg = load_config(dataset, config, parse_sets(sets), out=str(out) if out else None)
+    settings = BaselineSettings(k=k, exclude_window=exclude_window, vocabulary_split=vocabulary_split, seed=seed)
+    result = run(cfg.out, dataset, tuple(methods), settings)
+    _baseline_table(result, f"baselines ({dataset})")
+    if report:
+        report.parent.mkdir(parents=True, exist_ok=True)
+        report.write_text(json.dumps(result, indent=1) + "\n")
+        console.print(f"report {report}")

@@ -17,8 +17,8 @@ from sgprep.config import DATASETS
 PACKAGE = Path(__file__).resolve().parents[1] / "sgprep"
 
 #: Lowest first: a module may import its own unit and the units before it, never one after it.
-LAYERS = ("errors", "config", "io", "geometry", "datasets", "sample", "store", "products", "graphs", "features", "train", "viz",
-          "cli")
+LAYERS = ("errors", "config", "io", "geometry", "datasets", "sample", "store", "products", "graphs", "features", "train",
+          "baselines", "viz", "cli")
 #: The synthetic input generator is a tool of the CLI and the tests, never a dependency of a stage.
 ONLY_FOR_CLI = {"sample"}
 #: Dataset-specific modules: only the dataset layer (and the sample writers of those layouts) import them.

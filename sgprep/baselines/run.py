@@ -1,0 +1,173 @@
+"""`sgprep baseline`: load the frozen features of one dataset's OUT, build each baseline's map and
+rank the held-out frames on evaluate's protocol (docs/baselines.md). One report, evaluate's layout
+per method under ``methods``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from sgprep.baselines.protocol import Score, ranked
+from sgprep.baselines.vlad import fit_vocabulary, vlad
+from sgprep.errors import DataError
+from sgprep.train.benchmark import HELD_OUT, queries_of
+from sgprep.train.candidates import stable_seed
+from sgprep.train.index import ShardIndex
+from sgprep.train.retrieval import Query, normalized, retrieval
+
+METHODS = ("image-db", "object-retrieval")
+
+
+@dataclass(frozen=True)
+class BaselineSettings:
+    """``k``: VLAD clusters (AnyLoc: 8, 16 or 32); ``exclude_window``: in the static setting a query
+    never matches a frame of its own scan within ±window frame indices (itself included at 0);
+    ``vocabulary_split``: the split whose tokens fit the vocabulary (only ``train``: the held-out
+    scenes are what is evaluated); ``max_tokens``: tokens drawn (seeded) to fit it; ``seed``: the
+    candidate draws' seed, as ``sgprep evaluate --seed``."""
+
+    k: int = 32
+    exclude_window: int = 10
+    vocabulary_split: str = "train"
+    max_tokens: int = 100_000
+    seed: int = 0
+
+
+@dataclass
+class Features:
+    """Per scan (frame_idx (F,), tokens (F, P, D) float32) of ``patch_tokens``, the queries, the index."""
+
+    index: ShardIndex
+    tokens: dict[str, tuple[np.ndarray, np.ndarray]]
+    queries: list[Query]
+
+
+def load_tokens(index: ShardIndex, scan_id: str) -> tuple[np.ndarray, np.ndarray]:
+    """(F,) frame indices and (F, P, D) float32 tokens of one scan's ``patch_tokens`` shard."""
+    import json
+
+    table = index.read("patch_tokens", scan_id)
+    meta = json.loads(table.schema.metadata[b"sgprep"])
+    col = table.column("tokens").combine_chunks()
+    values = np.asarray(col.flatten(), np.float32)
+    return (np.asarray(table.column("frame_idx"), np.int64),
+            values.reshape(len(table), meta["rows"] * meta["cols"], meta["dims"]))
+
+
+def load_features(out: str | Path, dataset: str, scans: list[str] | None = None) -> Features:
+    """The tokens of every scan with a ``patch_tokens`` shard and the held-out frames as queries."""
+    out = Path(out)
+    index = ShardIndex(out, dataset)
+    scans = [s for s in (scans or index.scans) if index.rows("patch_tokens", s)] if (out / dataset / "patch_tokens").exists() else []
+    if not scans:
+        raise DataError(out / dataset / "patch_tokens", "is missing or empty", f"run `sgprep features --dataset {dataset}`")
+    tokens = {s: load_tokens(index, s) for s in scans}
+    flat = {(s, int(f)): t.reshape(-1) for s, (fi, ts) in tokens.items() for f, t in zip(fi, ts)}
+    return Features(index, tokens, queries_of(out, dataset, index, flat))
+
+
+def vocabulary(features: Features, s: BaselineSettings) -> np.ndarray:
+    """(K, D) VLAD centres from a seeded draw of the vocabulary split's tokens; a held-out split is refused."""
+    if s.vocabulary_split in HELD_OUT:
+        raise DataError(f"vocabulary split '{s.vocabulary_split}'", "is a held-out split: a vocabulary fitted on the "
+                        "scenes it ranks leaks them", "fit it on 'train' (the default)")
+    scans = [sc for sc in features.index.split_scans(s.vocabulary_split) if sc in features.tokens]
+    if not scans:
+        raise DataError(f"vocabulary split '{s.vocabulary_split}'", "has no scan with patch_tokens",
+                        f"run `sgprep features` on the {s.vocabulary_split} split too")
+    pool = np.concatenate([features.tokens[sc][1].reshape(-1, features.tokens[sc][1].shape[2]) for sc in scans])
+    rng = np.random.default_rng(stable_seed(s.seed, "vocabulary"))
+    pick = np.sort(rng.permutation(len(pool))[:s.max_tokens])
+    return fit_vocabulary(pool[pick], s.k, s.seed)
+
+
+def image_db(features: Features, s: BaselineSettings, database: dict[str, tuple[np.ndarray, np.ndarray]] | None = None
+             ) -> dict:
+    """AnyLoc-style: each scene is its frames' VLAD vectors; s(scene, query) = the best cosine
+    between the query's VLAD and a database frame's. ``database`` (scan → (frame_idx, (F, K·D)))
+    replaces the VLADs computed from the tokens (the shuffle control uses it)."""
+    centres = vocabulary(features, s)
+    held = {sc for split in HELD_OUT for sc in features.index.split_scans(split)}
+    if database is None:
+        database = {sc: (fi, vlad(t, centres)) for sc, (fi, t) in features.tokens.items() if sc in held}
+    start = time.perf_counter()
+    query_vlad = {(q.scan_id, q.frame_idx): vlad(q.patches[None], centres)[0] for q in features.queries}
+    embed_ms = 1000 * (time.perf_counter() - start) / max(1, len(query_vlad))
+
+    score = best_frame(database, query_vlad, s.exclude_window)
+    result = ranked(features.queries, sorted(database), score, *_protocol(features.index), s.seed)
+    storage = np.mean([v.size * 4 for _, v in database.values()]) / 1e6  # float32, as AnyLoc stores them
+    return _report(features.index, result, storage, embed_ms)
+
+
+def best_frame(database: dict[str, tuple[np.ndarray, np.ndarray]], queries: dict[tuple[str, int], np.ndarray],
+               exclude_window: int) -> Score:
+    """The image database's scene score: the best cosine between the query's unit vector
+    (``queries[(scan, frame)]``, (K·D,)) and a frame of the scene (``database[scan]`` = (F,) frame
+    indices, (F, K·D) unit vectors). In the query's own scan (the static target) frames within
+    ±``exclude_window`` of the query never match; a scene with no frame left scores −1."""
+
+    def score(q: Query, scene: str, scenario: str) -> float:
+        frames, vectors = database[scene]
+        if scene == q.scan_id:
+            vectors = vectors[np.abs(frames - q.frame_idx) > exclude_window]
+        return float((vectors @ queries[(q.scan_id, q.frame_idx)]).max()) if len(vectors) else -1.0
+
+    return score
+
+
+def load_objects(index: ShardIndex, scans: list[str]) -> dict[str, np.ndarray]:
+    """scan → (M, D) float32: each object's ``object_embeddings`` averaged over its top-K views
+    (OpenMask3D's per-object feature); scans without a shard are left out."""
+    out = {}
+    for sc in scans:
+        if not index.rows("object_embeddings", sc):
+            continue
+        rows = index.read("object_embeddings", sc, ["embeddings"]).column("embeddings").to_pylist()
+        out[sc] = np.array([np.mean(np.asarray(views, np.float32), axis=0) for views in rows], np.float32)
+    return out
+
+
+def object_retrieval(features: Features, s: BaselineSettings) -> dict:
+    """OpenMask3D-style: each scene is its objects' embeddings; each query patch takes its nearest
+    object by cosine and the scene score is evaluate's patch–node rule (paper eq. 4), through
+    :func:`sgprep.train.retrieval.retrieval` itself. No training."""
+    held = [sc for split in HELD_OUT for sc in features.index.split_scans(split)]
+    objects = load_objects(features.index, held)
+    if not objects:
+        raise DataError(features.index.out / features.index.dataset / "object_embeddings", "has no held-out scan",
+                        "run `sgprep features` on the val and test splits")
+    split_of, room_of, references = _protocol(features.index)
+    result = retrieval(features.queries, objects, split_of, room_of, references, s.seed)
+    storage = np.mean([e.size * 4 for e in objects.values()]) / 1e6
+    return _report(features.index, result, storage, 0.0)
+
+
+def _protocol(index: ShardIndex) -> tuple[dict, dict, set]:
+    """split_of, room_of and the reference scans, as ``evaluate_embeddings`` builds them."""
+    split_of = {sc: split for split in ("train", *HELD_OUT) for sc in index.splits[split]}
+    return split_of, index.room_of, {sc for sc in index.scans if index.room_of.get(sc) == sc}
+
+
+def _report(index: ShardIndex, result: dict, storage_mb: float, embed_ms: float) -> dict:
+    """evaluate's layout; datasets without reference scans are evaluated temporally only, as there."""
+    scenarios = ("static", "temporal") if index.has_reference else ("temporal",)
+    return {"retrieval": {k: v for k, v in result.items() if k in scenarios}, "unlabelled": result["unlabelled"],
+            "storage_mb_per_scene": float(storage_mb), "retrieval_ms_per_query": result["retrieval_ms_per_query"],
+            "embed_ms_per_query": embed_ms}
+
+
+def run(out: str | Path, dataset: str, methods: tuple[str, ...] = METHODS, s: BaselineSettings = BaselineSettings()
+        ) -> dict:
+    """The report of the chosen methods: ``{"methods": {name: evaluate's layout}, "settings": …}``."""
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        raise DataError("baseline", f"{unknown} is not a method", f"choose from {list(METHODS)}")
+    features = load_features(out, dataset)
+    build = {"image-db": image_db, "object-retrieval": object_retrieval}
+    return {"methods": {m: build[m](features, s) for m in methods}, "settings": s.__dict__.copy(),
+            "dataset": dataset}
