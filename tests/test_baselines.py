@@ -125,3 +125,77 @@ def test_non_finite_and_tied_scores_rank_pessimistically():
     assert pessimistic_rank(np.array([1.0, 1.0, 0.0])) == 1
     assert pessimistic_rank(np.array([np.nan, 0.0, 0.0])) == 2
     assert pessimistic_rank(np.array([1.0, np.nan, 0.0])) == 1
+
+
+# -- the pipeline: generated rooms, projected, random-init ViT features -------------------------------
+
+@pytest.fixture(scope="module")
+def featured(tmp_path_factory) -> Path:
+    """4 rooms × (1 + 1 rescan) × 2 frames, 3 rooms held out (val/test), with patch_tokens and
+    object_embeddings of a random 2-block ViT-S/14; returns OUT."""
+    pytest.importorskip("torch")
+    pytest.importorskip("transformers")
+    from dinov2_files import save_official
+    from sgprep.config import load_config
+    from sgprep.features import extract
+    from sgprep.products import project
+    from sgprep.sample import write_rscan
+
+    top = tmp_path_factory.mktemp("baselines")
+    write_rscan(top / "raw", rooms=4, rescans=1, frames=2, seed=5, detail=2.0, validation=3)
+    project.run(load_config("3rscan", root=str(top / "raw"), out=str(top / "out")))
+    weights = save_official(top / "w" / "dinov2_vits14_pretrain.pth")
+    extract.run(load_config("3rscan", root=str(top / "raw"), out=str(top / "out"), **{
+        "features.backbone": "vits14", "features.block": 1, "features.crop_size": 28, "features.device": "cpu",
+        "features.weights": str(weights)}))
+    return top / "out"
+
+
+def _small(**kw):
+    from sgprep.baselines.run import BaselineSettings
+
+    return BaselineSettings(**{"k": 4, **kw})
+
+
+def test_report_has_evaluates_layout_for_both_methods(featured, tmp_path):
+    from typer.testing import CliRunner
+
+    from sgprep.cli import app
+
+    path = tmp_path / "r.json"
+    res = CliRunner().invoke(app, ["baseline", "image-db", "object-retrieval", "--dataset", "3rscan", "--out",
+                                   str(featured), "--k", "4", "--report", str(path)])
+    assert res.exit_code == 0, res.output
+    report = json.loads(path.read_text())
+    for method in ("image-db", "object-retrieval"):
+        r = report["methods"][method]
+        assert set(r["retrieval"]) == {"static", "temporal"}
+        for rows in r["retrieval"].values():
+            for row in rows.values():
+                assert {"R@1", "R@3", "R@5", "chance_R@1", "queries", "candidates"} <= set(row)
+        assert r["storage_mb_per_scene"] > 0 and r["retrieval_ms_per_query"] > 0
+    # image-db stores K·D float32 numbers per frame, 2 frames per scene
+    dims = 384
+    assert report["methods"]["image-db"]["storage_mb_per_scene"] == pytest.approx(2 * 4 * dims * 4 / 1e6)
+
+
+@pytest.mark.parametrize("split", ["val", "test"])
+def test_a_vocabulary_of_held_out_scenes_is_refused(featured, split):
+    from sgprep.baselines.run import image_db, load_features
+    from sgprep.errors import DataError
+
+    with pytest.raises(DataError, match="leaks"):
+        image_db(load_features(featured, "3rscan"), _small(vocabulary_split=split))
+
+
+def test_constant_tokens_rank_pessimistically_to_zero(featured):
+    from sgprep.baselines.run import Features, image_db, load_features, object_retrieval
+
+    real = load_features(featured, "3rscan")
+    const = Features(real.index, {s: (f, np.ones_like(t)) for s, (f, t) in real.tokens.items()},
+                     [Query(q.scan_id, q.frame_idx, np.ones_like(q.patches), q.labels) for q in real.queries],
+                     {s: np.ones_like(e) for s, e in real.objects.items()})
+    for method in (image_db, object_retrieval):
+        r = method(const, _small())
+        rows = [row for scenario in r["retrieval"].values() for row in scenario.values()]
+        assert rows and all(row[f"R@{k}"] == 0.0 for row in rows for k in (1, 3, 5) if k < row["candidates"])

@@ -39,11 +39,13 @@ class BaselineSettings:
 
 @dataclass
 class Features:
-    """Per scan (frame_idx (F,), tokens (F, P, D) float32) of ``patch_tokens``, the queries, the index."""
+    """Per scan (frame_idx (F,), tokens (F, P, D) float32) of ``patch_tokens``, the queries, per
+    held-out scan its (M, D) object embeddings (:func:`load_objects`), the index."""
 
     index: ShardIndex
     tokens: dict[str, tuple[np.ndarray, np.ndarray]]
     queries: list[Query]
+    objects: dict[str, np.ndarray]
 
 
 def load_tokens(index: ShardIndex, scan_id: str) -> tuple[np.ndarray, np.ndarray]:
@@ -67,7 +69,8 @@ def load_features(out: str | Path, dataset: str, scans: list[str] | None = None)
         raise DataError(out / dataset / "patch_tokens", "is missing or empty", f"run `sgprep features --dataset {dataset}`")
     tokens = {s: load_tokens(index, s) for s in scans}
     flat = {(s, int(f)): t.reshape(-1) for s, (fi, ts) in tokens.items() for f, t in zip(fi, ts)}
-    return Features(index, tokens, queries_of(out, dataset, index, flat))
+    held = [sc for split in HELD_OUT for sc in index.split_scans(split)]
+    return Features(index, tokens, queries_of(out, dataset, index, flat), load_objects(index, held))
 
 
 def vocabulary(features: Features, s: BaselineSettings) -> np.ndarray:
@@ -136,8 +139,7 @@ def object_retrieval(features: Features, s: BaselineSettings) -> dict:
     """OpenMask3D-style: each scene is its objects' embeddings; each query patch takes its nearest
     object by cosine and the scene score is evaluate's patch–node rule (paper eq. 4), through
     :func:`sgprep.train.retrieval.retrieval` itself. No training."""
-    held = [sc for split in HELD_OUT for sc in features.index.split_scans(split)]
-    objects = load_objects(features.index, held)
+    objects = features.objects
     if not objects:
         raise DataError(features.index.out / features.index.dataset / "object_embeddings", "has no held-out scan",
                         "run `sgprep features` on the val and test splits")
