@@ -39,6 +39,35 @@ def kmeans_side_by_side(n: int, dims: int, k: int = 32, seed: int = 0) -> None:
     print(f"  sklearn / faiss  {t_sk / t_faiss:7.2f}×")
 
 
+def real_size_scoring(scenes: int = 10, frames: int = 243, objects: int = 40, k: int = 32, dims: int = 1536) -> None:
+    """ms to score one query against N = ``scenes`` candidates at ViT-g/14 size: image-db over
+    ``frames`` K·D float32 VLADs per scene, object retrieval of 9×16 patches over ``objects`` per scene
+    (random unit vectors: the time does not depend on the values)."""
+    from sgprep.baselines.run import best_frame
+    from sgprep.train.retrieval import Query, normalized, scene_score
+
+    rng = np.random.default_rng(0)
+    db = {f"s{i}": (np.arange(frames), normalized(rng.standard_normal((frames, k * dims), np.float32)))
+          for i in range(scenes)}
+    q = Query("s0", 0, normalized(rng.standard_normal((144, dims), np.float32)), np.ones(144, int))
+    score = best_frame(db, {("s0", 0): db["s0"][1][0]}, 10)
+    nodes = {c: normalized(rng.standard_normal((objects, dims), np.float32)) for c in db}
+
+    def best_of(run, repeats=5):  # the least of several runs: the machine is shared
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            run()
+            times.append(time.perf_counter() - start)
+        return min(times)
+
+    t_img = best_of(lambda: [score(q, c, "static") for c in db])
+    t_obj = best_of(lambda: [scene_score(q.patches, nodes[c]) for c in nodes])
+    print(f"real size, one query against {scenes} scenes ({frames} frames, {objects} objects each, D = {dims}, K = {k}):")
+    print(f"  image-db          {1000 * t_img:8.1f} ms   ({frames * k * dims * 4 / 1e6:.1f} MB per scene)")
+    print(f"  object-retrieval  {1000 * t_obj:8.1f} ms   ({objects * dims * 4 / 1e6:.3f} MB per scene)")
+
+
 def baselines_on(out: str, dataset: str, k: int) -> None:
     from sgprep.baselines.run import BaselineSettings, image_db, load_features, object_retrieval
 
@@ -68,6 +97,7 @@ def main() -> None:
     p.add_argument("--dataset", default="3rscan")
     a = p.parse_args()
     kmeans_side_by_side(a.tokens, a.dims, a.k)
+    real_size_scoring(k=a.k)
     if a.out:
         baselines_on(a.out, a.dataset, a.k)
 

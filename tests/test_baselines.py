@@ -199,3 +199,32 @@ def test_constant_tokens_rank_pessimistically_to_zero(featured):
         r = method(const, _small())
         rows = [row for scenario in r["retrieval"].values() for row in scenario.values()]
         assert rows and all(row[f"R@{k}"] == 0.0 for row in rows for k in (1, 3, 5) if k < row["candidates"])
+
+
+@pytest.mark.parametrize("args, text", [
+    (["image-db", "--vocabulary-split", "val"], "leaks"),                 # leakage
+    (["image-db", "--k", "100000"], "training tokens"),                   # a vocabulary larger than its data
+    (["nearest-neighbour"], "is not a method"),                           # a method sgprep does not have
+])
+def test_bad_runs_end_in_one_line_and_exit_2(featured, args, text):
+    from typer.testing import CliRunner
+
+    from sgprep.cli import app
+
+    res = CliRunner().invoke(app, ["baseline", *args, "--dataset", "3rscan", "--out", str(featured)])
+    assert res.exit_code == 2 and text in res.output and "Traceback" not in res.output
+    assert len(res.output.strip().splitlines()) <= 2
+
+
+def test_features_missing_is_one_line(featured, tmp_path):
+    import shutil
+
+    from typer.testing import CliRunner
+
+    from sgprep.cli import app
+
+    out = tmp_path / "out"
+    shutil.copytree(featured, out)
+    shutil.rmtree(out / "3rscan" / "patch_tokens")
+    res = CliRunner().invoke(app, ["baseline", "image-db", "--dataset", "3rscan", "--out", str(out)])
+    assert res.exit_code == 2 and "sgprep features" in res.output
