@@ -60,13 +60,16 @@ def load_tokens(index: ShardIndex, scan_id: str) -> tuple[np.ndarray, np.ndarray
             values.reshape(len(table), meta["rows"] * meta["cols"], meta["dims"]))
 
 
-def load_features(out: str | Path, dataset: str, scans: list[str] | None = None) -> Features:
-    """The tokens of every scan with a ``patch_tokens`` shard and the held-out frames as queries."""
+def load_features(out: str | Path, dataset: str) -> Features:
+    """The tokens of every scan with a ``patch_tokens`` shard, the held-out frames as queries and the
+    held-out scans' object embeddings."""
     out = Path(out)
     index = ShardIndex(out, dataset)
-    scans = [s for s in (scans or index.scans) if index.rows("patch_tokens", s)] if (out / dataset / "patch_tokens").exists() else []
+    folder = out / dataset / "patch_tokens"  # the manifest may still list shards of a removed folder
+    scans = [s for s in index.scans if index.rows("patch_tokens", s)] if folder.is_dir() else []
     if not scans:
-        raise DataError(out / dataset / "patch_tokens", "is missing or empty", f"run `sgprep features --dataset {dataset}`")
+        raise DataError(folder, "is missing or empty",
+                        f"run `sgprep features --dataset {dataset}`")
     tokens = {s: load_tokens(index, s) for s in scans}
     flat = {(s, int(f)): t.reshape(-1) for s, (fi, ts) in tokens.items() for f, t in zip(fi, ts)}
     held = [sc for split in HELD_OUT for sc in index.split_scans(split)]
