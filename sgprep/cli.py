@@ -334,6 +334,33 @@ def graphs(dataset: Optional[str] = AnyDatasetOpt,
     raise typer.Exit(code)
 
 
+@app.command()
+@_data_errors
+def features(dataset: str = DatasetOpt, root: Optional[Path] = RootOpt, out: Optional[Path] = OutOpt,
+             weights: Optional[Path] = typer.Option(None, help="DINOv2 checkpoint: official .pth or timm/HF "
+                                                    ".safetensors (default: the torch-hub / HF cache; never downloaded)"),
+             backbone: Optional[str] = _cfg_opt("features.backbone", "--backbone", help="DINOv2 size"),
+             device: Optional[str] = _cfg_opt("features.device", "--device", help="where the model runs"),
+             dtype: Optional[str] = _cfg_opt("features.dtype", "--dtype", help="storage type of the tokens"),
+             split: Optional[str] = SplitOpt, split_scheme: Optional[str] = SchemeOpt,
+             jobs: Optional[int] = JobsOpt, executor: Optional[str] = ExecutorOpt, address: Optional[str] = AddressOpt,
+             force: bool = ForceOpt, sets: Optional[list[str]] = SetOpt, config: Optional[Path] = ConfigOpt) -> None:
+    """Frozen DINOv2 features of every projected scan (docs/features.md): patch tokens per frame in
+    patch-label order, and top-K multi-level object embeddings. Resumes and exits like ``project``."""
+    from sgprep.features.extract import run
+
+    cfg = _config(dataset, config, sets, root=str(root) if root else None, **{
+        "out": str(out) if out else None, "split": split, "split_scheme": split_scheme, "jobs": jobs,
+        "executor": executor, "address": address, "features.weights": str(weights) if weights else None,
+        "features.backbone": backbone, "features.device": device, "features.dtype": dtype})
+    manifest, results, failed = _run_stage(f"features ({dataset})", run, cfg=cfg, force=force)
+    frames = sum(r["report"]["frames"] for r in results)
+    objects = sum(r["report"]["objects"] for r in results)
+    console.print(f"{dataset}: {len(results) - len(failed)} scans, {frames} frames with tokens, {objects} objects "
+                  f"with embeddings, {len(failed)} scans failed → {cfg.out / cfg.dataset}; manifest {manifest}")
+    raise typer.Exit(1 if failed else 0)
+
+
 def _datasets(dataset: str | None, out: Path | None, config: Path | None, sets) -> list[str]:
     """``[dataset]`` when given, else every dataset ``project`` wrote into OUT, else ``["3rscan"]``."""
     if dataset is not None:
@@ -616,6 +643,49 @@ def evaluate(dataset: str = DatasetOpt, out: Optional[Path] = OutOpt,
     options = Options(seed, temporal, map_images, partial, (str(patches), str(nodes)))
     result = evaluate_embeddings(cfg.out, dataset, read_patch_embeddings(patches), read_node_embeddings(nodes), options)
     _retrieval_table(result, f"room retrieval ({dataset})")
+    if report:
+        report.parent.mkdir(parents=True, exist_ok=True)
+        report.write_text(json.dumps(result, indent=1) + "\n")
+        console.print(f"report {report}")
+
+
+def _baseline_table(report: dict, title: str) -> None:
+    """The paper's Table 1 layout: methods × (scenario, candidates) R@1/3/5, storage and time."""
+    table = Table(title=title)
+    for col in ("method", "scenario", "scenes", "queries", "R@1", "R@3", "R@5", "MB/scene", "ms/query"):
+        table.add_column(col)
+    for method, r in report["methods"].items():
+        for scenario, settings in r["retrieval"].items():
+            for name, row in settings.items():
+                table.add_row(method, scenario, f"{name} ({row['candidates']})", str(row["queries"]),
+                              *(f"{row[f'R@{k}']:.3f}" for k in (1, 3, 5)), f"{r['storage_mb_per_scene']:.3f}",
+                              f"{r['retrieval_ms_per_query']:.2f}")
+    console.print(table)
+
+
+@app.command()
+@_data_errors
+def baseline(methods: list[str] = typer.Argument(..., help="image-db and/or object-retrieval"),
+             dataset: str = DatasetOpt, out: Optional[Path] = OutOpt,
+             k: int = typer.Option(32, "--k", help="VLAD clusters (AnyLoc: 8, 16 or 32)"),
+             exclude_window: int = typer.Option(10, help="static image-db: frames within ± this many of the query "
+                                                "in its own scan never match it (itself included at 0)"),
+             vocabulary_split: str = typer.Option("train", help="split the VLAD vocabulary is fitted on (held-out "
+                                                  "splits are refused: leakage)"),
+             seed: int = typer.Option(0, help="seed of the candidate draws, as `sgprep evaluate --seed`"),
+             report: Optional[Path] = typer.Option(None, help="write the JSON report here"),
+             sets: Optional[list[str]] = SetOpt, config: Optional[Path] = ConfigOpt) -> None:
+    """The paper's Table 1 baselines from sgprep's frozen features, on evaluate's protocol
+    (docs/baselines.md): image-db (AnyLoc-style VLAD image database) and object-retrieval
+    (OpenMask3D-style nearest object per patch). Run `sgprep features` first."""
+    import json
+
+    from sgprep.baselines.run import BaselineSettings, run
+
+    cfg = load_config(dataset, config, parse_sets(sets), out=str(out) if out else None)
+    settings = BaselineSettings(k=k, exclude_window=exclude_window, vocabulary_split=vocabulary_split, seed=seed)
+    result = run(cfg.out, dataset, tuple(methods), settings)
+    _baseline_table(result, f"baselines ({dataset})")
     if report:
         report.parent.mkdir(parents=True, exist_ok=True)
         report.write_text(json.dumps(result, indent=1) + "\n")

@@ -149,7 +149,8 @@ def _scan_page(out: Path, folder: Path, dataset: str, scan, entry: dict, cfg: di
     role, others = _role(scan)
     strip = _strip(out, dataset, scan, here, [f["frame_idx"] for f in frames], p["patch_grid"])
     seen = seen_objects(out, dataset, scan)
-    body = [_facts(report, frames, low, threshold, role, others, pages), strip, _objects_table(out, dataset, scan, seen)]
+    body = [_facts(report, frames, low, threshold, role, others, pages), _features(section, scan.scan_id), strip,
+            _objects_table(out, dataset, scan, seen)]
     body.append(_figures(here, _pictures(out, dataset, scan, frames, p, section, threshold, seen)))
     path = here / "index.html"
     path.write_text(_page(f"{dataset} scan {scan.scan_id}", "".join(body), _nav(scan.scan_id, pages)))
@@ -162,6 +163,15 @@ def _scan_page(out: Path, folder: Path, dataset: str, scan, entry: dict, cfg: di
              _cell(len(scan.objects())), _cell("; ".join(warnings), bad=True), _cell(len(low), bad=bool(low)),
              f"<td><a href='{link}'><img src='{dataset}/{scan.scan_id}/strip-0.jpg' height='48' alt='frame'></a></td>"]
     return f"<tr>{''.join(cells)}</tr>"
+
+
+def _features(section: dict, scan_id: str) -> str:
+    """What `sgprep features` wrote for the scan, as a sentence (nothing before it ran)."""
+    entry = section.get("dinov2", {}).get("scans", {}).get(scan_id)
+    if not entry:
+        return ""
+    return (f"<p>DINOv2 features: {entry['report']['frames']} frames with patch tokens, "
+            f"{entry['report']['objects']} objects with embeddings.</p>")
 
 
 def _nav(scan_id: str, pages: list[str]) -> str:

@@ -1,0 +1,230 @@
+"""``sgprep baseline``: AnyLoc-style VLAD image database and OpenMask3D-style object retrieval on
+evaluate's protocol, with the controls that must fail (leakage refused, shuffled database → chance,
+no exclusion window → static 1.0, constant tokens → 0). Protocol tests on synthetic vectors; the
+pipeline tests on a small generated 3RScan set with a random-init 2-block ViT-S/14."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sgprep.baselines.protocol import pessimistic_rank, ranked
+from sgprep.baselines.run import best_frame
+from sgprep.baselines.vlad import fit_vocabulary, vlad
+from sgprep.train.retrieval import Query, normalized, retrieval, scene_score
+
+
+# -- VLAD ---------------------------------------------------------------------------------------------
+
+def _vlad_by_loop(tokens: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """AnyLoc's ``VLAD.generate`` (hard mode) written token by token."""
+    k, d = centres.shape
+    out = np.zeros((k, d))
+    for t in tokens:
+        t = t / np.linalg.norm(t)
+        c = int(np.argmax(centres @ t))
+        out[c] += t - centres[c]
+    for c in range(k):
+        if np.linalg.norm(out[c]) > 0:
+            out[c] /= np.linalg.norm(out[c])
+    out = out.reshape(-1)
+    return out / np.linalg.norm(out)
+
+
+def test_vlad_is_anylocs_definition():
+    rng = np.random.default_rng(0)
+    centres = fit_vocabulary(rng.normal(size=(600, 8)), k=4, seed=1)
+    assert np.allclose(np.linalg.norm(centres, axis=1), 1, atol=1e-5)
+    tokens = rng.normal(size=(3, 20, 8))
+    got = vlad(tokens, centres)
+    assert got.shape == (3, 32)
+    for f in range(3):
+        assert np.allclose(got[f], _vlad_by_loop(tokens[f], centres), atol=1e-5)
+    blocks = np.linalg.norm(got.reshape(3, 4, 8), axis=2)  # intra-normalised: each used cluster 1/sqrt(used)
+    assert np.allclose(blocks[blocks > 0] ** 2 * (blocks > 0).sum(1, keepdims=True).repeat(4, 1)[blocks > 0], 1,
+                       atol=1e-5)
+
+
+def test_vocabulary_is_seeded_and_refuses_too_few_tokens():
+    from sgprep.errors import DataError
+
+    x = np.random.default_rng(1).normal(size=(300, 6))
+    assert np.array_equal(fit_vocabulary(x, 5, seed=3), fit_vocabulary(x, 5, seed=3))
+    with pytest.raises(DataError, match="training tokens"):
+        fit_vocabulary(x[:4], 5)
+
+
+# -- protocol on synthetic rooms --------------------------------------------------------------------------
+
+def _rooms(n_rooms=30, frames=5, dims=16, seed=0, step=0.25):
+    """3RScan-like: each room a reference and a rescan, frames near the room's own direction along a
+    smooth path (neighbouring frames alike), all in the test split."""
+    rng = np.random.default_rng(seed)
+    database, room_of, queries = {}, {}, []
+    for r in range(n_rooms):
+        centre = rng.normal(size=dims)
+        for scan in (f"ref{r}", f"re{r}"):
+            room_of[scan] = f"ref{r}"
+            path = np.cumsum(rng.normal(scale=step, size=(frames, dims)), axis=0)
+            database[scan] = (np.arange(frames), normalized(centre + path))
+            queries += [Query(scan, f, np.zeros((1, 1)), np.ones(1, int)) for f in range(frames)]
+    split_of = {s: "test" for s in room_of}
+    return database, queries, split_of, room_of, {f"ref{r}" for r in range(n_rooms)}
+
+
+def _image_db(database, queries, split_of, room_of, refs, window):
+    vectors = {(q.scan_id, q.frame_idx): database[q.scan_id][1][q.frame_idx] for q in queries}
+    return ranked(queries, sorted(database), best_frame(database, vectors, window), split_of, room_of, refs)
+
+
+def test_same_candidates_and_ranks_as_evaluate():
+    """A patch–node score through ``ranked`` gives exactly ``retrieval``'s numbers: same draws, seeds, rule."""
+    rng = np.random.default_rng(2)
+    _, _, split_of, room_of, refs = _rooms(n_rooms=14)
+    nodes = {s: rng.normal(size=(4, 8)) for s in room_of}
+    queries = [Query(s, f, rng.normal(size=(6, 8)), np.array([0, 1, 1, 0, 2, 1])) for s in room_of for f in range(2)]
+    queries.append(Query("ref0", 9, rng.normal(size=(6, 8)), np.zeros(6, int)))  # unlabelled
+    unit = {s: normalized(e) for s, e in nodes.items()}
+    ours = ranked(queries, sorted(nodes), lambda q, c, _: scene_score(normalized(q.patches), unit[c]),
+                  split_of, room_of, refs, seed=7)
+    theirs = retrieval(queries, nodes, split_of, room_of, refs, seed=7)
+    for key in ("static", "temporal", "unlabelled"):
+        assert ours[key] == theirs[key]
+    assert set(ours["static"]) == {"N10", "all"}
+
+
+def test_image_db_finds_the_room_and_shuffled_frames_give_chance():
+    database, queries, split_of, room_of, refs = _rooms()
+    true = _image_db(database, queries, split_of, room_of, refs, window=1)
+    assert true["temporal"]["N10"]["R@1"] > 0.9
+    rng = np.random.default_rng(5)  # control: every frame moved to a random scene, its scan's size kept
+    scans = sorted(database)
+    pool = np.concatenate([database[s][1] for s in scans])[rng.permutation(len(scans) * 5)]
+    shuffled = {s: (database[s][0], pool[i * 5:(i + 1) * 5]) for i, s in enumerate(scans)}
+    vectors = {(q.scan_id, q.frame_idx): database[q.scan_id][1][q.frame_idx] for q in queries}
+    bad = ranked(queries, scans, best_frame(shuffled, vectors, 1), split_of, room_of, refs)
+    row = bad["temporal"]["N10"]
+    assert abs(row["R@1"] - row["chance_R@1"]) < 4 * np.sqrt(0.1 * 0.9 / row["queries"]) + 0.02
+
+
+def test_static_without_exclusion_is_trivially_one():
+    """Rooms hard to tell apart from afar (a long walk through each): with the window at 0 (only the
+    query itself excluded) its neighbours still match it, and static R@1 is 1.0 — why the window
+    exists; window −1 (itself allowed) is 1.0 by construction; a wide window leaves the real task."""
+    database, queries, split_of, room_of, refs = _rooms(frames=12, step=1.0)
+    recall = {w: _image_db(database, queries, split_of, room_of, refs, window=w)["static"]["N10"]["R@1"]
+              for w in (-1, 0, 6)}
+    assert recall[-1] == 1.0 and recall[0] == 1.0
+    assert recall[6] < 0.8
+
+
+def test_non_finite_and_tied_scores_rank_pessimistically():
+    assert pessimistic_rank(np.array([1.0, 1.0, 0.0])) == 1
+    assert pessimistic_rank(np.array([np.nan, 0.0, 0.0])) == 2
+    assert pessimistic_rank(np.array([1.0, np.nan, 0.0])) == 1
+
+
+# -- the pipeline: generated rooms, projected, random-init ViT features -------------------------------
+
+@pytest.fixture(scope="module")
+def featured(tmp_path_factory) -> Path:
+    """4 rooms × (1 + 1 rescan) × 2 frames, 3 rooms held out (val/test), with patch_tokens and
+    object_embeddings of a random 2-block ViT-S/14; returns OUT."""
+    pytest.importorskip("torch")
+    pytest.importorskip("transformers")
+    from dinov2_files import save_official
+    from sgprep.config import load_config
+    from sgprep.features import extract
+    from sgprep.products import project
+    from sgprep.sample import write_rscan
+
+    top = tmp_path_factory.mktemp("baselines")
+    write_rscan(top / "raw", rooms=4, rescans=1, frames=2, seed=5, detail=2.0, validation=3)
+    project.run(load_config("3rscan", root=str(top / "raw"), out=str(top / "out")))
+    weights = save_official(top / "w" / "dinov2_vits14_pretrain.pth")
+    extract.run(load_config("3rscan", root=str(top / "raw"), out=str(top / "out"), **{
+        "features.backbone": "vits14", "features.block": 1, "features.crop_size": 28, "features.device": "cpu",
+        "features.weights": str(weights)}))
+    return top / "out"
+
+
+def _small(**kw):
+    from sgprep.baselines.run import BaselineSettings
+
+    return BaselineSettings(**{"k": 4, **kw})
+
+
+def test_report_has_evaluates_layout_for_both_methods(featured, tmp_path):
+    from typer.testing import CliRunner
+
+    from sgprep.cli import app
+
+    path = tmp_path / "r.json"
+    res = CliRunner().invoke(app, ["baseline", "image-db", "object-retrieval", "--dataset", "3rscan", "--out",
+                                   str(featured), "--k", "4", "--report", str(path)])
+    assert res.exit_code == 0, res.output
+    report = json.loads(path.read_text())
+    for method in ("image-db", "object-retrieval"):
+        r = report["methods"][method]
+        assert set(r["retrieval"]) == {"static", "temporal"}
+        for rows in r["retrieval"].values():
+            for row in rows.values():
+                assert {"R@1", "R@3", "R@5", "chance_R@1", "queries", "candidates"} <= set(row)
+        assert r["storage_mb_per_scene"] > 0 and r["retrieval_ms_per_query"] > 0
+    # image-db stores K·D float32 numbers per frame, 2 frames per scene
+    dims = 384
+    assert report["methods"]["image-db"]["storage_mb_per_scene"] == pytest.approx(2 * 4 * dims * 4 / 1e6)
+
+
+@pytest.mark.parametrize("split", ["val", "test"])
+def test_a_vocabulary_of_held_out_scenes_is_refused(featured, split):
+    from sgprep.baselines.run import image_db, load_features
+    from sgprep.errors import DataError
+
+    with pytest.raises(DataError, match="leaks"):
+        image_db(load_features(featured, "3rscan"), _small(vocabulary_split=split))
+
+
+def test_constant_tokens_rank_pessimistically_to_zero(featured):
+    from sgprep.baselines.run import Features, image_db, load_features, object_retrieval
+
+    real = load_features(featured, "3rscan")
+    const = Features(real.index, {s: (f, np.ones_like(t)) for s, (f, t) in real.tokens.items()},
+                     [Query(q.scan_id, q.frame_idx, np.ones_like(q.patches), q.labels) for q in real.queries],
+                     {s: np.ones_like(e) for s, e in real.objects.items()})
+    for method in (image_db, object_retrieval):
+        r = method(const, _small())
+        rows = [row for scenario in r["retrieval"].values() for row in scenario.values()]
+        assert rows and all(row[f"R@{k}"] == 0.0 for row in rows for k in (1, 3, 5) if k < row["candidates"])
+
+
+@pytest.mark.parametrize("args, text", [
+    (["image-db", "--vocabulary-split", "val"], "leaks"),                 # leakage
+    (["image-db", "--k", "100000"], "training tokens"),                   # a vocabulary larger than its data
+    (["nearest-neighbour"], "is not a method"),                           # a method sgprep does not have
+])
+def test_bad_runs_end_in_one_line_and_exit_2(featured, args, text):
+    from typer.testing import CliRunner
+
+    from sgprep.cli import app
+
+    res = CliRunner().invoke(app, ["baseline", *args, "--dataset", "3rscan", "--out", str(featured)])
+    assert res.exit_code == 2 and text in res.output and "Traceback" not in res.output
+    assert len(res.output.strip().splitlines()) <= 2
+
+
+def test_features_missing_is_one_line(featured, tmp_path):
+    import shutil
+
+    from typer.testing import CliRunner
+
+    from sgprep.cli import app
+
+    out = tmp_path / "out"
+    shutil.copytree(featured, out)
+    shutil.rmtree(out / "3rscan" / "patch_tokens")
+    res = CliRunner().invoke(app, ["baseline", "image-db", "--dataset", "3rscan", "--out", str(out)])
+    assert res.exit_code == 2 and "sgprep features" in res.output
