@@ -7,6 +7,8 @@ Every function edits a dataset root in place. Files are addressed by their role 
 from __future__ import annotations
 
 import json
+import os
+import struct
 import zipfile
 from pathlib import Path
 
@@ -52,14 +54,58 @@ def rscan_file(root: Path, name: str, scan: int = 0) -> Path:
 
 
 def edit_zip(path: Path, name: str, edit) -> None:
-    """Rebuild a zip with member ``name`` replaced by ``edit(bytes) -> bytes``, or dropped for None."""
+    """Rebuild a zip with member ``name`` replaced by ``edit(bytes) -> bytes``, or dropped for None
+    (each member keeps its compression)."""
     with zipfile.ZipFile(path) as zf:
-        members = [(n, zf.read(n)) for n in zf.namelist()]
+        members = [(i.filename, i.compress_type, zf.read(i)) for i in zf.infolist()]
     with zipfile.ZipFile(path, "w") as zf:
-        for member, data in members:
+        for member, method, data in members:
             new = edit(data) if member == name else data
             if new is not None:
-                zf.writestr(member, new)
+                zf.writestr(member, new, compress_type=method)
+
+
+def add_zip_member(path: Path, name: str, data: bytes) -> None:
+    """Append member ``name`` to a zip (a stray file, or a second member of the same name)."""
+    with zipfile.ZipFile(path, "a", compression=zipfile.ZIP_DEFLATED) as zf:
+        zf.writestr(name, data)
+
+
+def set_zip_method(path: Path, name: str, method: int) -> None:
+    """Mark member ``name`` as stored with compression ``method`` (e.g. 9, deflate64, which Python's
+    zipfile cannot decompress), in its local header and its central-directory entry."""
+    with zipfile.ZipFile(path) as zf:
+        member, directory = zf.getinfo(name), zf.start_dir
+    data = bytearray(path.read_bytes())
+    data[member.header_offset + 8:member.header_offset + 10] = method.to_bytes(2, "little")
+    pos = data.find(b"PK\x01\x02", directory)
+    while pos >= 0:
+        n = int.from_bytes(data[pos + 28:pos + 30], "little")
+        if data[pos + 46:pos + 46 + n] == name.encode():
+            data[pos + 10:pos + 12] = method.to_bytes(2, "little")
+        pos = data.find(b"PK\x01\x02", pos + 46)
+    path.write_bytes(bytes(data))
+
+
+def bomb(data: bytes, size: int = 16 << 20) -> bytes:
+    """A JPEG with its header intact and ``size`` bytes of zeros before its end marker: a member that
+    inflates far beyond what its header's width × height × channels can hold."""
+    return data[:-2] + bytes(size) + b"\xff\xd9"
+
+
+def unzip_sequence(root: Path, scan: int = 0) -> Path:
+    """Replace a scan's sequence.zip by the unzipped sequence/ folder; returns the folder."""
+    zipped = rscan_file(root, "sequence.zip", scan)
+    with zipfile.ZipFile(zipped) as zf:
+        zf.extractall(zipped.parent / "sequence")
+    zipped.unlink()
+    return zipped.parent / "sequence"
+
+
+def fifo(path: Path) -> None:
+    """Put a FIFO (a named pipe nobody writes to: reading it blocks forever) in place of ``path``."""
+    path.unlink()
+    os.mkfifo(path)
 
 
 def edit_frame(root: Path, frame: int, kind: str, edit, scan: int = 0) -> None:
@@ -138,4 +184,17 @@ def edit_sens_frame(root: Path, frame: int, what: str, edit, scan: int = 0) -> N
     offset, length = (c_off, c_len) if what == "color" else (d_off, d_len)
     data = bytearray(path.read_bytes())
     data[offset:offset + length] = edit(bytes(data[offset:offset + length]))[:length].ljust(length, b"\0")
+    path.write_bytes(bytes(data))
+
+
+def set_sens_header(root: Path, field: str, value, scan: int = 0) -> None:
+    """Overwrite ``num_frames`` or ``depth_shift`` in a scan's .sens header (after the sensor name
+    and the four 4×4 float32 matrices: int32 ×2, uint32 ×4, float32 depth_shift, uint64 num_frames)."""
+    path = scannet_file(root, ".sens", scan)
+    data = bytearray(path.read_bytes())
+    start = 12 + int.from_bytes(data[4:12], "little") + 256 + 24  # → depth_shift
+    if field == "depth_shift":
+        data[start:start + 4] = struct.pack("<f", value)
+    else:
+        data[start + 4:start + 12] = struct.pack("<Q", value)
     path.write_bytes(bytes(data))

@@ -56,6 +56,7 @@ class Case:
     layout: str = ""  # "export": a ScanNet scan with only SensReader folders, no .sens
     change: dict = field(default_factory=dict)  # object id → its expected change class
     ignored: list | int = field(default_factory=list)  # root folders the manifest says were not read (or how many)
+    unprivileged: bool = False  # run the commands without the capability that lets root read any file
 
 
 def _frame(kind, edit, frame=2, scan=0):
@@ -101,7 +102,21 @@ RSCAN = [
          names="semseg.v2.json"),
     Case("depth-wrong-size", "3rscan", _frame("depth.pgm", lambda d: d.replace(b"224 172", b"112 172", 1)),
          skipped={NO_DEPTH_QA: 1}, names="frame-000002.depth.pgm"),
+    # bounded reads: a frame file is read only when it is a regular file no larger than its header
+    # allows, and a member the zip library cannot decompress is unreadable: each costs its frame
+    Case("zip-bomb-colour", "3rscan", _frame("color.jpg", F.bomb), skipped={UNREADABLE_COLOUR: 1},
+         names="frame-000002.color.jpg"),
+    Case("zip-deflate64-colour", "3rscan", lambda r: F.set_zip_method(F.rscan_file(r, "sequence.zip"),
+         "frame-000002.color.jpg", 9), skipped={UNREADABLE_COLOUR: 1}, names="frame-000002.color.jpg"),
+    Case("fifo-colour", "3rscan", lambda r: F.fifo(F.unzip_sequence(r) / "frame-000002.color.jpg"),
+         skipped={UNREADABLE_COLOUR: 1}, names="frame-000002.color.jpg"),
+    # frame counts come from the scan's metadata: a file of a frame beyond it is one finding, read by no stage
+    Case("stray-frame-far-beyond-count", "3rscan", lambda r: F.add_zip_member(
+        F.rscan_file(r, "sequence.zip"), "frame-999999.pose.txt", b"1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1"),
+        names="frame-999999"),
     # scan-level faults: the scan is reported with a one-line reason, the other scans go on
+    Case("scan-folder-unreadable", "3rscan", lambda r: (r / F.rscan_ids(r)[1]).chmod(0), project=1, failed=1,
+         names="cannot be read (Permission denied)", unprivileged=True),
     Case("object-id-over-65535", "3rscan", lambda r: F.set_object_id(r, 0, F.first_object_id(r), 70000),
          project=1, graphs=1, failed=1, names="labels.instances.annotated.v2.ply"),
     Case("transform-nan", "3rscan", lambda r: F.set_rescan_field(r, "transform", F.nan_matrix()),
@@ -152,6 +167,17 @@ SCANNET = [
          skipped={UNREADABLE_COLOUR: 1}, names=".sens"),
     Case("sens-depth-corrupt", "scannet", lambda r: F.edit_sens_frame(r, 3, "depth", GARBAGE),
          skipped={NO_DEPTH_QA: 1}, names=".sens"),
+    # counts and sizes in a header are checked against the file before anything is allocated for them
+    Case("sens-header-2e40-frames", "scannet", lambda r: F.set_sens_header(r, "num_frames", 1 << 40), project=1,
+         failed=1, names=".sens"),
+    Case("sens-depth-shift-zero", "scannet", lambda r: F.set_sens_header(r, "depth_shift", 0.0), project=1,
+         failed=1, names=".sens"),
+    Case("sens-depth-shift-negative", "scannet", lambda r: F.set_sens_header(r, "depth_shift", -1000.0), project=1,
+         failed=1, names=".sens"),
+    Case("export-fifo-colour", "scannet", lambda r: F.fifo(_export(r) / "color" / "3.jpg"),
+         skipped={UNREADABLE_COLOUR: 1}, names="3.jpg", layout="export"),
+    Case("export-stray-frame", "scannet", lambda r: shutil.copy(_export(r) / "pose" / "0.txt",
+         _export(r) / "pose" / "999999.txt"), names="frame 999999", layout="export"),
     Case("export-pose-missing", "scannet", lambda r: F.missing(_export(r) / "pose" / "2.txt"),
          skipped={MISSING_POSE: 1}, names="2.txt", layout="export"),
     Case("export-pose-not-matrix", "scannet", lambda r: (_export(r) / "pose" / "2.txt").write_text("nope"),
@@ -271,10 +297,17 @@ def _tree(top: Path, skip: Path) -> dict[str, tuple[int, int]]:
             if p.is_file() and skip not in p.parents}
 
 
-def _sgprep(*args, cwd: Path) -> subprocess.CompletedProcess:
+#: As root, file permissions bind only a process without CAP_DAC_OVERRIDE / CAP_DAC_READ_SEARCH.
+UNPRIVILEGED = ["setpriv", "--bounding-set=-dac_override,-dac_read_search", "--"] if os.geteuid() == 0 else []
+
+
+def _sgprep(*args, cwd: Path, unprivileged: bool = False) -> subprocess.CompletedProcess:
     env = {**os.environ, "COLUMNS": "400", "NO_COLOR": "1"}
-    return subprocess.run([sys.executable, "-m", "sgprep", *map(str, args)], cwd=cwd, capture_output=True, text=True,
-                          env=env, timeout=300)
+    prefix = UNPRIVILEGED if unprivileged else []
+    if prefix and not shutil.which(prefix[0]):
+        pytest.skip("running as root without setpriv: permissions cannot be tested")
+    return subprocess.run([*prefix, sys.executable, "-m", "sgprep", *map(str, args)], cwd=cwd, capture_output=True,
+                          text=True, env=env, timeout=300)
 
 
 def _no_traceback(result: subprocess.CompletedProcess) -> None:
@@ -294,7 +327,7 @@ def test_bad_input(case: Case, samples: Path, tmp_path: Path):
     before = _tree(tmp_path, out)
     common = ["--dataset", case.dataset, "--root", root]
     if case.check is not None:
-        result = _sgprep("check", *common, "--json", cwd=work)
+        result = _sgprep("check", *common, "--json", cwd=work, unprivileged=case.unprivileged)
         _no_traceback(result)
         assert result.returncode == case.check, result.stdout[-3000:] + result.stderr[-2000:]
         if case.names:  # an error names the file (exit 1), or a warning does (exit 0)
@@ -304,7 +337,8 @@ def test_bad_input(case: Case, samples: Path, tmp_path: Path):
     for stage, expected in (("project", case.project), ("graphs", case.graphs)):
         if expected is None:
             continue
-        result = _sgprep(stage, *common, "--out", out, *(args if stage == "project" else ()), cwd=work)
+        result = _sgprep(stage, *common, "--out", out, *(args if stage == "project" else ()), cwd=work,
+                         unprivileged=case.unprivileged)
         _no_traceback(result)
         assert result.returncode == expected, result.stdout[-2000:] + result.stderr[-3000:]
         if expected == 2:

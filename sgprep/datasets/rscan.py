@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import re
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -25,7 +26,8 @@ from sgprep.datasets.splits import rscan_splits
 from sgprep.errors import DataError, MissingFileError
 from sgprep.geometry.camera import Camera, camera_problem
 from sgprep.geometry.transforms import matrix_from_column_major, rigid_problem
-from sgprep.io.images import color_size, decode_color, decode_pgm16
+from sgprep.io.files import check_size, open_folder, read_regular
+from sgprep.io.images import HEADER_BYTES, color_size, decode_color, decode_pgm16
 from sgprep.io.obj import read_obj
 from sgprep.io.ply import read_ply
 from sgprep.io.text import load_json, parse_key_values, parse_matrix, parse_pose
@@ -50,6 +52,7 @@ LABEL_PROPERTIES = [("x", "float"), ("y", "float"), ("z", "float"), ("red", "uch
                     ("Eigen13", "uchar"), ("RIO27", "uchar")]
 FRAME_RE = re.compile(r"^frame-(\d{6})\.(color\.jpg|depth\.pgm|pose\.txt)$")
 _REDOWNLOAD = "re-download it from the 3RScan/3DSSG release"
+_RESEQUENCE = "re-download sequence.zip"
 
 
 
@@ -117,18 +120,29 @@ class Sequence:
                 raise DataError(path, "keeps its files in a sub-folder; sequence.zip must be flat",
                                 "re-zip the frames at the archive root")
         else:
-            names = sorted(p.name for p in path.iterdir())
+            names = sorted(p.name for p in open_folder(path).iterdir())
         self.names = set(names)
 
     def read(self, name: str) -> bytes:
+        """Member ``name``'s bytes. A member larger than its kind can hold (what its image header
+        says, :func:`~sgprep.io.files.size_bound`) is refused before it is inflated, and one that the
+        zip library cannot decompress (deflate64, …) is unreadable: both name the member."""
+        where = f"{self.path}/{name}"
+        if self._zip is None:
+            return read_regular(self.path / name, _RESEQUENCE, bounded=True)
         try:
-            if self._zip is not None:
-                return self._zip.read(name)
-            return (self.path / name).read_bytes()
-        except (KeyError, FileNotFoundError):
-            raise MissingFileError(f"{self.path}/{name}", "re-download sequence.zip") from None
-        except (zipfile.BadZipFile, OSError, EOFError) as err:
-            raise DataError(self.path, f"member '{name}' is unreadable ({err})", "re-download sequence.zip") from None
+            info = self._zip.getinfo(name)
+            with self._zip.open(info) as fh:
+                head = fh.read(HEADER_BYTES)
+                check_size(where, info.file_size, head, _RESEQUENCE)
+                return head + fh.read()
+        except KeyError:
+            raise MissingFileError(where, _RESEQUENCE) from None
+        except NotImplementedError as err:  # zipfile: "That compression method is not supported"
+            raise DataError(where, f"is stored in a way sgprep cannot read ({err})",
+                            "re-zip sequence.zip with deflate (zip -r)") from None
+        except (zipfile.BadZipFile, OSError, EOFError, zlib.error) as err:
+            raise DataError(self.path, f"member '{name}' is unreadable ({err})", _RESEQUENCE) from None
 
     def where(self, index: int, kind: str) -> str:
         return f"{self.path}/frame-{index:06d}.{ {'colour': 'color.jpg', 'depth': 'depth.pgm'}.get(kind, 'pose.txt')}"
@@ -143,7 +157,7 @@ class Sequence:
         try:
             return decode(self.read(name))
         except ValueError as err:
-            raise DataError(f"{self.path}/{name}", str(err), "re-download sequence.zip") from None
+            raise DataError(f"{self.path}/{name}", str(err), _RESEQUENCE) from None
 
     def depth(self, index: int) -> np.ndarray:
         return self._decode(f"frame-{index:06d}.depth.pgm", decode_pgm16)
@@ -322,7 +336,7 @@ class RScanScan:
     def __init__(self, dataset: RScan, scan_id: str):
         self.dataset = dataset
         self.scan_id = scan_id
-        self.folder = dataset.root / scan_id
+        self.folder = open_folder(dataset.root / scan_id)  # an unreadable folder costs this scan only
         self._scene, self._rescan = dataset.scan_entry(scan_id)
         if self._rescan is not None:
             self._validate_rescan()
@@ -491,6 +505,11 @@ class RScanScan:
         return Sequence(path)
 
     def info(self) -> SequenceInfo:
+        """``_info.txt``, parsed once per scan accessor."""
+        return self._info
+
+    @cached_property
+    def _info(self) -> SequenceInfo:
         path = self.sequence.path / INFO_FILE
         f = parse_key_values(path, self.sequence.read(INFO_FILE).decode("ascii", "replace"))
         try:
@@ -523,10 +542,17 @@ class RScanScan:
         return dict(sorted(files.items()))
 
     def frame_indices(self) -> list[int]:
-        """0 … the highest index with any frame file: frames with missing files are listed too (and
-        skipped by the stages with the reason), never silently dropped."""
-        files = self.frame_files()
-        return list(range(max(files) + 1)) if files else []
+        """0 … the highest index with any frame file below ``m_frames.size``: frames with missing files
+        are listed too (and skipped by the stages with the reason), never silently dropped. Files of
+        frames at or beyond the stated count (:meth:`stray_frames`) are not frames of the scan."""
+        count = self.info().num_frames
+        present = [i for i in self.frame_files() if i < count]
+        return list(range(max(present) + 1)) if present else []
+
+    def stray_frames(self) -> list[int]:
+        """Indices of frame files at or beyond ``m_frames.size``: no stage reads them (``check`` says so)."""
+        count = self.info().num_frames
+        return [i for i in self.frame_files() if i >= count]
 
     def pose(self, index: int) -> np.ndarray:
         """(4, 4) camera-to-world of frame ``index`` (raw camera, scan's own frame)."""

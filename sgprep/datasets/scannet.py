@@ -28,6 +28,7 @@ from sgprep.datasets.base import PREDICATES
 from sgprep.datasets.splits import scannet_splits
 from sgprep.errors import DataError, MissingFileError
 from sgprep.geometry.camera import Camera, camera_problem
+from sgprep.io.files import open_folder, read_regular
 from sgprep.io.images import color_size, decode_color, decode_png16
 from sgprep.io.ply import read_ply
 from sgprep.io.sens import SensFile
@@ -38,6 +39,7 @@ SCAN_RE = re.compile(r"^scene(\d{4})_(\d{2})$")
 EXPORT_DIRS = ("color", "depth", "pose", "intrinsic")
 META_KEYS = ("colorWidth", "colorHeight", "depthWidth", "depthHeight")
 _REDOWNLOAD = "re-download it with ScanNet's download script"
+_REEXPORT = "re-export the frames with SensReader"
 
 
 @dataclass(frozen=True)
@@ -173,12 +175,11 @@ class ExportFolder:
 
     @staticmethod
     def _decode(path: Path, decode):
-        if not path.is_file():
-            raise MissingFileError(path, "re-export the frames with SensReader")
+        data = read_regular(path, _REEXPORT, bounded=True)
         try:
-            return decode(path.read_bytes())
+            return decode(data)
         except ValueError as err:
-            raise DataError(path, str(err), "re-export the frames with SensReader") from None
+            raise DataError(path, str(err), _REEXPORT) from None
 
 
 class ScanNetScan:
@@ -188,7 +189,7 @@ class ScanNetScan:
         self.dataset = dataset
         self.scan_id = scan_id
         self.room_id = scan_id[:9]
-        self.folder = dataset.root / "scans" / scan_id
+        self.folder = open_folder(dataset.root / "scans" / scan_id)  # an unreadable folder costs this scan only
 
     def __repr__(self) -> str:
         return f"ScanNetScan({self.scan_id!r})"
@@ -326,19 +327,34 @@ class ScanNetScan:
         return False
 
     def frame_indices(self) -> list[int]:
+        """Every frame of the ``.sens`` file; of an export, 0 … the highest index with a file below the
+        scan's frame count (:meth:`stray_frames` are not frames of the scan)."""
         if self._frames_from_sens():
             return list(range(self.sens.header.num_frames))
-        found = {int(p.stem) for sub in ("color", "depth", "pose") for p in (self.folder / sub).iterdir()
-                 if p.stem.isdigit()}
-        return list(range(max(found) + 1)) if found else []
+        found, count = self._exported()
+        present = [i for i in found if i < count]
+        return list(range(max(present) + 1)) if present else []
+
+    def stray_frames(self) -> list[int]:
+        """Exported frame files at or beyond the scan's frame count: no stage reads them."""
+        if self._frames_from_sens():
+            return []
+        found, count = self._exported()
+        return [i for i in found if i >= count]
+
+    def _exported(self) -> tuple[list[int], int]:
+        """(sorted indices with an exported file, the frame count: ``numColorFrames`` of the scene's
+        .txt, else the number of indices found)."""
+        found = sorted({int(p.stem) for sub in ("color", "depth", "pose") for p in open_folder(self.folder / sub)
+                        .iterdir() if p.stem.isdigit()})
+        stated = self.meta().get("numColorFrames", "") if self.path(".txt").is_file() else ""
+        return found, int(stated) if stated.isdigit() else len(found)
 
     def pose(self, index: int) -> np.ndarray:
         if self.has_sens:
             return self.sens.poses[index].copy()
         path = self.folder / "pose" / f"{index}.txt"
-        if not path.is_file():
-            raise MissingFileError(path, "re-export the frames with SensReader")
-        return parse_pose(path, path.read_text())
+        return parse_pose(path, read_regular(path, _REEXPORT, bounded=True).decode("ascii", "replace"))
 
     def frames(self) -> Iterator[Frame]:
         """Stream the frames (from ``.sens`` when present, else from the export folders)."""

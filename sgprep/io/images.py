@@ -47,14 +47,23 @@ def color_size(data: bytes) -> tuple[int, int]:
         raise ValueError("is empty")
     if _truncated(data):
         raise ValueError("is truncated")
-    if data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR":
-        return int.from_bytes(data[20:24], "big"), int.from_bytes(data[16:20], "big")
+    height, width, _ = _color_header(data)
+    return height, width
+
+
+def _color_header(data: bytes) -> tuple[int, int, int]:
+    """(height, width, bytes per pixel) from the header of JPEG/PNG bytes (or their first bytes)."""
+    if data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR" and len(data) >= 26:
+        depth, colour = data[24], data[25]
+        channels = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}.get(colour, 4)
+        return int.from_bytes(data[20:24], "big"), int.from_bytes(data[16:20], "big"), channels * max(1, depth // 8)
     if data[:2] == b"\xff\xd8":
         pos = 2
-        while pos + 9 <= len(data) and data[pos] == 0xFF:
+        while pos + 10 <= len(data) and data[pos] == 0xFF:
             marker = data[pos + 1]
             if marker in _SOF:
-                return int.from_bytes(data[pos + 5:pos + 7], "big"), int.from_bytes(data[pos + 7:pos + 9], "big")
+                return (int.from_bytes(data[pos + 5:pos + 7], "big"), int.from_bytes(data[pos + 7:pos + 9], "big"),
+                        data[pos + 9])
             if marker == 0xFF:  # fill byte
                 pos += 1
             elif 0xD0 <= marker <= 0xD8 or marker == 0x01:  # markers without a length
@@ -62,6 +71,26 @@ def color_size(data: bytes) -> tuple[int, int]:
             else:
                 pos += 2 + int.from_bytes(data[pos + 2:pos + 4], "big")
     raise ValueError("not a decodable colour image")
+
+
+#: How far into a file :func:`encoded_size_bound` needs to look (JPEG metadata segments come first).
+HEADER_BYTES = 1 << 17
+
+
+def encoded_size_bound(head: bytes) -> int:
+    """The most bytes a JPEG, PNG or 16-bit PGM file can hold, given its first :data:`HEADER_BYTES`:
+    its pixels (width × height × bytes per pixel, what the header says) plus 1/64 and 64 KiB of
+    headroom for metadata and PNG's chunk overhead; a file larger than this is corrupt or a
+    decompression bomb, and is never read whole. Raises ``ValueError`` when the header is unreadable."""
+    if head[:2] == b"P5":
+        m = _PGM.match(head)
+        if m is None:
+            raise ValueError("not a binary (P5) PGM")
+        width, height, maxval = (int(g) for g in m.groups())
+        return m.end() + width * height * (2 if maxval > 255 else 1)
+    height, width, channels = _color_header(head)
+    raw = height * width * channels
+    return raw + raw // 64 + (1 << 16)
 
 
 def encode_jpeg(rgb: np.ndarray, quality: int = 90) -> bytes:

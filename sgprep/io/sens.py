@@ -26,11 +26,13 @@ from typing import BinaryIO, Iterable
 import numpy as np
 
 from sgprep.errors import DataError
+from sgprep.io.files import os_problem
 from sgprep.io.images import color_size, decode_color
 
 COLOR_COMPRESSION = {-1: "unknown", 0: "raw", 1: "png", 2: "jpeg"}
 DEPTH_COMPRESSION = {-1: "unknown", 0: "raw_ushort", 1: "zlib_ushort", 2: "occi_ushort"}
 _FRAME_HEAD = struct.Struct("<16f4Q")
+MAX_SIDE = 65535  # the largest image side a JPEG can state
 
 
 @dataclass(frozen=True)
@@ -57,15 +59,19 @@ class SensFile:
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
-        if not self.path.is_file():
-            raise DataError(self.path, "is missing", "re-download the scene's .sens file")
+        if not self.path.is_file():  # a FIFO or a device is never opened
+            raise DataError(self.path, "is not a regular file" if self.path.exists() else "is missing",
+                            "re-download the scene's .sens file")
         self._fh: BinaryIO | None = None
         self._lock = threading.Lock()  # frames may be read from several threads: seek + read as one step
         self.header, self.poses, self._offsets = self._index()
 
     def _file(self) -> BinaryIO:
         if self._fh is None:
-            self._fh = open(self.path, "rb")
+            try:
+                self._fh = open(self.path, "rb")
+            except OSError as err:
+                raise os_problem(self.path, err) from None
         return self._fh
 
     def close(self) -> None:
@@ -104,6 +110,7 @@ class SensFile:
         if ccomp != 2 or dcomp != 1:
             raise DataError(self.path, f"uses colour '{COLOR_COMPRESSION.get(ccomp)}' / depth "
                             f"'{DEPTH_COMPRESSION.get(dcomp)}' compression; sgprep reads jpeg + zlib_ushort")
+        self._check_header(header, size - fh.tell())
         poses = np.empty((n, 4, 4))
         offsets = np.empty((n, 4), np.int64)  # colour offset, colour bytes, depth offset, depth bytes
         pos = fh.tell()
@@ -119,6 +126,21 @@ class SensFile:
                 raise DataError(self.path, f"is truncated inside frame {i} of {n}", "re-download the scene's .sens file")
             fh.seek(pos)
         return header, poses, offsets
+
+    def _check_header(self, h: SensHeader, left: int) -> None:
+        """Counts and sizes against what the file can hold, before anything is allocated for them: a
+        corrupt header must cost this scan, never the memory of the run."""
+        fix = "re-download the scene's .sens file"
+        if h.num_frames * _FRAME_HEAD.size > left:
+            raise DataError(self.path, f"claims {h.num_frames} frames, but its {left} remaining bytes hold at most "
+                            f"{left // _FRAME_HEAD.size} frame headers (corrupt header)", fix)
+        sizes = (h.color_width, h.color_height, h.depth_width, h.depth_height)
+        if not all(0 < v <= MAX_SIDE for v in sizes):
+            raise DataError(self.path, f"has image sizes {h.color_width}×{h.color_height} / {h.depth_width}×"
+                            f"{h.depth_height}, not within 1…{MAX_SIDE} (corrupt header)", fix)
+        if not (np.isfinite(h.depth_shift) and h.depth_shift > 0):
+            raise DataError(self.path, f"has depth shift {h.depth_shift}, expected > 0 (depth units per metre, "
+                            "1000 for millimetres)", fix)
 
     def _payload(self, offset: int, n: int, what: str) -> bytes:
         with self._lock:
@@ -151,13 +173,14 @@ class SensFile:
         _, _, off, n = self._offsets[index]
         h = self.header
         data = self._payload(int(off), int(n), f"frame {index}'s depth")
-        try:
-            raw = zlib.decompress(data)
+        expected = 2 * h.depth_width * h.depth_height
+        try:  # never inflate past the image's size: a corrupt payload may be a decompression bomb
+            raw = zlib.decompressobj().decompress(data, expected + 1)
         except zlib.error as err:
             raise DataError(self.path, f"frame {index}'s depth is corrupt ({err})") from None
-        if len(raw) != 2 * h.depth_width * h.depth_height:
-            raise DataError(self.path, f"frame {index}'s depth has {len(raw)} bytes, "
-                            f"expected {2 * h.depth_width * h.depth_height}")
+        if len(raw) != expected:
+            raise DataError(self.path, f"frame {index}'s depth has {'more than ' if len(raw) > expected else ''}"
+                            f"{len(raw)} bytes, expected {expected}")
         return np.frombuffer(raw, "<u2").reshape(h.depth_height, h.depth_width).copy()
 
 

@@ -12,6 +12,7 @@ from typing import Callable
 
 from sgprep.errors import DataError, MissingFileError
 from sgprep.geometry.transforms import rigid_problem
+from sgprep.io.files import os_problem
 
 
 #: error: the data is unusable as is. warning: a known quirk that the stages handle (e.g. ScanNet's
@@ -78,23 +79,29 @@ class Collector:
 
     def __init__(self, report: Report):
         self.report = report
+        self._said: set[tuple[str, str]] = set()  # (path, problem) of every finding: O(1) de-duplication
 
     def add(self, check: str, path, problem: str, fix: str = "", severity: str = "error") -> None:
         # a missing file is met by several checks: say it once
-        if all((f.path, f.problem) != (str(path), problem) for f in self.report.findings):
+        key = (str(path), problem)
+        if key not in self._said:
+            self._said.add(key)
             self.report.findings.append(Finding(check, str(path), problem, fix, severity))
 
     def warn(self, check: str, path, problem: str, fix: str = "") -> None:
         self.add(check, path, problem, fix, "warning")
 
-    def run(self, check: str, step: Callable[[], object]):
-        """``step()``, or None after recording its DataError (and any other exception, as a bug)."""
+    def run(self, check: str, step: Callable[..., object], *args):
+        """``step(*args)``, or None after recording its DataError (and any other exception, as a bug)."""
         try:
-            return step()
+            return step(*args)
         except DataError as err:
             kind = "truncated" if "truncated" in err.problem or "not a readable zip" in err.problem else (
                 "missing-file" if isinstance(err, MissingFileError) or err.problem.startswith("is missing") else check)
             self.add(kind, err.path, err.problem, err.fix)
+        except OSError as err:  # an unreadable file or folder: the file's fault, not a bug
+            problem = os_problem(self.report.root, err)
+            self.add("unreadable", problem.path, problem.problem, problem.fix)
         except Exception as err:  # noqa: BLE001 - malformed data must be a finding, never a traceback
             self.add(check, self.report.root, f"internal error {type(err).__name__}: {err}",
                      "a bug in sgprep: please report it")
@@ -116,7 +123,7 @@ def check_frames(scan, c: Collector, quick: bool = False, on_frame: Callable[[],
         elif frame.pose_problem:
             invalid.append((frame, rigid_problem(frame.pose)))
         for kind, read, camera in (("colour", frame.color, color_cam), ("depth", frame.depth, depth_cam)):
-            image = c.run("frames", read)
+            image = _decode(frame, kind, read, camera, c)
             if image is not None and image.shape[:2] != (camera.height, camera.width):
                 c.add("frames", frame.source.where(frame.index, kind), f"{kind} image is {image.shape[1]}×"
                       f"{image.shape[0]}, the camera is {camera.width}×{camera.height}", "re-download the scan")
@@ -127,3 +134,17 @@ def check_frames(scan, c: Collector, quick: bool = False, on_frame: Callable[[],
         c.warn("pose", invalid[0][0].source.where(invalid[0][0].index, "pose"), f"frame(s) "
                f"{frames_text([f.index for f, _ in invalid])} have unusable poses ({kinds})", "the stages skip these frames")
     return len(frames)
+
+def _decode(frame, kind: str, read, camera, c: Collector):
+    """A frame's colour or depth image decoded, or None after recording why not. A colour image whose
+    header states another size than the camera's is a finding without being decoded: a header
+    claiming 65535×65535 pixels must not allocate them."""
+    if kind == "colour":
+        shape = c.run("frames", frame.source.color_size, frame.index)
+        if shape is None:
+            return None
+        if shape != (camera.height, camera.width):
+            c.add("frames", frame.source.where(frame.index, kind), f"{kind} image is {shape[1]}×{shape[0]}, the "
+                  f"camera is {camera.width}×{camera.height}", "re-download the scan")
+            return None
+    return c.run("frames", read)

@@ -114,8 +114,12 @@ def _check_sequence(scan: RScanScan, c: Collector, quick: bool, on_frame) -> Non
                "the zip is read", "remove one")
     seq = scan.sequence
     info = scan.info()
-    indices = [i for i, kinds in scan.frame_files().items() if "pose.txt" in kinds]
     where = seq.path
+    stray = scan.stray_frames()
+    if stray:
+        c.add("frame-count", where, f"holds files of {len(stray)} frame(s) at or beyond m_frames.size = "
+              f"{info.num_frames} (e.g. frame-{stray[0]:06d}): no stage reads them", "remove them or fix m_frames.size")
+    indices = [i for i, kinds in scan.frame_files().items() if "pose.txt" in kinds and i < info.num_frames]
     if not indices:
         c.add("frames", where, "has no frames", "re-download sequence.zip")
         return

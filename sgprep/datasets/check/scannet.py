@@ -65,6 +65,9 @@ def _check_scannet_frames(scan: ScanNetScan, c: Collector, quick: bool, on_frame
         if meta.get("numColorFrames") not in (None, str(h.num_frames)):
             c.add("frames", where, f"holds {h.num_frames} frames, {scan.path('.txt').name} says "
                   f"{meta['numColorFrames']}", "re-download the .sens")
+    elif stray := scan.stray_frames():
+        c.add("frame-count", scan.folder, f"holds exported files of {len(stray)} frame(s) beyond the scan's frame count "
+              f"(e.g. frame {stray[0]}): no stage reads them", "remove them or fix numColorFrames")
     c.report.frames += check_frames(scan, c, quick, on_frame)
 
 
