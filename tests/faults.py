@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import struct
 import zipfile
 from pathlib import Path
@@ -198,3 +199,20 @@ def set_sens_header(root: Path, field: str, value, scan: int = 0) -> None:
     else:
         data[start + 4:start + 12] = struct.pack("<Q", value)
     path.write_bytes(bytes(data))
+
+
+def empty_mesh(path: Path) -> None:
+    """Keep a PLY's header with 0 vertices and 0 faces, and no body: valid, and empty."""
+    head = path.read_bytes().split(b"end_header", 1)[0].decode("ascii")
+    lines = [" ".join(line.split()[:2] + ["0"]) if line.startswith("element ") else line for line in head.splitlines()]
+    path.write_text("\n".join(lines) + "\nend_header\n")
+
+
+def list_rescan_twice(root: Path) -> None:
+    """List the first rescan under a second reference too: a copy of its reference's folder and
+    objects, as a new validation scene."""
+    ids = rscan_ids(root)
+    twin = "twin-" + ids[0]
+    shutil.copytree(root / ids[0], root / twin)
+    edit_json(root / "objects.json", lambda d: d["scans"].append({**d["scans"][0], "scan": twin}))
+    edit_json(root / "3RScan.json", lambda d: d.append({**d[0], "reference": twin, "type": "validation"}))

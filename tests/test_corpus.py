@@ -135,6 +135,23 @@ RSCAN = [
     # a rescan without objects.json entries: project needs only its reference's, graphs needs its own
     Case("objects-json-lacks-a-scan", "3rscan", lambda r: F.edit_json(r / "objects.json", lambda d: d["scans"].pop(1)),
          graphs=2, names="objects.json"),
+    # an id listed twice is ambiguous (which entry is meant is unknowable): the scan fails, naming the file
+    Case("reference-is-its-own-rescan", "3rscan", lambda r: F.edit_json(r / "3RScan.json", lambda d: d[0]["scans"].append(
+        {**d[0]["scans"][0], "reference": d[0]["reference"]})), project=1, failed=2, names="3RScan.json"),
+    Case("rescan-under-two-references", "3rscan", F.list_rescan_twice, project=1, failed=1, names="3RScan.json"),
+    Case("objects-json-id-twice", "3rscan", lambda r: F.edit_json(r / "objects.json", lambda d: d["scans"][0][
+        "objects"].append({**d["scans"][0]["objects"][0], "label": "other"})), project=1, failed=2, names="objects.json"),
+    Case("zip-member-twice", "3rscan", lambda r: F.add_zip_member(F.rscan_file(r, "sequence.zip"),
+         "frame-000002.pose.txt", b"1 0 0 5\n0 1 0 0\n0 0 1 0\n0 0 0 1"), project=1, failed=1, names="sequence.zip"),
+    # a value outside its documented shape or set is a fault of its file, never reinterpreted
+    Case("scene-type-capitalised", "3rscan", lambda r: F.edit_json(r / "3RScan.json", lambda d: d[0].update(
+        type="Train")), project=2, names="3RScan.json"),
+    Case("attributes-a-string", "3rscan", lambda r: F.edit_json(r / "objects.json", lambda d: d["scans"][0][
+        "objects"][0].update(attributes={"color": "white"})), project=1, failed=2, names="objects.json"),
+    Case("obb-centre-nan", "3rscan", lambda r: F.edit_json(F.rscan_file(r, "semseg.v2.json"), lambda d: d[
+        "segGroups"][0]["obb"]["centroid"].__setitem__(0, float("nan"))), graphs=1, names="semseg.v2.json"),
+    Case("mesh-empty", "3rscan", lambda r: F.empty_mesh(F.rscan_file(r, "labels.instances.annotated.v2.ply")),
+         project=1, graphs=1, failed=1, names="labels.instances.annotated.v2.ply"),
     # run-level faults: one line naming the flag or path, exit 2
     Case("resolution-zero", "3rscan", lambda r: None, check=None, project=2, names="--resolution",
          args=("--resolution", "0x0")),
@@ -161,6 +178,13 @@ SCANNET = [
     Case("aggregation-id-over-65535", "scannet", lambda r: F.edit_json(
         F.scannet_file(r, ".aggregation.json"), lambda d: d["segGroups"][0].update(id=70000, objectId=70000)),
         project=1, graphs=1, failed=1, names=".aggregation.json"),
+    Case("aggregation-object-id-twice", "scannet", lambda r: F.edit_json(F.scannet_file(r, ".aggregation.json"),
+         lambda d: d["segGroups"][1].update(id=d["segGroups"][0]["id"], objectId=d["segGroups"][0]["objectId"])),
+         project=1, failed=1, names=".aggregation.json"),
+    Case("mesh-empty-scannet", "scannet", lambda r: [F.empty_mesh(F.scannet_file(r, s)) for s in (
+        "_vh_clean_2.ply", "_vh_clean_2.labels.ply")] and F.edit_json(F.scannet_file(
+            r, "_vh_clean_2.0.010000.segs.json"), lambda d: d.update(segIndices=[])),
+         project=1, graphs=1, failed=1, names="_vh_clean_2.ply"),
     Case("sens-colour-corrupt", "scannet", lambda r: F.edit_sens_frame(r, 3, "color", GARBAGE),
          skipped={UNREADABLE_COLOUR: 1}, names=".sens"),
     Case("sens-colour-truncated", "scannet", lambda r: F.edit_sens_frame(r, 3, "color", lambda d: d[:len(d) // 2]),

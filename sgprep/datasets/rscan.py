@@ -13,6 +13,7 @@ from __future__ import annotations
 import re
 import zipfile
 import zlib
+from collections import Counter
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -53,6 +54,8 @@ LABEL_PROPERTIES = [("x", "float"), ("y", "float"), ("z", "float"), ("red", "uch
 FRAME_RE = re.compile(r"^frame-(\d{6})\.(color\.jpg|depth\.pgm|pose\.txt)$")
 _REDOWNLOAD = "re-download it from the 3RScan/3DSSG release"
 _RESEQUENCE = "re-download sequence.zip"
+#: ``3RScan.json`` scene types, exactly as the release writes them.
+SCENE_TYPES = ("train", "validation", "test")
 
 
 
@@ -116,6 +119,9 @@ class Sequence:
                 names = self._zip.namelist()
             except (zipfile.BadZipFile, OSError) as err:
                 raise DataError(path, f"is not a readable zip ({err})", "re-download sequence.zip") from None
+            twice = sorted(n for n, k in Counter(names).items() if k > 1)
+            if twice:  # which copy is meant is unknowable
+                raise DataError(path, f"holds {len(twice)} member name(s) twice, e.g. {twice[0]}", _RESEQUENCE)
             if any("/" in n for n in names if n.endswith(INFO_FILE)) and INFO_FILE not in names:
                 raise DataError(path, "keeps its files in a sub-folder; sequence.zip must be flat",
                                 "re-zip the frames at the archive root")
@@ -189,17 +195,28 @@ class RScan:
 
     @cached_property
     def _scan_meta(self) -> dict[str, tuple[dict, dict | None]]:
-        """scan id → (its scene entry, its rescan entry or None for a reference)."""
+        """scan id → (its scene entry, its rescan entry or None for a reference). Every scene's
+        ``type`` must be one of :data:`SCENE_TYPES`: a misspelt one would leave its rooms in no split."""
         out = {}
         try:
             for scene in self.meta:
-                out[str(scene["reference"])] = (scene, None)
-                for rescan in scene.get("scans", []):
-                    out[str(rescan["reference"])] = (scene, rescan)
+                if scene.get("type", "") not in SCENE_TYPES:
+                    raise DataError(self.root / META_FILE, f"scene {scene['reference']} has type {scene['type']!r}, "
+                                    f"not one of {', '.join(SCENE_TYPES)}", "write the type as the release does")
+                for sid, rescan in [(scene["reference"], None)] + [(r["reference"], r) for r in scene.get("scans", [])]:
+                    out.setdefault(str(sid), []).append((scene, rescan))
         except (KeyError, TypeError, AttributeError) as err:
             raise DataError(self.root / META_FILE, f"has a scene or rescan without its 'reference' id ({err!r})",
                             _REDOWNLOAD) from None
-        return out
+        self._listed_twice = {sid: entries for sid, entries in out.items() if len(entries) > 1}
+        return {sid: entries[0] for sid, entries in out.items()}
+
+    def listed_twice(self) -> dict[str, list[str]]:
+        """Scan id → the references it is listed under, for every scan ``3RScan.json`` lists more than
+        once (a reference as its own rescan, a rescan under two references): which entry is meant is
+        unknowable, so no stage reads such a scan (nor, for a reference, its rescans)."""
+        _ = self._scan_meta
+        return {sid: [scene["reference"] for scene, _ in entries] for sid, entries in self._listed_twice.items()}
 
     @cached_property
     def _objects(self) -> dict[str, list[dict]]:
@@ -277,7 +294,9 @@ class RScan:
 
     def rooms(self) -> dict[str, list[str]]:
         """Reference scan id → the reference followed by its rescans (a room is one reference)."""
-        return {scene["reference"]: [scene["reference"]] + [s["reference"] for s in scene.get("scans", [])]
+        first = self._scan_meta  # a scan listed twice stays in the room of its first listing (and fails)
+        return {scene["reference"]: [scene["reference"]] + [s["reference"] for s in scene.get("scans", [])
+                                                            if first[s["reference"]][1] is s]
                 for scene in self.meta}
 
     def splits(self, scheme: str = "resplit") -> dict[str, list[str]]:
@@ -294,6 +313,11 @@ class RScan:
     def scan(self, scan_id: str) -> RScanScan:
         if scan_id not in self._scan_meta:
             raise DataError(self.root / META_FILE, f"does not list scan '{scan_id}'", "check the scan id")
+        for sid in {scan_id, self._scan_meta[scan_id][0]["reference"]}:
+            if sid in self._listed_twice:
+                raise DataError(self.root / META_FILE, f"lists scan {sid} more than once (under the references "
+                                f"{', '.join(self.listed_twice()[sid])})", "list each scan once, a rescan under "
+                                "its one reference")
         if not safe_id(scan_id):
             raise DataError(self.root / META_FILE, f"lists the scan id {scan_id!r}, which is not a plain folder name "
                             "(it could reach outside the dataset root)", "fix the id in 3RScan.json")
@@ -320,6 +344,16 @@ def _sequence_difference(zipped: Path, folder: Path) -> str:
         return ""
     names = sorted(set(in_zip) ^ set(on_disk)) or sorted(n for n in in_zip if in_zip[n] != on_disk[n])
     return f"e.g. {names[0]}; {len(names)} file(s) in all"
+
+
+def _words(value, kind: type):
+    """objects.json ``attributes`` ({category: [word, …]}) or ``affordances`` ([word, …]), checked: a
+    string where a list belongs would otherwise be read letter by letter."""
+    lists = value.values() if kind is dict and isinstance(value, dict) else [value]
+    if not isinstance(value, kind) or not all(isinstance(v, list) and all(isinstance(w, str) for w in v)
+                                              for v in lists):
+        raise TypeError(f"expected {'{category: [words]}' if kind is dict else '[words]'}, got {value!r}"[:120])
+    return kind(value)
 
 
 def _per_scan(path: Path, key: str) -> dict[str, list]:
@@ -439,6 +473,8 @@ class RScanScan:
         if ply.properties != LABEL_PROPERTIES:
             raise DataError(path, f"vertex properties {[n for n, _ in ply.properties]} are not the 3RScan v2 "
                             "list", "use the v2 release (ASCII labels.instances.annotated.v2.ply)")
+        if not len(ply.faces):
+            raise DataError(path, f"has {ply.num_vertices} vertices and no faces (an empty mesh)", _REDOWNLOAD)
         v = ply.vertex
         return LabeledMesh(ply.points, ply.faces, np.stack([v["red"], v["green"], v["blue"]], 1), v["objectId"],
                            v["globalId"], v["NYU40"], v["Eigen13"], v["RIO27"])
@@ -464,12 +500,15 @@ class RScanScan:
                 continue
             try:
                 obb = group["obb"]
-                boxes[int(group["id"])] = OrientedBox(np.asarray(obb["centroid"], float),
-                                                      np.asarray(obb["normalizedAxes"], float).reshape(3, 3),
-                                                      np.asarray(obb["axesLengths"], float).reshape(3))
+                box = OrientedBox(np.asarray(obb["centroid"], float).reshape(3),
+                                  np.asarray(obb["normalizedAxes"], float).reshape(3, 3),
+                                  np.asarray(obb["axesLengths"], float).reshape(3))
             except (KeyError, TypeError, ValueError) as err:
                 raise DataError(path, f"segGroup {group.get('id')!r} has a malformed obb ({err!r})", _REDOWNLOAD) \
                     from None
+            if not all(np.isfinite(a).all() for a in (box.centroid, box.axes, box.lengths)):
+                raise DataError(path, f"segGroup {group.get('id')!r} has an obb holding NaN or inf", _REDOWNLOAD)
+            boxes[int(group["id"])] = box
         return boxes
 
     def objects(self) -> dict[int, ObjectRecord]:
@@ -482,11 +521,13 @@ class RScanScan:
         for o in records:
             try:
                 rec = ObjectRecord(int(o["id"]), int(o["global_id"]), o["label"], o["ply_color"], int(o["nyu40"]),
-                                   int(o["eigen13"]), int(o["rio27"]), dict(o.get("attributes", {})),
-                                   list(o.get("affordances", [])))
-            except (KeyError, ValueError, TypeError) as err:
+                                   int(o["eigen13"]), int(o["rio27"]), _words(o.get("attributes", {}), dict),
+                                   _words(o.get("affordances", []), list))
+            except (KeyError, ValueError, TypeError, AttributeError) as err:
                 raise DataError(path, f"scan {self.scan_id}: object {o.get('id')!r} is malformed ({err!r})",
                                 _REDOWNLOAD) from None
+            if rec.id in out:
+                raise DataError(path, f"scan {self.scan_id} lists object id {rec.id} twice", "list each object once")
             out[rec.id] = rec
         return out
 

@@ -259,6 +259,8 @@ class ScanNetScan:
             if row is None:
                 raise DataError(path, f"label '{label}' is not a raw_category of {LABEL_MAP_FILE}",
                                 "use the TSV that matches this ScanNet release")
+            if int(g["objectId"]) + 1 in out:  # one of the two would be lost
+                raise DataError(path, f"lists objectId {g['objectId']} twice", "give each segGroup its own objectId")
             out[int(g["objectId"]) + 1] = ScanNetObject(int(g["objectId"]) + 1, label, int(row["nyu40id"] or 0),
                                                         tuple(int(s) for s in g["segments"]))
         return out
@@ -266,6 +268,9 @@ class ScanNetScan:
     def mesh(self) -> ScanNetMesh:
         """Mesh + per-vertex nyu40 label, over-segment and instance id."""
         ply = read_ply(self.path("_vh_clean_2.ply"))
+        if not len(ply.faces):
+            raise DataError(self.path("_vh_clean_2.ply"), f"has {ply.num_vertices} vertices and no faces (an empty "
+                            "mesh)", _REDOWNLOAD)
         labels_path = self.path("_vh_clean_2.labels.ply")
         labels = read_ply(labels_path)
         if labels.num_vertices != ply.num_vertices or "label" not in labels.vertex:

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from sgprep.errors import DataError, MissingFileError
+from sgprep.io.files import os_problem, read_regular
 
 _TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
@@ -44,8 +45,11 @@ class PlyMesh:
 
 def read_header(path: Path) -> tuple[str, int, list[tuple[str, str]], int, int]:
     """Parse a PLY header: (format, #vertices, vertex properties, #faces, header length in bytes)."""
-    with open(path, "rb") as fh:
-        head = fh.read(1 << 16)
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(1 << 16)
+    except OSError as err:
+        raise os_problem(path, err) from None
     end = head.find(b"end_header")
     if not head.startswith(b"ply") or end < 0:
         raise DataError(path, "is not a PLY file (no 'ply' magic or no 'end_header')", "re-download it")
@@ -131,7 +135,7 @@ def read_ply(path: str | Path) -> PlyMesh:
     if not path.is_file():
         raise MissingFileError(path, "re-download the scan")
     fmt, n_vert, props, n_face, offset = read_header(path)
-    data = path.read_bytes()[offset:]
+    data = read_regular(path, "re-download the scan")[offset:]
     truncated = "is truncated or malformed ({})", "re-download the scan"
     if fmt == "ascii":
         parsed = _ascii_rows(data, n_vert, len(props), n_face)

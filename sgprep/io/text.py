@@ -7,16 +7,16 @@ from pathlib import Path
 
 import numpy as np
 
-from sgprep.errors import DataError, MissingFileError
+from sgprep.errors import DataError
+from sgprep.io.files import read_regular
 
 
 def load_json(path: Path, key: str | None = None, kind: type = list):
     """A JSON file, or its top-level ``key`` (which must hold a ``kind``); DataError when the file
     is missing, not JSON, or not of that shape."""
-    if not path.is_file():
-        raise MissingFileError(path, "re-download it")
+    raw = read_regular(path, "re-download it")
     try:
-        data = json.loads(path.read_bytes())
+        data = json.loads(raw)
     except json.JSONDecodeError as err:
         raise DataError(path, f"is not valid JSON ({err.msg} at line {err.lineno})", "re-download it") from None
     except ValueError as err:  # not UTF-8

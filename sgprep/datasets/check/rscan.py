@@ -226,6 +226,7 @@ def _check_colors(scan: RScanScan, mesh, objects, ids, c: Collector) -> None:
 
 def _check_groups(scan: RScanScan, mesh, segments, groups, c: Collector) -> None:
     path = scan.path(layout.SEMSEG_FILE)
+    c.run("semseg", scan.object_boxes)
     owner: dict[int, int] = {}
     for g in groups:
         gid = int(g["id"])
