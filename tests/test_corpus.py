@@ -90,6 +90,10 @@ RSCAN = [
          skipped={UNREADABLE_COLOUR: 1}, names="frame-000002.color.jpg"),
     Case("colour-empty", "3rscan", _frame("color.jpg", lambda d: b""), skipped={UNREADABLE_COLOUR: 1},
          names="frame-000002.color.jpg"),
+    # a JPEG body that is not the blocks its header declares: project labels from the header (no
+    # pixel is needed), every decode (check, features, pictures) refuses it
+    Case("colour-body-corrupt", "3rscan", _frame("color.jpg", lambda d: d[:len(d) // 2] + bytes(64) + d[len(d) // 2 + 64:]),
+         names="frame-000002.color.jpg"),
     Case("depth-empty", "3rscan", _frame("depth.pgm", lambda d: b""), skipped={NO_DEPTH_QA: 1},
          names="frame-000002.depth.pgm"),
     Case("depth-missing", "3rscan", _frame("depth.pgm", lambda d: None), skipped={NO_DEPTH_QA: 1},

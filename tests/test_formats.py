@@ -1,8 +1,10 @@
+import cv2
 import numpy as np
 import pytest
 
 from sgprep.errors import DataError
 from sgprep.io.images import color_size, decode_color, decode_pgm16, encode_jpeg, encode_png, encode_pgm16
+from sgprep.io.jpeg_scan import jpeg_body_problem
 from sgprep.io.obj import read_obj, write_obj
 from sgprep.io.ply import read_ply, write_ply
 from sgprep.io.sens import SensFile, SensHeader, write_sens
@@ -121,3 +123,49 @@ def test_colour_size_reads_the_header_as_decoding_would(encode):
             color_size(bad)
         with pytest.raises(ValueError):
             decode_color(bad)
+
+
+@pytest.mark.parametrize("params", [[], [cv2.IMWRITE_JPEG_QUALITY, 100], [cv2.IMWRITE_JPEG_RST_INTERVAL, 3],
+                                    [cv2.IMWRITE_JPEG_SAMPLING_FACTOR, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444]],
+                         ids=["420", "q100", "restarts", "444"])
+def test_jpeg_body_walk_passes_every_valid_layout_and_fails_a_corrupt_body(params):
+    img = np.random.default_rng(1).integers(0, 256, (67, 93, 3)).astype(np.uint8)
+    for image in (img, img[:, :, 0]):  # colour (interleaved scan) and grey (one component)
+        data = cv2.imencode(".jpg", image, params)[1].tobytes()
+        assert jpeg_body_problem(data) is None
+        mid = len(data) // 2
+        for patch in (bytes(32), np.random.default_rng(2).integers(0, 256, 32).astype(np.uint8).tobytes()):
+            bad = data[:mid] + patch + data[mid + 32:]  # header and end marker intact: OpenCV decodes it
+            assert cv2.imdecode(np.frombuffer(bad, np.uint8), cv2.IMREAD_UNCHANGED) is not None
+            assert jpeg_body_problem(bad) is not None
+            with pytest.raises(ValueError, match="body is corrupt"):
+                decode_color(bad)
+
+
+def test_sens_header_counts_are_checked_against_the_file_size(tmp_path):
+    import struct
+
+    jpeg = cv2.imencode(".jpg", np.zeros((6, 8, 3), np.uint8))[1].tobytes()
+    write_sens(tmp_path / "s.sens", _header(2), [(np.eye(4), jpeg, np.zeros((3, 4), np.uint16))] * 2)
+    data = bytearray((tmp_path / "s.sens").read_bytes())
+    frames_at = 12 + int.from_bytes(data[4:12], "little") + 256 + 28
+    data[frames_at:frames_at + 8] = struct.pack("<Q", 1 << 40)  # would be 128 TiB of poses
+    (tmp_path / "s.sens").write_bytes(bytes(data))
+    with pytest.raises(DataError, match="claims 1099511627776 frames"):
+        SensFile(tmp_path / "s.sens")
+
+
+def test_a_frame_file_larger_than_its_header_allows_is_never_read(tmp_path):
+    from sgprep.io.files import read_regular
+
+    jpeg = encode_jpeg(np.zeros((54, 96, 3), np.uint8))
+    (tmp_path / "ok.jpg").write_bytes(jpeg)
+    assert read_regular(tmp_path / "ok.jpg", bounded=True) == jpeg
+    (tmp_path / "bomb.jpg").write_bytes(jpeg[:-2] + bytes(1 << 20) + b"\xff\xd9")  # 96×54×3 pixels hold 15 KB
+    with pytest.raises(DataError, match="more than its header allows"):
+        read_regular(tmp_path / "bomb.jpg", bounded=True)
+    import os
+
+    os.mkfifo(tmp_path / "fifo.jpg")
+    with pytest.raises(DataError, match="not a regular file"):  # and never blocks
+        read_regular(tmp_path / "fifo.jpg", bounded=True)

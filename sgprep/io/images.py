@@ -25,11 +25,19 @@ def _truncated(data: bytes) -> bool:
 
 
 def decode_color(data: bytes) -> np.ndarray:
-    """JPEG/PNG bytes → (H, W, 3) uint8 RGB. Raises ``ValueError`` when empty, truncated or undecodable."""
+    """JPEG/PNG bytes → (H, W, 3) uint8 RGB. Raises ``ValueError`` when empty, truncated or undecodable,
+    or when a JPEG's entropy-coded body does not hold the blocks its header declares (OpenCV would
+    return smeared pixels with only a warning on stderr)."""
     if not data:
         raise ValueError("is empty")
     if _truncated(data):
         raise ValueError("is truncated")
+    if data[:2] == b"\xff\xd8":
+        from sgprep.io.jpeg_scan import jpeg_body_problem  # numba: imported where pixels are decoded
+
+        problem = jpeg_body_problem(data)
+        if problem:
+            raise ValueError(f"its body is corrupt: {problem}")
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if img is None:
         raise ValueError("not a decodable colour image")
