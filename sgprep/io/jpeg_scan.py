@@ -2,7 +2,7 @@
 
 OpenCV (libjpeg) decodes a JPEG whose body is corrupt without an error: it prints "Corrupt JPEG
 data" on stderr and returns an image with smeared blocks. :func:`jpeg_body_problem` walks the
-Huffman codes of every block instead (in numba, about a millisecond for 960×540) and says whether
+Huffman codes of every block instead (in numba, about a third of a decode's time) and says whether
 the scan holds exactly the blocks the header declares, as libjpeg's own warnings do: a code that
 is in no table, a marker before the last block, or bytes left after it. Progressive and
 arithmetic-coded JPEGs are not walked (neither dataset uses them).
