@@ -10,6 +10,7 @@ import json
 import os
 import shutil
 import struct
+import warnings
 import zipfile
 from pathlib import Path
 
@@ -68,7 +69,8 @@ def edit_zip(path: Path, name: str, edit) -> None:
 
 def add_zip_member(path: Path, name: str, data: bytes) -> None:
     """Append member ``name`` to a zip (a stray file, or a second member of the same name)."""
-    with zipfile.ZipFile(path, "a", compression=zipfile.ZIP_DEFLATED) as zf:
+    with zipfile.ZipFile(path, "a", compression=zipfile.ZIP_DEFLATED) as zf, warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "Duplicate name": that is the point
         zf.writestr(name, data)
 
 
