@@ -7,6 +7,10 @@ Every function edits a dataset root in place. Files are addressed by their role 
 from __future__ import annotations
 
 import json
+import os
+import shutil
+import struct
+import warnings
 import zipfile
 from pathlib import Path
 
@@ -52,14 +56,59 @@ def rscan_file(root: Path, name: str, scan: int = 0) -> Path:
 
 
 def edit_zip(path: Path, name: str, edit) -> None:
-    """Rebuild a zip with member ``name`` replaced by ``edit(bytes) -> bytes``, or dropped for None."""
+    """Rebuild a zip with member ``name`` replaced by ``edit(bytes) -> bytes``, or dropped for None
+    (each member keeps its compression)."""
     with zipfile.ZipFile(path) as zf:
-        members = [(n, zf.read(n)) for n in zf.namelist()]
+        members = [(i.filename, i.compress_type, zf.read(i)) for i in zf.infolist()]
     with zipfile.ZipFile(path, "w") as zf:
-        for member, data in members:
+        for member, method, data in members:
             new = edit(data) if member == name else data
             if new is not None:
-                zf.writestr(member, new)
+                zf.writestr(member, new, compress_type=method)
+
+
+def add_zip_member(path: Path, name: str, data: bytes) -> None:
+    """Append member ``name`` to a zip (a stray file, or a second member of the same name)."""
+    with zipfile.ZipFile(path, "a", compression=zipfile.ZIP_DEFLATED) as zf, warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "Duplicate name": that is the point
+        zf.writestr(name, data)
+
+
+def set_zip_method(path: Path, name: str, method: int) -> None:
+    """Mark member ``name`` as stored with compression ``method`` (e.g. 9, deflate64, which Python's
+    zipfile cannot decompress), in its local header and its central-directory entry."""
+    with zipfile.ZipFile(path) as zf:
+        member, directory = zf.getinfo(name), zf.start_dir
+    data = bytearray(path.read_bytes())
+    data[member.header_offset + 8:member.header_offset + 10] = method.to_bytes(2, "little")
+    pos = data.find(b"PK\x01\x02", directory)
+    while pos >= 0:
+        n = int.from_bytes(data[pos + 28:pos + 30], "little")
+        if data[pos + 46:pos + 46 + n] == name.encode():
+            data[pos + 10:pos + 12] = method.to_bytes(2, "little")
+        pos = data.find(b"PK\x01\x02", pos + 46)
+    path.write_bytes(bytes(data))
+
+
+def bomb(data: bytes, size: int = 16 << 20) -> bytes:
+    """A JPEG with its header intact and ``size`` bytes of zeros before its end marker: a member that
+    inflates far beyond what its header's width × height × channels can hold."""
+    return data[:-2] + bytes(size) + b"\xff\xd9"
+
+
+def unzip_sequence(root: Path, scan: int = 0) -> Path:
+    """Replace a scan's sequence.zip by the unzipped sequence/ folder; returns the folder."""
+    zipped = rscan_file(root, "sequence.zip", scan)
+    with zipfile.ZipFile(zipped) as zf:
+        zf.extractall(zipped.parent / "sequence")
+    zipped.unlink()
+    return zipped.parent / "sequence"
+
+
+def fifo(path: Path) -> None:
+    """Put a FIFO (a named pipe nobody writes to: reading it blocks forever) in place of ``path``."""
+    path.unlink()
+    os.mkfifo(path)
 
 
 def edit_frame(root: Path, frame: int, kind: str, edit, scan: int = 0) -> None:
@@ -185,3 +234,33 @@ def linked_folder(out: Path, name: str) -> None:
         (target / stray).write_text("not sgprep's\n")
     (out / name).parent.mkdir(parents=True, exist_ok=True)
     (out / name).symlink_to(target, target_is_directory=True)
+
+
+def set_sens_header(root: Path, field: str, value, scan: int = 0) -> None:
+    """Overwrite ``num_frames`` or ``depth_shift`` in a scan's .sens header (after the sensor name
+    and the four 4×4 float32 matrices: int32 ×2, uint32 ×4, float32 depth_shift, uint64 num_frames)."""
+    path = scannet_file(root, ".sens", scan)
+    data = bytearray(path.read_bytes())
+    start = 12 + int.from_bytes(data[4:12], "little") + 256 + 24  # → depth_shift
+    if field == "depth_shift":
+        data[start:start + 4] = struct.pack("<f", value)
+    else:
+        data[start + 4:start + 12] = struct.pack("<Q", value)
+    path.write_bytes(bytes(data))
+
+
+def empty_mesh(path: Path) -> None:
+    """Keep a PLY's header with 0 vertices and 0 faces, and no body: valid, and empty."""
+    head = path.read_bytes().split(b"end_header", 1)[0].decode("ascii")
+    lines = [" ".join(line.split()[:2] + ["0"]) if line.startswith("element ") else line for line in head.splitlines()]
+    path.write_text("\n".join(lines) + "\nend_header\n")
+
+
+def list_rescan_twice(root: Path) -> None:
+    """List the first rescan under a second reference too: a copy of its reference's folder and
+    objects, as a new validation scene."""
+    ids = rscan_ids(root)
+    twin = "twin-" + ids[0]
+    shutil.copytree(root / ids[0], root / twin)
+    edit_json(root / "objects.json", lambda d: d["scans"].append({**d["scans"][0], "scan": twin}))
+    edit_json(root / "3RScan.json", lambda d: d.append({**d[0], "reference": twin, "type": "validation"}))

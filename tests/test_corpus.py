@@ -61,6 +61,7 @@ class Case:
     out_fault: Callable[[Path, Path], object] | None = None  # (out, root): breaks OUT
     report: int | None = None  # exit code of `sgprep report OUT` (run before the stages)
     pack: int | None = None  # exit code of `sgprep pack OUT` (run after report, before the stages)
+    unprivileged: bool = False  # run the commands without the capability that lets root read any file
 
 
 def _frame(kind, edit, frame=2, scan=0):
@@ -94,6 +95,10 @@ RSCAN = [
          skipped={UNREADABLE_COLOUR: 1}, names="frame-000002.color.jpg"),
     Case("colour-empty", "3rscan", _frame("color.jpg", lambda d: b""), skipped={UNREADABLE_COLOUR: 1},
          names="frame-000002.color.jpg"),
+    # a JPEG body that is not the blocks its header declares: project labels from the header (no
+    # pixel is needed), every decode (check, features, pictures) refuses it
+    Case("colour-body-corrupt", "3rscan", _frame("color.jpg", lambda d: d[:len(d) // 2] + bytes(64) + d[len(d) // 2 + 64:]),
+         names="frame-000002.color.jpg"),
     Case("depth-empty", "3rscan", _frame("depth.pgm", lambda d: b""), skipped={NO_DEPTH_QA: 1},
          names="frame-000002.depth.pgm"),
     Case("depth-missing", "3rscan", _frame("depth.pgm", lambda d: None), skipped={NO_DEPTH_QA: 1},
@@ -106,7 +111,21 @@ RSCAN = [
          names="semseg.v2.json"),
     Case("depth-wrong-size", "3rscan", _frame("depth.pgm", lambda d: d.replace(b"224 172", b"112 172", 1)),
          skipped={NO_DEPTH_QA: 1}, names="frame-000002.depth.pgm"),
+    # bounded reads: a frame file is read only when it is a regular file no larger than its header
+    # allows, and a member the zip library cannot decompress is unreadable: each costs its frame
+    Case("zip-bomb-colour", "3rscan", _frame("color.jpg", F.bomb), skipped={UNREADABLE_COLOUR: 1},
+         names="frame-000002.color.jpg"),
+    Case("zip-deflate64-colour", "3rscan", lambda r: F.set_zip_method(F.rscan_file(r, "sequence.zip"),
+         "frame-000002.color.jpg", 9), skipped={UNREADABLE_COLOUR: 1}, names="frame-000002.color.jpg"),
+    Case("fifo-colour", "3rscan", lambda r: F.fifo(F.unzip_sequence(r) / "frame-000002.color.jpg"),
+         skipped={UNREADABLE_COLOUR: 1}, names="frame-000002.color.jpg"),
+    # frame counts come from the scan's metadata: a file of a frame beyond it is one finding, read by no stage
+    Case("stray-frame-far-beyond-count", "3rscan", lambda r: F.add_zip_member(
+        F.rscan_file(r, "sequence.zip"), "frame-999999.pose.txt", b"1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1"),
+        names="frame-999999"),
     # scan-level faults: the scan is reported with a one-line reason, the other scans go on
+    Case("scan-folder-unreadable", "3rscan", lambda r: (r / F.rscan_ids(r)[1]).chmod(0), project=1, failed=1,
+         names="cannot be read (Permission denied)", unprivileged=True),
     Case("object-id-over-65535", "3rscan", lambda r: F.set_object_id(r, 0, F.first_object_id(r), 70000),
          project=1, graphs=1, failed=1, names="labels.instances.annotated.v2.ply"),
     Case("transform-nan", "3rscan", lambda r: F.set_rescan_field(r, "transform", F.nan_matrix()),
@@ -125,6 +144,23 @@ RSCAN = [
     # a rescan without objects.json entries: project needs only its reference's, graphs needs its own
     Case("objects-json-lacks-a-scan", "3rscan", lambda r: F.edit_json(r / "objects.json", lambda d: d["scans"].pop(1)),
          graphs=2, names="objects.json"),
+    # an id listed twice is ambiguous (which entry is meant is unknowable): the scan fails, naming the file
+    Case("reference-is-its-own-rescan", "3rscan", lambda r: F.edit_json(r / "3RScan.json", lambda d: d[0]["scans"].append(
+        {**d[0]["scans"][0], "reference": d[0]["reference"]})), project=1, failed=2, names="3RScan.json"),
+    Case("rescan-under-two-references", "3rscan", F.list_rescan_twice, project=1, failed=1, names="3RScan.json"),
+    Case("objects-json-id-twice", "3rscan", lambda r: F.edit_json(r / "objects.json", lambda d: d["scans"][0][
+        "objects"].append({**d["scans"][0]["objects"][0], "label": "other"})), project=1, failed=2, names="objects.json"),
+    Case("zip-member-twice", "3rscan", lambda r: F.add_zip_member(F.rscan_file(r, "sequence.zip"),
+         "frame-000002.pose.txt", b"1 0 0 5\n0 1 0 0\n0 0 1 0\n0 0 0 1"), project=1, failed=1, names="sequence.zip"),
+    # a value outside its documented shape or set is a fault of its file, never reinterpreted
+    Case("scene-type-capitalised", "3rscan", lambda r: F.edit_json(r / "3RScan.json", lambda d: d[0].update(
+        type="Train")), project=2, names="3RScan.json"),
+    Case("attributes-a-string", "3rscan", lambda r: F.edit_json(r / "objects.json", lambda d: d["scans"][0][
+        "objects"][0].update(attributes={"color": "white"})), project=1, failed=2, names="objects.json"),
+    Case("obb-centre-nan", "3rscan", lambda r: F.edit_json(F.rscan_file(r, "semseg.v2.json"), lambda d: d[
+        "segGroups"][0]["obb"]["centroid"].__setitem__(0, float("nan"))), graphs=1, names="semseg.v2.json"),
+    Case("mesh-empty", "3rscan", lambda r: F.empty_mesh(F.rscan_file(r, "labels.instances.annotated.v2.ply")),
+         project=1, graphs=1, failed=1, names="labels.instances.annotated.v2.ply"),
     # run-level faults: one line naming the flag or path, exit 2
     Case("resolution-zero", "3rscan", lambda r: None, check=None, project=2, names="--resolution",
          args=("--resolution", "0x0")),
@@ -151,12 +187,30 @@ SCANNET = [
     Case("aggregation-id-over-65535", "scannet", lambda r: F.edit_json(
         F.scannet_file(r, ".aggregation.json"), lambda d: d["segGroups"][0].update(id=70000, objectId=70000)),
         project=1, graphs=1, failed=1, names=".aggregation.json"),
+    Case("aggregation-object-id-twice", "scannet", lambda r: F.edit_json(F.scannet_file(r, ".aggregation.json"),
+         lambda d: d["segGroups"][1].update(id=d["segGroups"][0]["id"], objectId=d["segGroups"][0]["objectId"])),
+         project=1, failed=1, names=".aggregation.json"),
+    Case("mesh-empty-scannet", "scannet", lambda r: [F.empty_mesh(F.scannet_file(r, s)) for s in (
+        "_vh_clean_2.ply", "_vh_clean_2.labels.ply")] and F.edit_json(F.scannet_file(
+            r, "_vh_clean_2.0.010000.segs.json"), lambda d: d.update(segIndices=[])),
+         project=1, graphs=1, failed=1, names="_vh_clean_2.ply"),
     Case("sens-colour-corrupt", "scannet", lambda r: F.edit_sens_frame(r, 3, "color", GARBAGE),
          skipped={UNREADABLE_COLOUR: 1}, names=".sens"),
     Case("sens-colour-truncated", "scannet", lambda r: F.edit_sens_frame(r, 3, "color", lambda d: d[:len(d) // 2]),
          skipped={UNREADABLE_COLOUR: 1}, names=".sens"),
     Case("sens-depth-corrupt", "scannet", lambda r: F.edit_sens_frame(r, 3, "depth", GARBAGE),
          skipped={NO_DEPTH_QA: 1}, names=".sens"),
+    # counts and sizes in a header are checked against the file before anything is allocated for them
+    Case("sens-header-2e40-frames", "scannet", lambda r: F.set_sens_header(r, "num_frames", 1 << 40), project=1,
+         failed=1, names=".sens"),
+    Case("sens-depth-shift-zero", "scannet", lambda r: F.set_sens_header(r, "depth_shift", 0.0), project=1,
+         failed=1, names=".sens"),
+    Case("sens-depth-shift-negative", "scannet", lambda r: F.set_sens_header(r, "depth_shift", -1000.0), project=1,
+         failed=1, names=".sens"),
+    Case("export-fifo-colour", "scannet", lambda r: F.fifo(_export(r) / "color" / "3.jpg"),
+         skipped={UNREADABLE_COLOUR: 1}, names="3.jpg", layout="export"),
+    Case("export-stray-frame", "scannet", lambda r: shutil.copy(_export(r) / "pose" / "0.txt",
+         _export(r) / "pose" / "999999.txt"), names="frame 999999", layout="export"),
     Case("export-pose-missing", "scannet", lambda r: F.missing(_export(r) / "pose" / "2.txt"),
          skipped={MISSING_POSE: 1}, names="2.txt", layout="export"),
     Case("export-pose-not-matrix", "scannet", lambda r: (_export(r) / "pose" / "2.txt").write_text("nope"),
@@ -314,10 +368,17 @@ def _tree(top: Path, skip: Path) -> dict[str, tuple[int, int]]:
             if p.is_file() and skip not in p.parents}
 
 
-def _sgprep(*args, cwd: Path) -> subprocess.CompletedProcess:
+#: As root, file permissions bind only a process without CAP_DAC_OVERRIDE / CAP_DAC_READ_SEARCH.
+UNPRIVILEGED = ["setpriv", "--bounding-set=-dac_override,-dac_read_search", "--"] if os.geteuid() == 0 else []
+
+
+def _sgprep(*args, cwd: Path, unprivileged: bool = False) -> subprocess.CompletedProcess:
     env = {**os.environ, "COLUMNS": "400", "NO_COLOR": "1"}
-    return subprocess.run([sys.executable, "-m", "sgprep", *map(str, args)], cwd=cwd, capture_output=True, text=True,
-                          env=env, timeout=300)
+    prefix = UNPRIVILEGED if unprivileged else []
+    if prefix and not shutil.which(prefix[0]):
+        pytest.skip("running as root without setpriv: permissions cannot be tested")
+    return subprocess.run([*prefix, sys.executable, "-m", "sgprep", *map(str, args)], cwd=cwd, capture_output=True,
+                          text=True, env=env, timeout=300)
 
 
 def _no_traceback(result: subprocess.CompletedProcess) -> None:
@@ -341,7 +402,7 @@ def test_bad_input(case: Case, samples: Path, tmp_path: Path):
     before = _tree(tmp_path, out)
     common = ["--dataset", case.dataset, "--root", root]
     if case.check is not None:
-        result = _sgprep("check", *common, "--json", cwd=work)
+        result = _sgprep("check", *common, "--json", cwd=work, unprivileged=case.unprivileged)
         _no_traceback(result)
         assert result.returncode == case.check, result.stdout[-3000:] + result.stderr[-2000:]
         if case.names:  # an error names the file (exit 1), or a warning does (exit 0)
@@ -357,7 +418,8 @@ def test_bad_input(case: Case, samples: Path, tmp_path: Path):
     for stage, expected in (("project", case.project), ("graphs", case.graphs)):
         if expected is None:
             continue
-        result = _sgprep(stage, *common, "--out", out, *(args if stage == "project" else ()), cwd=work)
+        result = _sgprep(stage, *common, "--out", out, *(args if stage == "project" else ()), cwd=work,
+                         unprivileged=case.unprivileged)
         _no_traceback(result)
         assert result.returncode == expected, result.stdout[-2000:] + result.stderr[-3000:]
         if expected == 2:
