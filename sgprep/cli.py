@@ -464,6 +464,9 @@ def train_minimal(dataset: str = typer.Option("3rscan", "--dataset", "-d", help=
                   seed: int = typer.Option(0, help="random seed (same seed → same metrics)"),
                   frame: str = typer.Option("reference", help="rescan graphs in their reference's frame, or 'scan'"),
                   report: Optional[Path] = typer.Option(None, help="JSON report path (default OUT/<dataset>/train/report.json)"),
+                  features: str = typer.Option("builtin", help="patch and view features: 'builtin' descriptors, or "
+                                               "'dinov2' (runs `sgprep features`; docs/features.md)"),
+                  weights: Optional[Path] = typer.Option(None, help="DINOv2 checkpoint for --features dinov2"),
                   force: bool = ForceOpt, sets: Optional[list[str]] = SetOpt, config: Optional[Path] = ConfigOpt) -> None:
     """Train a small SceneGraphLoc-style model on the shards and report room retrieval. Runs the
     project, graphs and feature stages first; they keep what is complete and made from the same
@@ -479,18 +482,29 @@ def train_minimal(dataset: str = typer.Option("3rscan", "--dataset", "-d", help=
     from sgprep.train.settings import MODALITIES, TrainSettings
     from sgprep.train.trainer import train
 
+    if features not in ("builtin", "dinov2"):
+        raise DataError("--features", f"'{features}' is not 'builtin' or 'dinov2'", "see --help")
     if frame not in ("reference", "scan"):
         raise DataError("--frame", f"'{frame}' is not 'reference' or 'scan'", "see --help")
     if not modalities or set(modalities) - set(MODALITIES):
         raise DataError("--modalities", f"'{modalities}' is not a combination of {''.join(MODALITIES)}", "e.g. PASR")
     if root is None and config is None and "root" not in parse_sets(sets):
         root, out = _training_set(dataset), out or Path(load_config(dataset).out) / "synthetic"
-    cfg = _config(dataset, config, sets, root=str(root) if root else None, out=str(out) if out else None)
+    cfg = _config(dataset, config, sets, root=str(root) if root else None, out=str(out) if out else None,
+                  **{"features.weights": str(weights) if weights else None})
     _run_stage("projecting", project_stage.run, frames=True, cfg=cfg, force=force)
     _run_stage("scene graphs", graphs_stage.run, cfg=cfg, force=force)
-    _run_stage("features", features_stage.run, cfg=cfg, force=force)
+    tables = {}
+    if features == "dinov2":
+        from sgprep.features import extract as dinov2_stage
+
+        _run_stage("features (DINOv2)", dinov2_stage.run, cfg=cfg, force=force)
+        tables = {"patch_table": "patch_tokens", "view_table": "object_embeddings"}
+    else:
+        _run_stage("features", features_stage.run, cfg=cfg, force=force)
     report_path = report or cfg.out / dataset / "train" / "report.json"
-    result = train(cfg.out, dataset, TrainSettings(epochs=epochs, modalities=modalities, seed=seed, frame=frame), report_path)
+    result = train(cfg.out, dataset, TrainSettings(epochs=epochs, modalities=modalities, seed=seed, frame=frame,
+                                                   **tables), report_path)
     _retrieval_table(result, f"room retrieval ({dataset}, modalities {modalities})")
     console.print(f"report {report_path}, checkpoint {report_path.with_suffix('.pt')}")
 

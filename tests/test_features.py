@@ -222,3 +222,20 @@ def test_scaled_boxes_cover_the_same_region():
     box = scale_box((10, 20, 30, 41), sx, sy, 1296, 968)
     assert box[0] <= 10 * sx < box[0] + 1 and box[3] - 1 < 41 * sy <= box[3]
     assert scale_box((447, 335, 448, 336), sx, sy, 1296, 968)[2:] == (1296, 968)
+
+
+def test_weights_are_found_in_the_local_caches_only(tmp_path, monkeypatch):
+    from sgprep.features.backbone import find_weights
+
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch"))
+    monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "hf"))
+    with pytest.raises(DataError, match="never downloads"):
+        find_weights("vits14", None)
+    snap = tmp_path / "hf" / "models--timm--vit_small_patch14_dinov2.lvd142m" / "snapshots" / "abc" / "model.safetensors"
+    snap.parent.mkdir(parents=True)
+    snap.write_bytes(b"x")
+    assert find_weights("vits14", None) == snap
+    hub = save_official(tmp_path / "torch" / "hub" / "checkpoints" / "dinov2_vits14_pretrain.pth")
+    assert find_weights("vits14", None) == hub  # the torch-hub cache is looked in first
+    with pytest.raises(DataError, match="dinov2_vitb14_pretrain.pth"):
+        find_weights("vitb14", None)  # another backbone's file is not taken

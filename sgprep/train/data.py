@@ -47,7 +47,8 @@ class _Frames:
         out, dataset: the output root and dataset the shards were written for.
         split: ``train``, ``val``, ``test`` or ``all``.
         features: folder of ``part-<scan>.parquet`` with ``scan_id``, ``frame_idx``, ``features``
-            (list<float32>, patches × dims row-major), e.g. ``OUT/<dataset>/patch_features``.
+            (list<float32>, patches × dims row-major), e.g. ``OUT/<dataset>/patch_features``, or
+            ``sgprep features``' ``OUT/<dataset>/patch_tokens`` (``tokens``, float16 or float32).
         candidates: scans per item: the target plus ``candidates - 1`` of other rooms.
         seed: seeds the negatives, temporal picks and shuffling.
     """
@@ -90,7 +91,7 @@ class _Frames:
 
     def _features(self, scan_id: str, frame_idx: np.ndarray, cells: int) -> np.ndarray:
         path = self.features / f"part-{scan_id}.parquet"
-        table = read_folder_scan(self.features, scan_id, ["frame_idx", "features"])  # per-scan or packed
+        table = read_folder_scan(self.features, scan_id)  # per-scan or packed
         if table is None:
             raise DataError(path, "is missing", "supply features for every scan: columns scan_id, frame_idx, "
                             "features (list<float32>, patches × dims)")
@@ -98,7 +99,8 @@ class _Frames:
         missing = [int(f) for f in frame_idx if int(f) not in row_of]
         if missing:
             raise DataError(path, f"has no features for frame(s) {missing[:3]}", "supply every projected frame")
-        flat = _rows(table.column("features"), table.num_rows).astype(np.float32)
+        column = "tokens" if "tokens" in table.column_names else "features"  # `sgprep features`' patch_tokens
+        flat = _rows(table.column(column), table.num_rows).astype(np.float32)
         return flat[[row_of[int(f)] for f in frame_idx]].reshape(len(frame_idx), cells, -1)
 
     def _item(self, scan_id: str, shard: dict[str, np.ndarray], i: int) -> dict:

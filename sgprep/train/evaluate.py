@@ -21,6 +21,6 @@ def evaluate(out, dataset, index: ShardIndex, graphs, patch_enc, node_enc, s: Tr
         patches = {}
         for split in HELD_OUT:
             if index.split_scans(split):
-                for item in FrameMapDataset(out, dataset, split, out / dataset / "patch_features", 1, s.seed):
+                for item in FrameMapDataset(out, dataset, split, out / dataset / s.patch_table, 1, s.seed):
                     patches[(item["scan_id"], item["frame_idx"])] = patch_enc(item["patch_features"]).numpy().reshape(-1)
     return evaluate_embeddings(out, dataset, patches, nodes, s.seed)

@@ -104,6 +104,9 @@ def _view_features(folder: Path, scan_id: str, nodes: list[dict]) -> np.ndarray:
     if table is None:
         raise DataError(folder / f"part-{scan_id}.parquet", "is missing",
                         "supply view features for every scan (scan_id, object_id, features)")
-    rows = {r["object_id"]: r["features"] for r in table.to_pylist()}
+    if "embeddings" in table.column_names:  # `sgprep features`' object_embeddings: the mean over the top-K views
+        rows = {r["object_id"]: np.mean(np.asarray(r["embeddings"], np.float32), 0).tolist() for r in table.to_pylist()}
+    else:
+        rows = {r["object_id"]: r["features"] for r in table.to_pylist()}
     dims = len(next(iter(rows.values()))) if rows else 1
     return np.array([rows.get(n["node_id"], [0.0] * dims) for n in nodes], np.float32)

@@ -23,3 +23,5 @@ class TrainSettings:
     candidates: int = 10
     frame: str = "reference"  # rescan graphs in their reference scan's frame ("scan": their own)
     seed: int = 0
+    patch_table: str = "patch_features"  # patch features read (`sgprep features`: patch_tokens)
+    view_table: str = "object_view_features"  # object image features read (`sgprep features`: object_embeddings)

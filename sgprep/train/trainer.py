@@ -32,8 +32,8 @@ def train(out: Path, dataset: str, s: TrainSettings, report_path: Path | None = 
     torch.use_deterministic_algorithms(True)
     out = Path(out)
     index = ShardIndex(out, dataset)
-    train_set = FrameDataset(out, dataset, "train", out / dataset / "patch_features", s.candidates, s.seed, shuffle=True)
-    views = out / dataset / "object_view_features" if "I" in s.modalities else None
+    train_set = FrameDataset(out, dataset, "train", out / dataset / s.patch_table, s.candidates, s.seed, shuffle=True)
+    views = out / dataset / s.view_table if "I" in s.modalities else None
     graphs = load_graphs(out, dataset, index.scans, s.resolution, views, s.frame)
     mods = [m for m in MODALITIES if m in s.modalities]
     dims = {m: graphs[index.scans[0]][m].shape[-1] for m in mods}
