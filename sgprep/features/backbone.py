@@ -255,7 +255,8 @@ class Backbone:
         check_state(path, state, expected, spec.backbone)
         model.load_state_dict({k: v for k, v in state.items() if k in expected}, strict=False)
         model.embeddings.interpolate_pos_encoding = self._positions  # DINOv2's own interpolation
-        self.model, self.spec, self.blocks_in_file = model.eval().to(spec.device), spec, depth
+        self.device = resolve_device(spec.device)  # on the worker that runs it
+        self.model, self.spec, self.blocks_in_file = model.eval().to(self.device), spec, depth
         self._out: list = []
         layer = model.encoder.layer[spec.block]
         module = layer if spec.facet == "token" else getattr(layer.attention, spec.facet[0] + "_proj")
@@ -272,7 +273,7 @@ class Backbone:
         torch = self.torch
         self._out.clear()
         with torch.inference_mode():
-            self.model(pixel_values=torch.from_numpy(np.ascontiguousarray(images)).to(self.spec.device))
+            self.model(pixel_values=torch.from_numpy(np.ascontiguousarray(images)).to(self.device))
             tokens = self._out[0].float()
             if l2_norm:
                 tokens = torch.nn.functional.normalize(tokens, dim=-1)

@@ -11,7 +11,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -199,8 +199,9 @@ def spec_of(cfg: Config) -> Spec:
     weights = find_weights(f.backbone, f.weights)
     if not weights.is_file():
         raise DataError(weights, "is missing", "pass --weights an existing checkpoint (docs/features.md)")
+    local = cfg.executor == "local"  # a cluster's driver may have no GPU: its workers resolve the device
     return Spec(f.backbone, str(weights.resolve()), sha256(weights), default_block(f.backbone, f.block),
-                f.facet, resolve_device(f.device))
+                f.facet, resolve_device(f.device) if local else f.device)
 
 
 def run(cfg: Config, on_scan=None, force: bool = False, on_note=None) -> tuple[Path, list[dict]]:
@@ -208,7 +209,8 @@ def run(cfg: Config, on_scan=None, force: bool = False, on_note=None) -> tuple[P
     frames or its ``patches``/``object_views`` shards changed; other settings or weights are refused
     (or replaced with ``--force``)."""
     spec = spec_of(cfg)
-    load_backbone(spec)  # a bad weights file fails here, once, before any scan
+    # a bad weights file fails here, once, before any scan (checked on the CPU where workers are elsewhere)
+    load_backbone(spec if cfg.executor == "local" else replace(spec, device="cpu"))
     with locked(cfg.out):
         splits, scans = select_scans(cfg)
         projected = Manifest(cfg.out, cfg.dataset, "project").section.get("scans", {})
@@ -219,5 +221,5 @@ def run(cfg: Config, on_scan=None, force: bool = False, on_note=None) -> tuple[P
         stage = Stage("dinov2", DINOV2_TABLES, settings, feature_scan, lambda s: FeatureJob(cfg, s, spec),
                       inputs=lambda s: " ".join(projected[s]["shards"][t]["sha256"] for t in ("patches", "object_views")),
                       extra={"backbone": spec.backbone, "block": spec.block, "weights": spec.weights},
-                      gpus=1.0 if spec.device == "cuda" else 0.0)
+                      gpus=1.0 if cfg.features.device == "cuda" else 0.0)
         return run_stage(cfg, stage, splits, scans, on_scan, force, on_note)
