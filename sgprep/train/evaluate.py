@@ -26,7 +26,7 @@ def held_out_features(out, dataset: str, index: ShardIndex, s: TrainSettings) ->
     features = {}
     for split in HELD_OUT:
         if index.split_scans(split):
-            for item in FrameMapDataset(out, dataset, split, out / dataset / "patch_features", 1, s.seed):
+            for item in FrameMapDataset(out, dataset, split, out / dataset / s.patch_table, 1, s.seed):
                 features[(item["scan_id"], item["frame_idx"])] = item["patch_features"]
     return features
 
