@@ -13,14 +13,23 @@ from rich.console import Console
 from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
                            TimeRemainingColumn)
 from rich.table import Table
+from rich.text import Text
 
 from sgprep import __version__
 from sgprep.config import DATASETS, Config, load_config, parse_sets
-from sgprep.errors import DataError
+from sgprep.errors import DataError, environment_fault, missing_extra
 
 app = typer.Typer(help="Ground truth for cross-modal localization on 3D scene graphs (3RScan + 3DSSG, ScanNet).",
                   no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False)
-console = Console(stderr=True)
+# no markup: a message is printed as it is (install hints keep their [extra], ids their brackets);
+# soft wrap: a line longer than the terminal is never broken, so a path stays one piece to copy
+console = Console(stderr=True, markup=False, highlight=False, soft_wrap=True)
+
+
+def say(message: str, tag: str = "", style: str = "") -> None:
+    """Print one line on stderr: ``tag`` (``error:``, ``note:``) in ``style``, then ``message`` verbatim."""
+    console.print(Text.assemble((tag, style), " " if tag and message else "", message))
+
 
 def _field(key: str):
     """The pydantic field of dotted config key ``key``."""
@@ -98,24 +107,38 @@ def _data_errors(fn):
     @wraps(fn)
     def wrapper(*args, **kwargs):
         try:
-            return fn(*args, **kwargs)
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                sys.stdout.flush()  # a closed pipe shows here, within the boundary, not at interpreter exit
         except DataError as err:
-            console.print(f"[bold red]error:[/] {err}", highlight=False, soft_wrap=True)
+            say(str(err), "error:", "bold red")
             raise typer.Exit(2) from None
-        except (typer.Exit, KeyboardInterrupt):
+        except KeyboardInterrupt:
+            say("interrupted: the scans finished so far are kept, a rerun of the same command goes on from them",
+                "stopped:", "bold yellow")
+            raise typer.Exit(130) from None
+        except typer.Exit:
             raise
         except Exception as err:  # noqa: BLE001 - the last line of defence against a traceback
+            fault = missing_extra(err) or (environment_fault(err, kwargs.get("out") or ".")
+                                           if isinstance(err, OSError) else None)
+            if fault is not None:
+                if fault.problem.endswith("(EPIPE)"):  # nobody reads stdout any more: let the exit be quiet
+                    os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+                say(str(fault), "error:", "bold red")
+                raise typer.Exit(2) from None
             if os.environ.get("SGPREP_DEBUG"):
                 raise
-            console.print(f"[bold red]internal error:[/] {type(err).__name__}: {err}. This is a bug in sgprep: "
-                          "please report it (SGPREP_DEBUG=1 shows the traceback)", highlight=False, soft_wrap=True)
+            say(f"{type(err).__name__}: {err}. This is a bug in sgprep: please report it (SGPREP_DEBUG=1 shows "
+                "the traceback)", "internal error:", "bold red")
             raise typer.Exit(3) from None
 
     return wrapper
 
 
 def _progress() -> Progress:
-    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+    return Progress(TextColumn("{task.description}", markup=False), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                     TextColumn("eta"), TimeRemainingColumn(),
                     console=console, transient=not sys.stderr.isatty())
 
@@ -165,19 +188,17 @@ def _run_stage(label: str, run, frames: bool = False, **kwargs) -> tuple:
             kwargs["on_frame"] = lambda: (count.__setitem__("seen", count["seen"] + 1), frames_progress())
         manifest, results = run(on_scan=scan_done, **kwargs)
     for note in notes:
-        console.print(f"[yellow]note:[/] {note}", highlight=False, soft_wrap=True)
+        say(note, "note:", "yellow")
     for r in failed:
-        console.print(f"[yellow]failed scan[/] {r['scan_id']}: {r['report']['error']}", highlight=False, soft_wrap=True)
+        say(f"{r['scan_id']}: {r['report']['error']}", "failed scan", "yellow")
     reused = sum(bool(r.get("reused")) for r in results)
     if reused:
-        console.print(f"{reused} of {len(results)} scans were complete already and kept (--force recomputes them)",
-                      highlight=False)
+        console.print(f"{reused} of {len(results)} scans were complete already and kept (--force recomputes them)")
     if not sys.stderr.isatty():  # no live bars off a terminal: one line per stage
         kept = {r["scan_id"] for r in results if r.get("reused")}
         computed = sum(n for s, n in planned.items() if s not in kept)
         console.print(f"{label}: {len(results)} scans ({reused} kept, {len(failed)} failed)"
-                      + (f", {computed} frames" if frames else "") + f" in {time.perf_counter() - start:.1f} s",
-                      highlight=False)
+                      + (f", {computed} frames" if frames else "") + f" in {time.perf_counter() - start:.1f} s")
     return manifest, results, failed
 
 
@@ -250,8 +271,7 @@ def check(dataset: str = DatasetOpt, root: Optional[Path] = RootOpt,
     else:
         for f in report.findings:
             colour = "red" if f.severity == "error" else "yellow"
-            console.print(f"[{colour}]{f.severity}[/] [{f.check}] {f.path}: {f.problem}" + (f". {f.fix}" if f.fix else ""),
-                          highlight=False, soft_wrap=True)
+            say(f"[{f.check}] {f.path}: {f.problem}" + (f". {f.fix}" if f.fix else ""), f.severity, colour)
         table = Table(title=f"check {dataset}", show_header=False)
         table.add_row("root", str(cfg.root))
         table.add_row("scans checked", str(report.scans))
@@ -262,8 +282,8 @@ def check(dataset: str = DatasetOpt, root: Optional[Path] = RootOpt,
             table.add_row(f"  {name}", str(n))
         console.print(table)
         code = report.exit_code(strict)
-        console.print("[bold green]clean[/]" if not report.findings else "[bold red]problems found[/]" if code
-                      else "[bold yellow]usable, with warnings[/]")
+        say("", *(("clean", "bold green") if not report.findings else ("problems found", "bold red") if code
+                  else ("usable, with warnings", "bold yellow")))
     raise typer.Exit(report.exit_code(strict))
 
 
@@ -365,7 +385,7 @@ def pack(out: Path = typer.Argument(..., help="output root to pack (holds manife
     with locked(out):
         done = pack_out(out, target_mb)
         write_card(out)
-    console.print(f"packed {done['shards']} shards into {done['files']} files under {out}", highlight=False)
+    console.print(f"packed {done['shards']} shards into {done['files']} files under {out}")
 
 
 @app.command()
@@ -475,8 +495,7 @@ def _training_set(dataset: str) -> Path:
 
     path = cached_path(dataset)
     console.print(f"no --root given: training on a synthetic {dataset} set of {c.rooms} rooms × {1 + c.rescans} scans "
-                  f"× {c.frames} frames ({c.validation} rooms held out) in {path} (pass --root DIR for real data)",
-                  highlight=False)
+                  f"× {c.frames} frames ({c.validation} rooms held out) in {path} (pass --root DIR for real data)")
     if ready(path):
         console.print("  generated on an earlier run and kept (delete the folder to regenerate)")
         return path
@@ -490,8 +509,8 @@ def _training_set(dataset: str) -> Path:
 def _retrieval_table(report: dict, title: str) -> None:
     """The paper's layout: R@1/3/5 per scenario and candidate count, with the reference rows."""
     if not any(report["retrieval"].values()):
-        console.print("[yellow]no held-out query has a scene of another room in its split to be told from[/]: "
-                      "nothing to rank (generate more rooms)", highlight=False)
+        say("nothing to rank (generate more rooms)", "no held-out query has a scene of another room in its split "
+            "to be told from:", "yellow")
         return
     table = Table(title=title)
     for col in ("method", "scenario", "scenes", "queries", "R@1", "R@3", "R@5"):
@@ -507,7 +526,7 @@ def _retrieval_table(report: dict, title: str) -> None:
                                   *(f"{r[f'chance_R@{k}']:.3f}" for k in (1, 3, 5)))
     console.print(table)
     console.print(f"{report['storage_mb_per_scene']:.4f} MB per scene, {report['retrieval_ms_per_query']:.2f} ms per "
-                  f"query, {report['unlabelled']} frames without a labelled patch not scored", highlight=False)
+                  f"query, {report['unlabelled']} frames without a labelled patch not scored")
 
 
 @app.command()

@@ -1,11 +1,15 @@
-"""The one exception type for bad input data.
+"""The one exception type for bad input data, and the faults of the machine that read like it.
 
 Every reader raises :class:`DataError` with the offending file, what is wrong with it and what
-the user can do, so the CLI can print a single line instead of a traceback.
+the user can do, so the CLI can print a single line instead of a traceback. A missing optional
+package (:func:`missing_extra`) and a full, read-only or forbidden disk (:func:`environment_fault`)
+become the same kind of line: they are the user's to fix, not bugs.
 """
 
 from __future__ import annotations
 
+import errno
+import os
 from pathlib import Path
 
 
@@ -28,6 +32,15 @@ class DataError(Exception):
         text = f"{self.path}: {self.problem}"
         return f"{text}. {self.fix}" if self.fix else text
 
+    def __reduce__(self):  # raised in a worker process, it travels back pickled: rebuild it from its fields
+        return _rebuild, (type(self), self.path, self.problem, self.fix)
+
+
+def _rebuild(cls, path, problem, fix):
+    err = cls.__new__(cls)
+    DataError.__init__(err, path, problem, fix)
+    return err
+
 
 class MissingFileError(DataError):
     """A file the layout requires is absent (a kind of :class:`DataError`, so readers and checks can
@@ -35,3 +48,36 @@ class MissingFileError(DataError):
 
     def __init__(self, path: str | Path, fix: str = ""):
         super().__init__(path, "is missing", fix)
+
+#: optional packages → the extra of pyproject.toml that installs them
+EXTRAS = {"torch": "train", "dask": "dask", "distributed": "dask", "ray": "ray", "matplotlib": "viz",
+          "trimesh": "viz"}
+
+
+def missing_extra(err: BaseException) -> DataError | None:
+    """The one-line error for an optional dependency that is not installed, found in ``err`` or the
+    exceptions it was raised from; None when no optional package is missing (then it is a bug)."""
+    while err is not None:
+        name = (getattr(err, "name", None) or "").partition(".")[0] if isinstance(err, ImportError) else ""
+        if name in EXTRAS:
+            return DataError(name, "is not installed", f"pip install 'sgprep[{EXTRAS[name]}]'")
+        err = err.__cause__ or err.__context__
+    return None
+
+
+#: faults of the machine, not of sgprep or of the data (docs/reliability.md, run-level): errno → fix
+ENVIRONMENT = {errno.ENOSPC: "free space on that disk, or pass --out another one",
+               errno.EDQUOT: "free space within your quota, or pass --out another disk",
+               errno.EROFS: "pass --out a folder on a writable file system",
+               errno.EACCES: "give your user access to it, or pass another path",
+               errno.EPERM: "give your user access to it, or pass another path",
+               errno.EPIPE: "the program reading sgprep's output closed it early"}
+
+
+def environment_fault(err: OSError, where: str | Path) -> DataError | None:
+    """``err`` as the run-level error naming its file (or ``where`` when the OS gave none, as
+    pyarrow's writes do), when it is a fault of the machine; None otherwise."""
+    if err.errno not in ENVIRONMENT:
+        return None
+    path = err.filename if err.filename is not None else "<stdout>" if err.errno == errno.EPIPE else where
+    return DataError(path, f"{os.strerror(err.errno).lower()} ({errno.errorcode[err.errno]})", ENVIRONMENT[err.errno])

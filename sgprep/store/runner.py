@@ -6,6 +6,7 @@
 
 from __future__ import annotations
 
+import errno
 import os
 import threading
 import time
@@ -15,6 +16,8 @@ from typing import Callable, Iterator
 
 from sgprep.errors import DataError
 
+#: errnos of a write that cannot succeed for any scan: they end the run (docs/reliability.md, run-level)
+OUTPUT_FAULTS = (errno.ENOSPC, errno.EDQUOT, errno.EROFS)
 
 
 class ScanFailure(dict):
@@ -25,9 +28,9 @@ class ScanFailure(dict):
 def scan_errors(scan_id: str, report: dict) -> Iterator[ScanFailure]:
     """Turn a scan's failure into its manifest entry, so one bad scan never stops the others.
 
-    A DataError (bad data) becomes ``report["error"]``; any other exception is reported as a bug
-    with its type, still without a traceback. Use as ``with scan_errors(...) as failed: …`` and
-    return ``failed`` once ``report["error"]`` is set.
+    A DataError (bad data) becomes ``report["error"]``; a full or read-only disk ends the run; any
+    other exception is reported as a bug with its type, still without a traceback. Use as
+    ``with scan_errors(...) as failed: …`` and return ``failed`` once ``report["error"]`` is set.
     """
     failed = ScanFailure(scan_id=scan_id, shards={}, report=report)
     try:
@@ -35,6 +38,8 @@ def scan_errors(scan_id: str, report: dict) -> Iterator[ScanFailure]:
     except DataError as err:
         report["error"] = str(err)
     except Exception as err:  # noqa: BLE001 - a bug must cost one scan, not the run
+        if isinstance(err, OSError) and err.errno in OUTPUT_FAULTS:  # the disk: every scan would fail alike
+            raise
         report["error"] = f"scan {scan_id}: internal error {type(err).__name__}: {err} (a bug in sgprep: please report it)"
 
 
