@@ -76,6 +76,58 @@ def test_ray_runs_each_scan_on_ray_workers(rscan_root, tmp_path, local):
     assert _hashes(tmp_path / "out") == local
 
 
+@pytest.fixture
+def ray_head():
+    """A Ray cluster already running on this machine, as `ray start --head` leaves one; yields its address.
+    Stopped by its own process group (never `ray stop`, which stops every Ray on the machine)."""
+    import shutil
+    import signal
+    import socket
+    import subprocess
+    import sys
+    import tempfile
+    import time
+
+    pytest.importorskip("ray")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    ray_cli = str(Path(sys.executable).parent / "ray")
+    temp = tempfile.mkdtemp(prefix="sgr-")  # short: Ray's socket paths live under it
+    env = {**os.environ, "RAY_AUTH_MODE": "disabled", "RAY_USAGE_STATS_ENABLED": "0"}  # a bare `ray start`
+    head = subprocess.Popen([ray_cli, "start", "--head", "--block", f"--port={port}", "--num-cpus=1",
+                             "--include-dashboard=false", f"--temp-dir={temp}"], start_new_session=True, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    address = f"127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 120
+        while subprocess.run([ray_cli, "status", f"--address={address}"], capture_output=True, env=env).returncode:
+            assert head.poll() is None and time.monotonic() < deadline, "the Ray head did not start"
+            time.sleep(1)
+        yield address
+    finally:
+        if head.poll() is None:
+            os.killpg(head.pid, signal.SIGTERM)
+            head.wait(60)
+        shutil.rmtree(temp, ignore_errors=True)
+
+
+def test_ray_without_an_address_starts_a_private_runtime_beside_a_running_cluster(ray_head, rscan_root, tmp_path,
+                                                                                   local):
+    """No --address means a private local runtime, every time: RAY_ADDRESS (like /tmp/ray's record
+    of the last `ray start`) points at the running cluster, and ray.init(None) would join it."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "out"
+    result = subprocess.run([sys.executable, "-m", "sgprep", "project", "-d", "3rscan", "--root", str(rscan_root),
+                             "--out", str(out), "--executor", "ray", "--jobs", "2"], capture_output=True, text=True,
+                            env={**os.environ, "RAY_ADDRESS": ray_head, "RAY_AUTH_MODE": "disabled"}, timeout=300,
+                            cwd=tmp_path)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert _hashes(out) == local
+
+
 def test_an_unknown_executor_is_refused():
     with pytest.raises(ValueError, match="unknown executor"):
         run_scans(whoami, [1], 1, executor="spark")

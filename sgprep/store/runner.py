@@ -144,7 +144,9 @@ def _ray(fn: Callable, jobs: list, processes: int, threads: int, address: str | 
         raise DataError("--executor ray", "needs ray", "pip install 'sgprep[ray]'") from err
     started = not ray.is_initialized()
     if started:
-        ray.init(address=address, num_cpus=None if address else processes, include_dashboard=False,
+        # no address: a private runtime, even where a cluster already runs (ray.init(None) would join
+        # it, found through RAY_ADDRESS or /tmp/ray, and refuse num_cpus)
+        ray.init(address=address or "local", num_cpus=None if address else processes, include_dashboard=False,
                  log_to_driver=False)
     try:
         task = ray.remote(num_cpus=1)(_in_worker)
