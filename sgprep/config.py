@@ -96,14 +96,38 @@ def flag_name(key: str) -> str:
     return "--" + key.rpartition(".")[2].replace("_", "-")
 
 
+#: bounds of a config document: a config is a few kB; aliases may not expand it past this many values
+MAX_CONFIG_BYTES = 1 << 20
+MAX_CONFIG_VALUES = 100_000
+
+
 def _read_yaml(source, where: str) -> dict:
+    text = source.read_bytes()[:MAX_CONFIG_BYTES + 1]
+    if len(text) > MAX_CONFIG_BYTES:
+        raise DataError(where, f"is over {MAX_CONFIG_BYTES >> 20} MiB, not a config", "pass the YAML config file")
     try:
-        data = yaml.safe_load(source.read_text()) or {}
+        data = yaml.safe_load(text) or {}
     except yaml.YAMLError as err:
         raise DataError(where, f"is not valid YAML ({err})", "fix the file") from None
+    except RecursionError:
+        raise DataError(where, "is nested too deeply to be a config", "fix the file") from None
+    _bounded(data, where)
     if not isinstance(data, dict):
         raise DataError(where, "is not a mapping of config fields", "see `sgprep config --dataset D` for the layout")
     return data
+
+
+def _bounded(data, where: str) -> None:
+    """Refuse a document whose values, aliases expanded, exceed :data:`MAX_CONFIG_VALUES` (a "billion
+    laughs" bomb is a few hundred bytes that every later step would expand). Counts without expanding."""
+    todo, left = [data], MAX_CONFIG_VALUES
+    while todo:
+        left -= 1
+        if left < 0:
+            raise DataError(where, f"expands to over {MAX_CONFIG_VALUES} values (YAML aliases)",
+                            "write the config without aliases (`sgprep config` prints a plain one)")
+        node = todo.pop()
+        todo += [*node.keys(), *node.values()] if isinstance(node, dict) else node if isinstance(node, list) else []
 
 
 def _merge(base: dict, over: dict) -> dict:
@@ -134,8 +158,9 @@ def parse_sets(items) -> dict[str, object]:
             raise DataError(f"--set {item}", "is not KEY=VALUE", "e.g. --set project.top_k=5")
         try:
             out[key.strip()] = yaml.safe_load(text)
-        except yaml.YAMLError:
+        except (yaml.YAMLError, RecursionError):
             raise DataError(f"--set {item}", "has a value that is not valid YAML", "quote it") from None
+        _bounded(out[key.strip()], f"--set {item}")
     return out
 
 

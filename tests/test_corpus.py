@@ -62,6 +62,10 @@ def _frame(kind, edit, frame=2, scan=0):
     return lambda root: F.edit_frame(root, frame, kind, edit, scan)
 
 
+# nine levels of nine aliases: 9^9 values once merged over the bundled config (it used to hang there)
+ALIAS_BOMB = "a: &a {" + ", ".join(f"k{j}: lol" for j in range(9)) + "}\n" + "".join(
+    f"{n}: &{n} {{{', '.join(f'k{j}: *{p}' for j in range(9))}}}\n" for p, n in zip("abcdefgh", "bcdefghi")) \
+    + "sample: *i\n"
 NOT_A_MATRIX = lambda data: b"1 2 3\nthis is not a pose\n"  # noqa: E731
 GARBAGE = lambda data: b"\x00garbage" * 64  # noqa: E731
 
@@ -124,6 +128,12 @@ RSCAN = [
     Case("resolution-zero", "3rscan", lambda r: None, check=None, project=2, names="--resolution",
          args=("--resolution", "0x0")),
     Case("jobs-zero", "3rscan", lambda r: None, check=None, project=2, names="--jobs", args=("--jobs", "0")),
+    Case("jobs-negative", "3rscan", lambda r: None, check=None, project=2, names="--jobs", args=("--jobs", "-3")),
+    # a config document is bounded: a few hundred bytes of nested aliases would expand to 9^9 values
+    Case("config-alias-bomb", "3rscan", lambda r: (r / "bomb.yaml").write_text(ALIAS_BOMB), check=None, project=2,
+         names="bomb.yaml", args=("--config", "root/bomb.yaml")),
+    Case("config-nested-too-deep", "3rscan", lambda r: (r / "deep.yaml").write_text("project: " + "[" * 100_000),
+         check=None, project=2, names="deep.yaml", args=("--config", "root/deep.yaml")),
     Case("set-unknown-field", "3rscan", lambda r: None, check=None, project=2, names="--set project.top_kk",
          args=("--set", "project.top_kk=5")),
     Case("set-bad-value", "3rscan", lambda r: None, check=None, project=2, names="--set project.top_k",

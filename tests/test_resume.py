@@ -176,3 +176,25 @@ def test_kill_9_then_rerun_gives_the_uninterrupted_bytes(six_scans, tmp_path):
         assert rerun.returncode == 0, rerun.stderr
         assert _bytes(out) == reference, f"killed at {share:.0%} of a run"
         shutil.rmtree(out)
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc to count the worker processes")
+def test_jobs_are_capped_at_the_scans_and_warned_above_the_cpus(rscan_copy, tmp_path):
+    """--jobs 40 for 6 scans starts at most 6 workers (and loky's resource tracker), and says that
+    more processes than CPUs gain nothing."""
+    proc = subprocess.Popen([sys.executable, "-m", "sgprep", "project", "--dataset", "3rscan", "--root", str(rscan_copy),
+                             "--out", str(tmp_path / "out"), "--jobs", "40"], cwd=tmp_path, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True, env={**os.environ, "COLUMNS": "300"})
+    workers: set[int] = set()
+    while proc.poll() is None:
+        for pid in _descendants(proc.pid) - workers:
+            try:
+                if b"LokyProcess" in Path(f"/proc/{pid}/cmdline").read_bytes():
+                    workers.add(pid)
+            except OSError:
+                continue
+        time.sleep(0.02)
+    stderr = proc.stderr.read()
+    assert proc.returncode == 0, stderr
+    assert 1 <= len(workers) <= 6, f"{len(workers)} worker processes for 6 scans"
+    assert f"--jobs 40 is more than the {os.cpu_count()} CPUs of this machine" in stderr

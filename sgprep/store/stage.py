@@ -9,6 +9,7 @@ sizes and modification times of every file the scan reads (:func:`fingerprint`).
 from __future__ import annotations
 
 import hashlib
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -95,7 +96,8 @@ def run_stage(cfg: Config, stage: Stage, splits: dict, scans: list[str], on_scan
         if on_scan:
             on_scan(result)
 
-    run_scans(stage.unit, [stage.job(s) for s in todo], cfg.jobs, done, cfg.executor, cfg.address, **serial_kwargs)
+    run_scans(stage.unit, [stage.job(s) for s in todo], _workers(cfg, len(todo), on_note), done, cfg.executor,
+              cfg.address, **serial_kwargs)
     stale += _unlisted(Path(cfg.out) / cfg.dataset, stage.tables, manifest.listed())
     removed = _remove(stale, manifest.listed())
     if removed and on_note:
@@ -105,6 +107,17 @@ def run_stage(cfg: Config, stage: Stage, splits: dict, scans: list[str], on_scan
     path = manifest.write()
     write_card(cfg.out)  # the Hugging Face card follows what is on disk
     return path, sorted(results, key=lambda r: order[r["scan_id"]])
+
+
+def _workers(cfg: Config, scans: int, on_note: Callable[[str], None] | None) -> int:
+    """Worker processes for ``scans`` scans: ``cfg.jobs``, never more than there are scans; a local
+    run asking for more than the machine's CPUs is told it gains nothing (cluster workers are the
+    cluster's)."""
+    cores = os.cpu_count() or 1
+    if cfg.jobs > cores and not cfg.address and on_note:
+        on_note(f"--jobs {cfg.jobs} is more than the {cores} CPUs of this machine: the extra processes only share "
+                "them (and each takes memory)")
+    return max(1, min(cfg.jobs, scans))
 
 
 def _inputs(dataset: Dataset, stage: Stage, scan_id: str) -> str | None:
