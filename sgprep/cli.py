@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import sys
 from functools import lru_cache, wraps
 from pathlib import Path
@@ -100,23 +101,37 @@ def _config(dataset: str, config: Path | None, sets, **overrides) -> Config:
     return cfg.model_copy(update={"root": path})
 
 
+INTERRUPTED = "interrupted (Ctrl-C): the scans finished so far are kept, and a rerun of the command goes on from them"
+
+
 def _data_errors(fn):
     """A run-level fault ends the command with one line naming the file or flag and the fix (exit 2),
     never a traceback; an unexpected exception is a bug of sgprep's and says so (exit 3)."""
 
     @wraps(fn)
     def wrapper(*args, **kwargs):
+        pressed = []
+
+        def ctrl_c(*_):
+            pressed.append(True)  # remembered even where a library swallows the KeyboardInterrupt
+            raise KeyboardInterrupt
+
+        signal.signal(signal.SIGINT, ctrl_c)
         try:
             try:
                 return fn(*args, **kwargs)
             finally:
                 sys.stdout.flush()  # a closed pipe shows here, within the boundary, not at interpreter exit
+                # the outputs are complete and the lock released: a Ctrl-C while the interpreter winds
+                # down (joining worker pools) stops it at once, rather than a traceback and exit 0
+                signal.signal(signal.SIGINT, lambda *_: (say(INTERRUPTED, "stopped:", "bold yellow"), os._exit(130)))
+                if pressed:  # interrupted, even if the run went on (an import cut short inside a scan)
+                    raise KeyboardInterrupt
         except DataError as err:
             say(str(err), "error:", "bold red")
             raise typer.Exit(2) from None
         except KeyboardInterrupt:
-            say("interrupted: the scans finished so far are kept, a rerun of the same command goes on from them",
-                "stopped:", "bold yellow")
+            say(INTERRUPTED, "stopped:", "bold yellow")
             raise typer.Exit(130) from None
         except typer.Exit:
             raise

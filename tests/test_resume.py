@@ -13,6 +13,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -198,3 +199,44 @@ def test_jobs_are_capped_at_the_scans_and_warned_above_the_cpus(rscan_copy, tmp_
     assert proc.returncode == 0, stderr
     assert 1 <= len(workers) <= 6, f"{len(workers)} worker processes for 6 scans"
     assert f"--jobs 40 is more than the {os.cpu_count()} CPUs of this machine" in stderr
+
+
+CTRL_C_RUNS = {"local --jobs 2": ("project", "--jobs", "2"), "dask": ("project", "--executor", "dask", "--jobs", "2"),
+               "graphs": ("graphs",)}
+
+
+@pytest.mark.parametrize("run", list(CTRL_C_RUNS), ids=list(CTRL_C_RUNS))
+def test_ctrl_c_is_one_line_exit_130_the_lock_released_and_the_rerun_converges(run, six_scans, tmp_path):
+    """A terminal's Ctrl-C (SIGINT to the whole process group, workers included) once a scan is
+    recorded: one line, exit 130 (or death by SIGINT, which a shell shows as 130), no traceback
+    from any process, the lock free, no Dask scratch left; the rerun gives the uninterrupted bytes."""
+    if run == "dask":
+        pytest.importorskip("dask.distributed")
+    stage, *flags = CTRL_C_RUNS[run]
+    out = tmp_path / "out"
+    command = [stage, "--dataset", "3rscan", "--root", six_scans, "--out", out, *flags]
+    if stage == "graphs":
+        assert _sgprep("project", "--dataset", "3rscan", "--root", six_scans, "--out", out, cwd=tmp_path).returncode == 0
+    assert _sgprep(*command, cwd=tmp_path).returncode == 0
+    reference = _bytes(out)
+    scratch = set(Path(tempfile.gettempdir()).glob("sgprep-dask-*"))
+    proc = subprocess.Popen([sys.executable, "-m", "sgprep", *map(str, command), "--force"], cwd=tmp_path,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            env={**os.environ, "COLUMNS": "300"})
+    manifest = out / "manifest.json"
+    before = manifest.stat().st_mtime_ns if manifest.exists() else 0
+    while proc.poll() is None and (not manifest.exists() or manifest.stat().st_mtime_ns == before):
+        time.sleep(0.01)  # until the first scan of this run is recorded
+    if proc.poll() is not None:
+        pytest.skip("the run finished before it could be interrupted")
+    os.killpg(proc.pid, signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode in (130, -signal.SIGINT), stderr
+    assert "Traceback" not in stdout + stderr and "Error" not in stderr, stderr
+    assert [line for line in stderr.splitlines() if line.strip()][-1].startswith("stopped: interrupted (Ctrl-C)")
+    with open(out / ".sgprep.lock", "a+") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)  # raises if still held
+    assert set(Path(tempfile.gettempdir()).glob("sgprep-dask-*")) == scratch
+    rerun = _sgprep(*command, cwd=tmp_path)
+    assert rerun.returncode == 0, rerun.stderr
+    assert _bytes(out) == reference

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import errno
 import os
+import signal
 import threading
 import time
 from collections import deque
@@ -43,9 +44,26 @@ def scan_errors(scan_id: str, report: dict) -> Iterator[ScanFailure]:
         report["error"] = f"scan {scan_id}: internal error {type(err).__name__}: {err} (a bug in sgprep: please report it)"
 
 
+@contextmanager
+def workers_ignore_ctrl_c() -> Iterator[None]:
+    """Processes started inside inherit SIGINT ignored: a Ctrl-C at the terminal (sent to the whole
+    process group) reaches the main process only, which stops them, instead of every worker
+    printing its own traceback. A no-op outside the main thread (where no signal can be set)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 def follow_parent(parent: int) -> None:
     """Worker initializer: exit as soon as process ``parent`` (the main process) is gone, even before
-    the worker's first task. A ``kill -9`` of the main process must not leave workers running."""
+    the worker's first task. A ``kill -9`` of the main process must not leave workers running. A
+    Ctrl-C is the main process's to handle (:func:`workers_ignore_ctrl_c`)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
     def watch():
         while os.getppid() == parent:  # a dead parent's children are re-parented at once
@@ -114,18 +132,37 @@ def _loky(fn: Callable, jobs: list, processes: int, threads: int, address: str |
 
     from joblib.externals.loky import get_reusable_executor
 
-    executor = get_reusable_executor(max_workers=processes, initializer=follow_parent, initargs=(os.getpid(),))
-    for future in as_completed([executor.submit(_in_worker, fn, job, threads) for job in jobs]):
-        yield future.result()
+    with workers_ignore_ctrl_c():
+        executor = get_reusable_executor(max_workers=processes, initializer=follow_parent, initargs=(os.getpid(),))
+        futures = [executor.submit(_in_worker, fn, job, threads) for job in jobs]
+    try:
+        for future in as_completed(futures):
+            yield future.result()
+    except BaseException:  # a Ctrl-C or a failure: the scans not started are not started
+        for future in futures:
+            future.cancel()
+        raise
 
 
 def _dask(fn: Callable, jobs: list, processes: int, threads: int, address: str | None) -> Iterator[dict]:
     try:
+        import dask
         from dask.distributed import Client, LocalCluster, as_completed
     except ImportError as err:
         raise DataError("--executor dask", "needs dask.distributed", "pip install 'sgprep[dask]'") from err
-    cluster = None if address else LocalCluster(n_workers=processes, threads_per_worker=1, processes=True,
-                                                dashboard_address=None)
+    import logging
+    import shutil
+    import tempfile
+
+    cluster, scratch = None, None
+    if not address:  # our own cluster: its scratch folder is the run's, its shutdown chatter ours to mute
+        logging.getLogger("distributed").setLevel(logging.CRITICAL)  # a scan's failure comes back as its result
+        os.environ["DASK_LOGGING__DISTRIBUTED"] = "critical"  # … and in the worker processes, which read it
+        scratch = tempfile.mkdtemp(prefix="sgprep-dask-")
+        dask.config.set({"temporary-directory": scratch})  # the scheduler's (workers get local_directory)
+        with workers_ignore_ctrl_c():
+            cluster = LocalCluster(n_workers=processes, threads_per_worker=1, processes=True, dashboard_address=None,
+                                   local_directory=scratch)
     client = Client(address or cluster)
     try:
         futures = [client.submit(_in_worker, fn, job, threads, pure=False) for job in jobs]
@@ -135,6 +172,7 @@ def _dask(fn: Callable, jobs: list, processes: int, threads: int, address: str |
         client.close()
         if cluster is not None:
             cluster.close()
+            shutil.rmtree(scratch, ignore_errors=True)
 
 
 def _ray(fn: Callable, jobs: list, processes: int, threads: int, address: str | None) -> Iterator[dict]:
@@ -146,8 +184,9 @@ def _ray(fn: Callable, jobs: list, processes: int, threads: int, address: str | 
     if started:
         # no address: a private runtime, even where a cluster already runs (ray.init(None) would join
         # it, found through RAY_ADDRESS or /tmp/ray, and refuse num_cpus)
-        ray.init(address=address or "local", num_cpus=None if address else processes, include_dashboard=False,
-                 log_to_driver=False)
+        with workers_ignore_ctrl_c():
+            ray.init(address=address or "local", num_cpus=None if address else processes, include_dashboard=False,
+                     log_to_driver=False, logging_level="ERROR")
     try:
         task = ray.remote(num_cpus=1)(_in_worker)
         pending = [task.remote(fn, job, threads) for job in jobs]
