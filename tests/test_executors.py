@@ -131,3 +131,20 @@ def test_ray_without_an_address_starts_a_private_runtime_beside_a_running_cluste
 def test_an_unknown_executor_is_refused():
     with pytest.raises(ValueError, match="unknown executor"):
         run_scans(whoami, [1], 1, executor="spark")
+
+
+def test_frame_threads_follow_the_cpus_this_process_may_use():
+    """A batch job pinned to some cores (SLURM, taskset) gets that many frame threads, not the node's."""
+    if not hasattr(os, "sched_setaffinity"):
+        pytest.skip("no CPU affinity on this OS")
+    seen = os.sched_getaffinity(0)
+    try:
+        os.sched_setaffinity(0, {min(seen)})
+        assert run_scans(whoami_threads, [0], 1) == [1]
+    finally:
+        os.sched_setaffinity(0, seen)
+    assert run_scans(whoami_threads, [0], 1) == [len(seen)]
+
+
+def whoami_threads(job, threads: int = 1) -> int:
+    return threads

@@ -86,6 +86,12 @@ def _in_worker(fn, job, threads: int):
 EXECUTORS = ("local", "dask", "ray")
 
 
+def usable_cpus() -> int:
+    """The CPUs this process may run on: a batch job's share (SLURM, taskset, containers pinned to
+    cores), not every core of the node that ``os.cpu_count()`` counts."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
 def run_scans(fn: Callable, jobs: list, processes: int, on_scan: Callable[[dict], None] | None = None,
               executor: str = "local", address: str | None = None, **serial_kwargs) -> list[dict]:
     """Run ``fn(job, threads=…)`` for every job, one task per job, calling ``on_scan`` with each
@@ -103,7 +109,7 @@ def run_scans(fn: Callable, jobs: list, processes: int, on_scan: Callable[[dict]
         raise ValueError(f"unknown executor '{executor}', use one of {EXECUTORS}")
     if not jobs:  # a resumed run with every scan kept: start no workers, join no cluster
         return []
-    cores = os.cpu_count() or 1
+    cores = usable_cpus()
     if executor == "local" and processes == 1:
         import numba
         from threadpoolctl import threadpool_limits

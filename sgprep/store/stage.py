@@ -9,7 +9,6 @@ sizes and modification times of every file the scan reads (:func:`fingerprint`).
 from __future__ import annotations
 
 import hashlib
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -19,7 +18,7 @@ from sgprep.datasets import Dataset, open_dataset
 from sgprep.errors import DataError
 from sgprep.store.card import write_card
 from sgprep.store.manifest import Manifest
-from sgprep.store.runner import run_scans
+from sgprep.store.runner import run_scans, usable_cpus
 
 
 @dataclass(frozen=True)
@@ -113,7 +112,7 @@ def _workers(cfg: Config, scans: int, on_note: Callable[[str], None] | None) -> 
     """Worker processes for ``scans`` scans: ``cfg.jobs``, never more than there are scans; a local
     run asking for more than the machine's CPUs is told it gains nothing (cluster workers are the
     cluster's)."""
-    cores = os.cpu_count() or 1
+    cores = usable_cpus()
     if cfg.jobs > cores and not cfg.address and on_note:
         on_note(f"--jobs {cfg.jobs} is more than the {cores} CPUs of this machine: the extra processes only share "
                 "them (and each takes memory)")
