@@ -206,14 +206,13 @@ def _run_stage(label: str, run, frames: bool = False, **kwargs) -> tuple:
         say(note, "note:", "yellow")
     for r in failed:
         say(f"{r['scan_id']}: {r['report']['error']}", "failed scan", "yellow")
+    # what this run did; the command's last line says what OUT now holds
     reused = sum(bool(r.get("reused")) for r in results)
-    if reused:
-        console.print(f"{reused} of {len(results)} scans were complete already and kept (--force recomputes them)")
-    if not sys.stderr.isatty():  # no live bars off a terminal: one line per stage
-        kept = {r["scan_id"] for r in results if r.get("reused")}
-        computed = sum(n for s, n in planned.items() if s not in kept)
-        console.print(f"{label}: {len(results)} scans ({reused} kept, {len(failed)} failed)"
-                      + (f", {computed} frames" if frames else "") + f" in {time.perf_counter() - start:.1f} s")
+    kept = {r["scan_id"] for r in results if r.get("reused")}
+    computed = sum(n for s, n in planned.items() if s not in kept)
+    console.print(f"{label}, this run: {len(results) - reused} scans computed ({len(failed)} failed)"
+                  + (f", {computed} frames" if frames else "") + f" in {time.perf_counter() - start:.1f} s"
+                  + (f"; {reused} complete already and kept (--force recomputes them)" if reused else ""))
     return manifest, results, failed
 
 
@@ -333,8 +332,8 @@ def project(dataset: str = DatasetOpt,
     manifest, results, failed = _run_stage(f"projecting {dataset}", run, frames=True, cfg=cfg, force=force)
     projected = sum(r["report"]["projected"] for r in results)
     skipped = sum(len(v) for r in results for v in r["report"]["skipped"].values())
-    console.print(f"{dataset}: {len(results) - len(failed)} scans, {projected} frames projected, {skipped} frames "
-                  f"skipped, {len(failed)} scans failed → {cfg.out / cfg.dataset}; manifest {manifest}")
+    console.print(f"now in {cfg.out / cfg.dataset}: {len(results) - len(failed)} scans, {projected} frames projected, "
+                  f"{skipped} frames skipped, {len(failed)} scans failed; manifest {manifest}")
     raise typer.Exit(1 if failed else 0)
 
 
@@ -363,8 +362,8 @@ def graphs(dataset: Optional[str] = AnyDatasetOpt,
                                                rebuild_vocabulary=rebuild_vocabulary, export_format=export, force=force)
         nodes = sum(r["report"]["nodes"] for r in results)
         edges = sum(r["report"]["edges"] for r in results)
-        console.print(f"{name}: {len(results) - len(failed)} graphs, {nodes} nodes, {edges} edges, {len(failed)} "
-                      f"scans failed → {cfg.out / cfg.dataset}; manifest {manifest}")
+        console.print(f"now in {cfg.out / cfg.dataset}: {len(results) - len(failed)} graphs, {nodes} nodes, {edges} "
+                      f"edges, {len(failed)} scans failed; manifest {manifest}")
         code = max(code, 1 if failed else 0)
     raise typer.Exit(code)
 

@@ -88,4 +88,4 @@ def test_progress_totals_are_known_up_front_with_any_jobs(tmp_path):
         result = _run("project", "--dataset", "3rscan", "--out", str(tmp_path / jobs), "--jobs", jobs,
                       "--set", "project.frame_step=2")
         assert result.exit_code == 0, result.output
-        assert "projecting 3rscan: 6 scans (0 kept, 0 failed), 36 frames in" in result.output  # off a terminal
+        assert "projecting 3rscan, this run: 6 scans computed (0 failed), 36 frames in" in result.output

@@ -137,3 +137,17 @@ def test_a_closed_pipe_is_one_line_and_no_traceback(tmp_path):
     assert proc.wait(timeout=120) == 2, stderr
     _one_line(subprocess.CompletedProcess([], 2, "", stderr), "error: <stdout>: broken pipe (EPIPE). the program "
               "reading sgprep's output closed it early")
+
+
+def test_a_rerun_says_what_it_did_apart_from_what_out_holds(tmp_path):
+    """A rerun that keeps every scan computed 0 frames, and OUT still holds all of them: two lines
+    that say so, not "0 frames" beside "72 frames projected" as if they counted the same thing."""
+    out = tmp_path / "out"
+    first = _sgprep("project", "-d", "3rscan", "--out", out, cwd=tmp_path)
+    again = _sgprep("project", "-d", "3rscan", "--out", out, cwd=tmp_path)
+    assert first.returncode == again.returncode == 0, again.stderr
+    assert "projecting 3rscan, this run: 6 scans computed (0 failed), 72 frames in" in first.stderr
+    assert "projecting 3rscan, this run: 0 scans computed (0 failed), 0 frames in" in again.stderr
+    assert "; 6 complete already and kept (--force recomputes them)" in again.stderr
+    held = f"now in {out / '3rscan'}: 6 scans, 72 frames projected, 0 frames skipped, 0 scans failed"
+    assert held in first.stderr and held in again.stderr
