@@ -172,6 +172,26 @@ def _frame_counts(cfg: Config, scan_ids: list[str]) -> dict[str, int]:
     return out
 
 
+#: seconds without a labelled frame after which the run says why it waits
+COMPILE_NOTICE_S = 8.0
+
+
+def _compile_notice(count: dict):
+    """A timer saying once, if no frame is done after :data:`COMPILE_NOTICE_S`, that the first run on a
+    machine waits for numba to compile the rasterizer (the bars would sit at 0 with no ETA)."""
+    import threading
+
+    def check():
+        if not count["seen"] and not count["done"]:
+            say("no frame done yet: on a machine's first run, numba compiles the rasterizer (once per machine, "
+                "about 40 s); later runs start at once", "note:", "yellow")
+
+    timer = threading.Timer(COMPILE_NOTICE_S, check)
+    timer.daemon = True
+    timer.start()
+    return timer
+
+
 def _run_stage(label: str, run, frames: bool = False, **kwargs) -> tuple:
     """Run a stage with progress bars over scans (and frames) with totals, rate and ETA; print its
     notes, the scans that failed, and off a terminal one summary line."""
@@ -201,7 +221,12 @@ def _run_stage(label: str, run, frames: bool = False, **kwargs) -> tuple:
 
         if frames:
             kwargs["on_frame"] = lambda: (count.__setitem__("seen", count["seen"] + 1), frames_progress())
-        manifest, results = run(on_scan=scan_done, **kwargs)
+        notice = _compile_notice(count) if frames and kwargs["cfg"].jobs == 1 else None  # frames reported one by one
+        try:
+            manifest, results = run(on_scan=scan_done, **kwargs)
+        finally:
+            if notice:
+                notice.cancel()
     for note in notes:
         say(note, "note:", "yellow")
     for r in failed:
