@@ -74,6 +74,8 @@ JobsOpt = _cfg_opt("jobs", "--jobs", "-j", help="scans in parallel (dask/ray wit
 ExecutorOpt = _cfg_opt("executor", "--executor", help="who runs the scans (docs/cluster.md)")
 AddressOpt = _cfg_opt("address", "--address", help="cluster to join: tcp://host:8786 (dask), ray://host:10001 or "
                       "auto (ray); null starts a local one")
+VerifyOpt = _cfg_opt("verify_inputs", "--verify-inputs/--no-verify-inputs",
+                     help="keep a scan only if its inputs' content is unchanged (hashes every input once)")
 ForceOpt = typer.Option(False, "--force", help="recompute every scan, and replace outputs of other settings")
 SetOpt = typer.Option(None, "--set", help="set any config field, repeatable: --set project.top_k=5 "
                       "(`sgprep config` lists them)")
@@ -338,7 +340,8 @@ def project(dataset: str = DatasetOpt,
             save_id_maps: Optional[bool] = _cfg_opt("project.save_id_maps", "--save-id-maps/--no-id-maps",
                                                     help="also store lossless per-pixel id maps"),
             jobs: Optional[int] = JobsOpt, executor: Optional[str] = ExecutorOpt, address: Optional[str] = AddressOpt,
-            force: bool = ForceOpt, sets: Optional[list[str]] = SetOpt, config: Optional[Path] = ConfigOpt) -> None:
+            verify_inputs: Optional[bool] = VerifyOpt, force: bool = ForceOpt, sets: Optional[list[str]] = SetOpt,
+            config: Optional[Path] = ConfigOpt) -> None:
     """Project instance meshes into every frame: patch labels, visibility, top-K views, temporal
     correspondences and pose QA, as Parquet shards with a manifest. A rerun keeps the scans that are
     complete. Exit code 0: every scan done; 1: some scans failed (see the manifest); 2: run-level fault."""
@@ -352,7 +355,7 @@ def project(dataset: str = DatasetOpt,
             raise DataError("--resolution", f"'{resolution}' is not WIDTHxHEIGHT", "e.g. --resolution 480x270") from None
     cfg = _config(dataset, config, sets, root=str(root) if root else None, **{
         "out": str(out) if out else None, "split": split, "split_scheme": split_scheme, "jobs": jobs,
-        "executor": executor, "address": address, "project.engine": engine, "project.patch_rule": patch_rule,
+        "executor": executor, "address": address, "verify_inputs": verify_inputs, "project.engine": engine, "project.patch_rule": patch_rule,
         "project.resolution": size, "project.save_id_maps": save_id_maps})
     manifest, results, failed = _run_stage(f"projecting {dataset}", run, frames=True, cfg=cfg, force=force)
     projected = sum(r["report"]["projected"] for r in results)
@@ -371,7 +374,8 @@ def graphs(dataset: Optional[str] = AnyDatasetOpt,
            rebuild_vocabulary: bool = typer.Option(False, "--rebuild-vocabulary",
                                                    help="rebuild OUT/<dataset>/vocabulary.json from the training split"),
            jobs: Optional[int] = JobsOpt, executor: Optional[str] = ExecutorOpt, address: Optional[str] = AddressOpt,
-           force: bool = ForceOpt, sets: Optional[list[str]] = SetOpt, config: Optional[Path] = ConfigOpt) -> None:
+           verify_inputs: Optional[bool] = VerifyOpt, force: bool = ForceOpt, sets: Optional[list[str]] = SetOpt,
+           config: Optional[Path] = ConfigOpt) -> None:
     """Build one 3D scene graph per scan (nodes, edges, multi-resolution node point clouds) as Parquet.
     Without --dataset: every dataset `project` wrote into OUT (3RScan when there is none). Resumes
     and exits like ``project``."""
@@ -382,7 +386,8 @@ def graphs(dataset: Optional[str] = AnyDatasetOpt,
     code = 0
     for name in _datasets(dataset, out, config, sets):
         cfg = _config(name, config, sets, root=str(root) if root else None, out=str(out) if out else None,
-                      split=split, split_scheme=split_scheme, jobs=jobs, executor=executor, address=address)
+                      split=split, split_scheme=split_scheme, jobs=jobs, executor=executor, address=address,
+                      verify_inputs=verify_inputs)
         manifest, results, failed = _run_stage(f"scene graphs ({name})", run, cfg=cfg,
                                                rebuild_vocabulary=rebuild_vocabulary, export_format=export, force=force)
         nodes = sum(r["report"]["nodes"] for r in results)

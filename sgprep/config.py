@@ -86,6 +86,9 @@ class Config(_Strict):
     address: Optional[str] = Field(
         None, description="cluster to join: a Dask scheduler (tcp://host:8786) or Ray (ray://host:10001, auto); "
         "null starts a local one with `jobs` workers")
+    verify_inputs: bool = Field(
+        False, description="resume by a content hash of every input file (read once per scan) rather than its "
+        "size and modification time: for inputs edited in place by tools that restore the mtime")
     sample: SampleConfig
     project: ProjectConfig
     graphs: GraphsConfig

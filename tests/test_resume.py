@@ -240,3 +240,23 @@ def test_ctrl_c_is_one_line_exit_130_the_lock_released_and_the_rerun_converges(r
     rerun = _sgprep(*command, cwd=tmp_path)
     assert rerun.returncode == 0, rerun.stderr
     assert _bytes(out) == reference
+
+
+def _edit_keeping_size_and_mtime(path: Path) -> None:
+    stat, data = path.stat(), bytearray(path.read_bytes())
+    data[-2] = ord("x") if data[-2] != ord("x") else ord("y")
+    path.write_bytes(bytes(data))
+    os.utime(path, ns=(stat.st_atime_ns, stat.st_mtime_ns))
+    assert (path.stat().st_size, path.stat().st_mtime_ns) == (stat.st_size, stat.st_mtime_ns)
+
+
+@pytest.mark.parametrize("verify", [False, True], ids=["sizes-and-mtimes", "verify-inputs"])
+def test_verify_inputs_sees_an_edit_that_keeps_size_and_mtime(verify, rscan_copy, tmp_path):
+    """Without --verify-inputs an in-place edit that restores size and mtime goes unnoticed (the
+    documented limit: the control); with it, exactly the edited scan is recomputed."""
+    out = tmp_path / "out"
+    run(_cfg(rscan_copy, out, verify_inputs=verify))
+    edited = F.rscan_file(rscan_copy, "mesh.refined.mtl", scan=2)
+    _edit_keeping_size_and_mtime(edited)
+    _, again = run(_cfg(rscan_copy, out, verify_inputs=verify))
+    assert [r["scan_id"] for r in again if not r.get("reused")] == ([edited.parent.name] if verify else [])

@@ -18,6 +18,7 @@ from sgprep.datasets import Dataset, open_dataset
 from sgprep.errors import DataError
 from sgprep.store.card import write_card
 from sgprep.store.manifest import Manifest
+from sgprep.store.shards import sha256
 from sgprep.store.runner import run_scans, usable_cpus
 
 
@@ -45,20 +46,23 @@ class Stage:
     extra: dict = field(default_factory=dict)
 
 
-def fingerprint(paths: list[Path], root: Path) -> str:
-    """sha256 of (path relative to ``root``, size, mtime) of every file: what a scan was made from."""
+def fingerprint(paths: list[Path], root: Path, content: bool = False) -> str:
+    """sha256 of (path relative to ``root``, size, mtime) of every file: what a scan was made from.
+    ``content``: the sha256 of each file's bytes instead of its mtime (``--verify-inputs``: reads
+    every input once, and sees an edit that kept the size and the mtime)."""
     h = hashlib.sha256()
     for path in sorted(paths):
         stat = path.stat()
-        h.update(f"{path.relative_to(root)}\t{stat.st_size}\t{stat.st_mtime_ns}\n".encode())
+        stamp = sha256(path) if content else stat.st_mtime_ns
+        h.update(f"{path.relative_to(root)}\t{stat.st_size}\t{stamp}\n".encode())
     return h.hexdigest()
 
 
-def scan_inputs(dataset: Dataset, scan_id: str) -> str | None:
+def scan_inputs(dataset: Dataset, scan_id: str, content: bool = False) -> str | None:
     """The fingerprint of one scan's input files; None when the scan cannot be opened (it is then
     recomputed, and fails with its reason)."""
     try:
-        return fingerprint(dataset.scan(scan_id).input_files(), dataset.root)
+        return fingerprint(dataset.scan(scan_id).input_files(), dataset.root, content)
     except (DataError, OSError, ValueError):
         return None
 
@@ -78,7 +82,7 @@ def run_stage(cfg: Config, stage: Stage, splits: dict, scans: list[str], on_scan
     if ignored and on_note:
         on_note(f"ignored {len(ignored)} folder(s) of {cfg.root} that are not scans of the dataset "
                 f"(misnamed or unlisted): {', '.join(ignored[:5])}{' …' if len(ignored) > 5 else ''}")
-    inputs = {s: _inputs(dataset, stage, s) for s in scans}
+    inputs = {s: _inputs(dataset, stage, s, cfg.verify_inputs) for s in scans}
     results, todo = [], []
     for scan_id in scans:
         entry = None if force else manifest.reusable(scan_id, inputs[scan_id])
@@ -119,8 +123,8 @@ def _workers(cfg: Config, scans: int, on_note: Callable[[str], None] | None) -> 
     return max(1, min(cfg.jobs, scans))
 
 
-def _inputs(dataset: Dataset, stage: Stage, scan_id: str) -> str | None:
-    own = scan_inputs(dataset, scan_id)
+def _inputs(dataset: Dataset, stage: Stage, scan_id: str, content: bool) -> str | None:
+    own = scan_inputs(dataset, scan_id, content)
     if own is None or stage.inputs is None:
         return own
     extra = stage.inputs(scan_id)
