@@ -8,6 +8,8 @@ split_scheme: resplit  # resplit | official | a folder with train/val/test.txt
 jobs: 1                # scans in parallel (each runs its frames on all cores)
 executor: local        # local | dask | ray
 address: null          # cluster to join (dask tcp://host:8786, ray://host:10001); null: start one
+workers_warn_s: 60        # dask: say so after this long without any worker
+workers_fail_s: 600       # dask: end the run after this long without any worker
 verify_inputs: false   # resume by content hashes of the inputs, not sizes and mtimes (slower)
 sample:
   rooms: 2

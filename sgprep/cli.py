@@ -201,8 +201,8 @@ def _run_stage(label: str, run, frames: bool = False, **kwargs) -> tuple:
 
     from sgprep.datasets import select_scans
 
-    failed, notes, start = [], [], time.perf_counter()
-    kwargs["on_note"] = notes.append
+    failed, start = [], time.perf_counter()
+    kwargs["on_note"] = lambda note: say(note, "note:", "yellow")  # at once: a note may say why the run waits
     scan_ids = select_scans(kwargs["cfg"])[1]
     planned = _frame_counts(kwargs["cfg"], scan_ids) if frames else {}
     count = {"seen": 0, "done": 0}  # frames reported one by one (serial), frames of finished scans
@@ -229,8 +229,6 @@ def _run_stage(label: str, run, frames: bool = False, **kwargs) -> tuple:
         finally:
             if notice:
                 notice.cancel()
-    for note in notes:
-        say(note, "note:", "yellow")
     for r in failed:
         say(f"{r['scan_id']}: {r['report']['error']}", "failed scan", "yellow")
     # what this run did; the command's last line says what OUT now holds

@@ -86,6 +86,12 @@ class Config(_Strict):
     address: Optional[str] = Field(
         None, description="cluster to join: a Dask scheduler (tcp://host:8786) or Ray (ray://host:10001, auto); "
         "null starts a local one with `jobs` workers")
+    workers_warn_s: float = Field(
+        60.0, gt=0, description="dask: say so when the cluster has had no worker for this long (they died, or "
+        "none joined yet)")
+    workers_fail_s: float = Field(
+        600.0, gt=0, description="dask: end the run (exit 2; a rerun keeps the scans done) after this long "
+        "without a worker")
     verify_inputs: bool = Field(
         False, description="resume by a content hash of every input file (read once per scan) rather than its "
         "size and modification time: for inputs edited in place by tools that restore the mtime")

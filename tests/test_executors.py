@@ -128,6 +128,33 @@ def test_ray_without_an_address_starts_a_private_runtime_beside_a_running_cluste
     assert _hashes(out) == local
 
 
+def slow(job, threads: int = 1) -> int:
+    import time
+
+    time.sleep(30)
+    return job
+
+
+def test_a_dask_cluster_whose_workers_are_gone_is_reported_then_given_up(tmp_path):
+    """The cluster's only worker goes away mid-run: a note after workers_warn_s, then a run-level
+    error naming the scheduler after workers_fail_s, instead of waiting forever."""
+    import threading
+    import time
+
+    distributed = pytest.importorskip("dask.distributed")
+    from sgprep.errors import DataError
+
+    notes: list[str] = []
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        threading.Timer(2.0, lambda: cluster.scale(0)).start()  # the worker is gone while its task runs
+        start = time.monotonic()
+        with pytest.raises(DataError, match="has had no worker for"):
+            run_scans(slow, [1, 2], 1, executor="dask", address=cluster.scheduler_address,
+                      no_workers=(1.0, 4.0, notes.append))
+        assert time.monotonic() - start < 25  # well before the tasks would have finished
+    assert len(notes) == 1 and cluster.scheduler_address in notes[0] and "has no worker" in notes[0]
+
+
 def test_an_unknown_executor_is_refused():
     with pytest.raises(ValueError, match="unknown executor"):
         run_scans(whoami, [1], 1, executor="spark")

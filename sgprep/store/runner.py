@@ -93,7 +93,8 @@ def usable_cpus() -> int:
 
 
 def run_scans(fn: Callable, jobs: list, processes: int, on_scan: Callable[[dict], None] | None = None,
-              executor: str = "local", address: str | None = None, **serial_kwargs) -> list[dict]:
+              executor: str = "local", address: str | None = None, no_workers: tuple | None = None,
+              **serial_kwargs) -> list[dict]:
     """Run ``fn(job, threads=…)`` for every job, one task per job, calling ``on_scan`` with each
     result as it finishes (so the manifest is merged scan by scan, whoever ran it).
 
@@ -103,7 +104,8 @@ def run_scans(fn: Callable, jobs: list, processes: int, on_scan: Callable[[dict]
     worker processes started for the run; ``ray`` — on the Ray cluster at ``address``
     (``ray://host:10001`` or ``auto``), or on a local Ray runtime with ``processes`` CPUs. Every
     worker caps numba/BLAS threads first; the job's inputs and ``OUT`` must be on a file system
-    all workers share (docs/cluster.md).
+    all workers share (docs/cluster.md). ``no_workers``: (warn after s, fail after s, say) for a
+    Dask cluster left without workers, which would otherwise wait forever.
     """
     if executor not in EXECUTORS:
         raise ValueError(f"unknown executor '{executor}', use one of {EXECUTORS}")
@@ -124,7 +126,10 @@ def run_scans(fn: Callable, jobs: list, processes: int, on_scan: Callable[[dict]
         return results
     # a remote worker's cores are its own business: one frame thread per task there
     threads = 1 if address else max(1, cores // processes)
-    finished = {"local": _loky, "dask": _dask, "ray": _ray}[executor](fn, jobs, processes, threads, address)
+    if executor == "dask":
+        finished = _dask(fn, jobs, processes, threads, address, no_workers or (60.0, 600.0, lambda _: None))
+    else:
+        finished = {"local": _loky, "ray": _ray}[executor](fn, jobs, processes, threads, address)
     results = []
     for result in finished:
         results.append(result)
@@ -150,7 +155,8 @@ def _loky(fn: Callable, jobs: list, processes: int, threads: int, address: str |
         raise
 
 
-def _dask(fn: Callable, jobs: list, processes: int, threads: int, address: str | None) -> Iterator[dict]:
+def _dask(fn: Callable, jobs: list, processes: int, threads: int, address: str | None,
+          no_workers: tuple) -> Iterator[dict]:
     try:
         import dask
         from dask.distributed import Client, LocalCluster, as_completed
@@ -172,13 +178,41 @@ def _dask(fn: Callable, jobs: list, processes: int, threads: int, address: str |
     client = Client(address or cluster)
     try:
         futures = [client.submit(_in_worker, fn, job, threads, pure=False) for job in jobs]
-        for future in as_completed(futures):
-            yield future.result()
+        yield from _finished(client, futures, *no_workers, where=address or "the local Dask cluster")
     finally:
         client.close()
         if cluster is not None:
             cluster.close()
             shutil.rmtree(scratch, ignore_errors=True)
+
+
+def _finished(client, futures: list, warn_s: float, fail_s: float, say: Callable[[str], None],
+              where: str) -> Iterator[dict]:
+    """Results as they finish; while no worker is connected, say so once after ``warn_s`` and give
+    up after ``fail_s`` (a scheduler whose workers all died would keep the run waiting forever)."""
+    from dask.distributed import wait
+
+    pending, alone_since, warned = set(futures), None, False
+    while pending:
+        try:
+            done = wait(pending, timeout=min(1.0, warn_s), return_when="FIRST_COMPLETED").done
+        except TimeoutError:
+            done = set()
+        for future in done:
+            pending.discard(future)
+            yield future.result()
+        if done or client.scheduler_info()["workers"]:
+            alone_since, warned = None, False
+            continue
+        alone_since = alone_since or time.monotonic()
+        waited = time.monotonic() - alone_since
+        if waited >= fail_s:
+            raise DataError(where, f"has had no worker for {waited:.0f} s, {len(pending)} scans still to run",
+                            "start workers for it (or raise workers_fail_s); a rerun keeps the scans done")
+        if waited >= warn_s and not warned:
+            say(f"{where} has no worker: waiting for one ({len(pending)} scans to run; the run fails after "
+                f"{fail_s:.0f} s without any)")
+            warned = True
 
 
 def _ray(fn: Callable, jobs: list, processes: int, threads: int, address: str | None) -> Iterator[dict]:

@@ -100,7 +100,7 @@ def run_stage(cfg: Config, stage: Stage, splits: dict, scans: list[str], on_scan
             on_scan(result)
 
     run_scans(stage.unit, [stage.job(s) for s in todo], _workers(cfg, len(todo), on_note), done, cfg.executor,
-              cfg.address, **serial_kwargs)
+              cfg.address, (cfg.workers_warn_s, cfg.workers_fail_s, on_note or (lambda _: None)), **serial_kwargs)
     stale += _unlisted(Path(cfg.out) / cfg.dataset, stage.tables, manifest.listed())
     removed = _remove(stale, manifest.listed())
     if removed and on_note:
