@@ -56,6 +56,24 @@ def test_dask_without_an_address_starts_a_local_cluster(rscan_root, tmp_path, lo
     assert _hashes(tmp_path / "out") == local
 
 
+def test_the_local_dask_cluster_starts_no_dashboard_and_leaves_port_8787_alone():
+    """Another program holds 8787 (a dashboard of another cluster): no "Port 8787 is already in use"."""
+    import socket
+    import warnings
+
+    pytest.importorskip("dask.distributed")
+    with socket.socket() as held:
+        try:
+            held.bind(("0.0.0.0", 8787))
+        except OSError:
+            pytest.skip("port 8787 is taken already")  # (then the run below would warn, if it used it)
+        held.listen()
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            assert len(run_scans(whoami, [0, 1], 2, executor="dask")) == 2
+    assert not [w for w in caught if "8787" in str(w.message)], [str(w.message) for w in caught]
+
+
 def test_ray_runs_each_scan_on_ray_workers(rscan_root, tmp_path, local):
     ray = pytest.importorskip("ray")
     import sys

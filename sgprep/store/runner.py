@@ -173,8 +173,9 @@ def _dask(fn: Callable, jobs: list, processes: int, threads: int, address: str |
         scratch = tempfile.mkdtemp(prefix="sgprep-dask-")
         dask.config.set({"temporary-directory": scratch})  # the scheduler's (workers get local_directory)
         with workers_ignore_ctrl_c():
+            # no dashboard; the scheduler's HTTP server (health routes) on a free local port, not 8787
             cluster = LocalCluster(n_workers=processes, threads_per_worker=1, processes=True, dashboard_address=None,
-                                   local_directory=scratch)
+                                   scheduler_kwargs={"dashboard_address": "127.0.0.1:0"}, local_directory=scratch)
     client = Client(address or cluster)
     try:
         futures = [client.submit(_in_worker, fn, job, threads, pure=False) for job in jobs]
