@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import sys
 from functools import lru_cache, wraps
 from pathlib import Path
@@ -13,14 +14,23 @@ from rich.console import Console
 from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
                            TimeRemainingColumn)
 from rich.table import Table
+from rich.text import Text
 
 from sgprep import __version__
 from sgprep.config import DATASETS, Config, load_config, parse_sets
-from sgprep.errors import DataError
+from sgprep.errors import DataError, environment_fault, missing_extra
 
 app = typer.Typer(help="Ground truth for cross-modal localization on 3D scene graphs (3RScan + 3DSSG, ScanNet).",
                   no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False)
-console = Console(stderr=True)
+# no markup: a message is printed as it is (install hints keep their [extra], ids their brackets);
+# soft wrap: a line longer than the terminal is never broken, so a path stays one piece to copy
+console = Console(stderr=True, markup=False, highlight=False, soft_wrap=True)
+
+
+def say(message: str, tag: str = "", style: str = "") -> None:
+    """Print one line on stderr: ``tag`` (``error:``, ``note:``) in ``style``, then ``message`` verbatim."""
+    console.print(Text.assemble((tag, style), " " if tag and message else "", message))
+
 
 def _field(key: str):
     """The pydantic field of dotted config key ``key``."""
@@ -64,6 +74,8 @@ JobsOpt = _cfg_opt("jobs", "--jobs", "-j", help="scans in parallel (dask/ray wit
 ExecutorOpt = _cfg_opt("executor", "--executor", help="who runs the scans (docs/cluster.md)")
 AddressOpt = _cfg_opt("address", "--address", help="cluster to join: tcp://host:8786 (dask), ray://host:10001 or "
                       "auto (ray); null starts a local one")
+VerifyOpt = _cfg_opt("verify_inputs", "--verify-inputs/--no-verify-inputs",
+                     help="keep a scan only if its inputs' content is unchanged (hashes every input once)")
 ForceOpt = typer.Option(False, "--force", help="recompute every scan, and replace outputs of other settings")
 SetOpt = typer.Option(None, "--set", help="set any config field, repeatable: --set project.top_k=5 "
                       "(`sgprep config` lists them)")
@@ -91,31 +103,59 @@ def _config(dataset: str, config: Path | None, sets, **overrides) -> Config:
     return cfg.model_copy(update={"root": path})
 
 
+INTERRUPTED = "interrupted (Ctrl-C): the scans finished so far are kept, and a rerun of the command goes on from them"
+
+
 def _data_errors(fn):
     """A run-level fault ends the command with one line naming the file or flag and the fix (exit 2),
     never a traceback; an unexpected exception is a bug of sgprep's and says so (exit 3)."""
 
     @wraps(fn)
     def wrapper(*args, **kwargs):
+        pressed = []
+
+        def ctrl_c(*_):
+            pressed.append(True)  # remembered even where a library swallows the KeyboardInterrupt
+            raise KeyboardInterrupt
+
+        signal.signal(signal.SIGINT, ctrl_c)
         try:
-            return fn(*args, **kwargs)
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                sys.stdout.flush()  # a closed pipe shows here, within the boundary, not at interpreter exit
+                # the outputs are complete and the lock released: a Ctrl-C while the interpreter winds
+                # down (joining worker pools) stops it at once, rather than a traceback and exit 0
+                signal.signal(signal.SIGINT, lambda *_: (say(INTERRUPTED, "stopped:", "bold yellow"), os._exit(130)))
+                if pressed:  # interrupted, even if the run went on (an import cut short inside a scan)
+                    raise KeyboardInterrupt
         except DataError as err:
-            console.print(f"[bold red]error:[/] {err}", highlight=False, soft_wrap=True)
+            say(str(err), "error:", "bold red")
             raise typer.Exit(2) from None
-        except (typer.Exit, KeyboardInterrupt):
+        except KeyboardInterrupt:
+            say(INTERRUPTED, "stopped:", "bold yellow")
+            raise typer.Exit(130) from None
+        except typer.Exit:
             raise
         except Exception as err:  # noqa: BLE001 - the last line of defence against a traceback
+            fault = missing_extra(err) or (environment_fault(err, kwargs.get("out") or ".")
+                                           if isinstance(err, OSError) else None)
+            if fault is not None:
+                if fault.problem.endswith("(EPIPE)"):  # nobody reads stdout any more: let the exit be quiet
+                    os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+                say(str(fault), "error:", "bold red")
+                raise typer.Exit(2) from None
             if os.environ.get("SGPREP_DEBUG"):
                 raise
-            console.print(f"[bold red]internal error:[/] {type(err).__name__}: {err}. This is a bug in sgprep: "
-                          "please report it (SGPREP_DEBUG=1 shows the traceback)", highlight=False, soft_wrap=True)
+            say(f"{type(err).__name__}: {err}. This is a bug in sgprep: please report it (SGPREP_DEBUG=1 shows "
+                "the traceback)", "internal error:", "bold red")
             raise typer.Exit(3) from None
 
     return wrapper
 
 
 def _progress() -> Progress:
-    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+    return Progress(TextColumn("{task.description}", markup=False), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                     TextColumn("eta"), TimeRemainingColumn(),
                     console=console, transient=not sys.stderr.isatty())
 
@@ -134,6 +174,26 @@ def _frame_counts(cfg: Config, scan_ids: list[str]) -> dict[str, int]:
     return out
 
 
+#: seconds without a labelled frame after which the run says why it waits
+COMPILE_NOTICE_S = 8.0
+
+
+def _compile_notice(count: dict):
+    """A timer saying once, if no frame is done after :data:`COMPILE_NOTICE_S`, that the first run on a
+    machine waits for numba to compile the rasterizer (the bars would sit at 0 with no ETA)."""
+    import threading
+
+    def check():
+        if not count["seen"] and not count["done"]:
+            say("no frame done yet: on a machine's first run, numba compiles the rasterizer (once per machine, "
+                "about 40 s); later runs start at once", "note:", "yellow")
+
+    timer = threading.Timer(COMPILE_NOTICE_S, check)
+    timer.daemon = True
+    timer.start()
+    return timer
+
+
 def _run_stage(label: str, run, frames: bool = False, **kwargs) -> tuple:
     """Run a stage with progress bars over scans (and frames) with totals, rate and ETA; print its
     notes, the scans that failed, and off a terminal one summary line."""
@@ -141,8 +201,8 @@ def _run_stage(label: str, run, frames: bool = False, **kwargs) -> tuple:
 
     from sgprep.datasets import select_scans
 
-    failed, notes, start = [], [], time.perf_counter()
-    kwargs["on_note"] = notes.append
+    failed, start = [], time.perf_counter()
+    kwargs["on_note"] = lambda note: say(note, "note:", "yellow")  # at once: a note may say why the run waits
     scan_ids = select_scans(kwargs["cfg"])[1]
     planned = _frame_counts(kwargs["cfg"], scan_ids) if frames else {}
     count = {"seen": 0, "done": 0}  # frames reported one by one (serial), frames of finished scans
@@ -163,21 +223,21 @@ def _run_stage(label: str, run, frames: bool = False, **kwargs) -> tuple:
 
         if frames:
             kwargs["on_frame"] = lambda: (count.__setitem__("seen", count["seen"] + 1), frames_progress())
-        manifest, results = run(on_scan=scan_done, **kwargs)
-    for note in notes:
-        console.print(f"[yellow]note:[/] {note}", highlight=False, soft_wrap=True)
+        notice = _compile_notice(count) if frames and kwargs["cfg"].jobs == 1 else None  # frames reported one by one
+        try:
+            manifest, results = run(on_scan=scan_done, **kwargs)
+        finally:
+            if notice:
+                notice.cancel()
     for r in failed:
-        console.print(f"[yellow]failed scan[/] {r['scan_id']}: {r['report']['error']}", highlight=False, soft_wrap=True)
+        say(f"{r['scan_id']}: {r['report']['error']}", "failed scan", "yellow")
+    # what this run did; the command's last line says what OUT now holds
     reused = sum(bool(r.get("reused")) for r in results)
-    if reused:
-        console.print(f"{reused} of {len(results)} scans were complete already and kept (--force recomputes them)",
-                      highlight=False)
-    if not sys.stderr.isatty():  # no live bars off a terminal: one line per stage
-        kept = {r["scan_id"] for r in results if r.get("reused")}
-        computed = sum(n for s, n in planned.items() if s not in kept)
-        console.print(f"{label}: {len(results)} scans ({reused} kept, {len(failed)} failed)"
-                      + (f", {computed} frames" if frames else "") + f" in {time.perf_counter() - start:.1f} s",
-                      highlight=False)
+    kept = {r["scan_id"] for r in results if r.get("reused")}
+    computed = sum(n for s, n in planned.items() if s not in kept)
+    console.print(f"{label}, this run: {len(results) - reused} scans computed ({len(failed)} failed)"
+                  + (f", {computed} frames" if frames else "") + f" in {time.perf_counter() - start:.1f} s"
+                  + (f"; {reused} complete already and kept (--force recomputes them)" if reused else ""))
     return manifest, results, failed
 
 
@@ -250,8 +310,7 @@ def check(dataset: str = DatasetOpt, root: Optional[Path] = RootOpt,
     else:
         for f in report.findings:
             colour = "red" if f.severity == "error" else "yellow"
-            console.print(f"[{colour}]{f.severity}[/] [{f.check}] {f.path}: {f.problem}" + (f". {f.fix}" if f.fix else ""),
-                          highlight=False, soft_wrap=True)
+            say(f"[{f.check}] {f.path}: {f.problem}" + (f". {f.fix}" if f.fix else ""), f.severity, colour)
         table = Table(title=f"check {dataset}", show_header=False)
         table.add_row("root", str(cfg.root))
         table.add_row("scans checked", str(report.scans))
@@ -262,8 +321,8 @@ def check(dataset: str = DatasetOpt, root: Optional[Path] = RootOpt,
             table.add_row(f"  {name}", str(n))
         console.print(table)
         code = report.exit_code(strict)
-        console.print("[bold green]clean[/]" if not report.findings else "[bold red]problems found[/]" if code
-                      else "[bold yellow]usable, with warnings[/]")
+        say("", *(("clean", "bold green") if not report.findings else ("problems found", "bold red") if code
+                  else ("usable, with warnings", "bold yellow")))
     raise typer.Exit(report.exit_code(strict))
 
 
@@ -279,7 +338,8 @@ def project(dataset: str = DatasetOpt,
             save_id_maps: Optional[bool] = _cfg_opt("project.save_id_maps", "--save-id-maps/--no-id-maps",
                                                     help="also store lossless per-pixel id maps"),
             jobs: Optional[int] = JobsOpt, executor: Optional[str] = ExecutorOpt, address: Optional[str] = AddressOpt,
-            force: bool = ForceOpt, sets: Optional[list[str]] = SetOpt, config: Optional[Path] = ConfigOpt) -> None:
+            verify_inputs: Optional[bool] = VerifyOpt, force: bool = ForceOpt, sets: Optional[list[str]] = SetOpt,
+            config: Optional[Path] = ConfigOpt) -> None:
     """Project instance meshes into every frame: patch labels, visibility, top-K views, temporal
     correspondences and pose QA, as Parquet shards with a manifest. A rerun keeps the scans that are
     complete. Exit code 0: every scan done; 1: some scans failed (see the manifest); 2: run-level fault."""
@@ -293,13 +353,13 @@ def project(dataset: str = DatasetOpt,
             raise DataError("--resolution", f"'{resolution}' is not WIDTHxHEIGHT", "e.g. --resolution 480x270") from None
     cfg = _config(dataset, config, sets, root=str(root) if root else None, **{
         "out": str(out) if out else None, "split": split, "split_scheme": split_scheme, "jobs": jobs,
-        "executor": executor, "address": address, "project.engine": engine, "project.patch_rule": patch_rule,
+        "executor": executor, "address": address, "verify_inputs": verify_inputs, "project.engine": engine, "project.patch_rule": patch_rule,
         "project.resolution": size, "project.save_id_maps": save_id_maps})
     manifest, results, failed = _run_stage(f"projecting {dataset}", run, frames=True, cfg=cfg, force=force)
     projected = sum(r["report"]["projected"] for r in results)
     skipped = sum(len(v) for r in results for v in r["report"]["skipped"].values())
-    console.print(f"{dataset}: {len(results) - len(failed)} scans, {projected} frames projected, {skipped} frames "
-                  f"skipped, {len(failed)} scans failed → {cfg.out / cfg.dataset}; manifest {manifest}")
+    console.print(f"now in {cfg.out / cfg.dataset}: {len(results) - len(failed)} scans, {projected} frames projected, "
+                  f"{skipped} frames skipped, {len(failed)} scans failed; manifest {manifest}")
     raise typer.Exit(1 if failed else 0)
 
 
@@ -312,7 +372,8 @@ def graphs(dataset: Optional[str] = AnyDatasetOpt,
            rebuild_vocabulary: bool = typer.Option(False, "--rebuild-vocabulary",
                                                    help="rebuild OUT/<dataset>/vocabulary.json from the training split"),
            jobs: Optional[int] = JobsOpt, executor: Optional[str] = ExecutorOpt, address: Optional[str] = AddressOpt,
-           force: bool = ForceOpt, sets: Optional[list[str]] = SetOpt, config: Optional[Path] = ConfigOpt) -> None:
+           verify_inputs: Optional[bool] = VerifyOpt, force: bool = ForceOpt, sets: Optional[list[str]] = SetOpt,
+           config: Optional[Path] = ConfigOpt) -> None:
     """Build one 3D scene graph per scan (nodes, edges, multi-resolution node point clouds) as Parquet.
     Without --dataset: every dataset `project` wrote into OUT (3RScan when there is none). Resumes
     and exits like ``project``."""
@@ -323,13 +384,14 @@ def graphs(dataset: Optional[str] = AnyDatasetOpt,
     code = 0
     for name in _datasets(dataset, out, config, sets):
         cfg = _config(name, config, sets, root=str(root) if root else None, out=str(out) if out else None,
-                      split=split, split_scheme=split_scheme, jobs=jobs, executor=executor, address=address)
+                      split=split, split_scheme=split_scheme, jobs=jobs, executor=executor, address=address,
+                      verify_inputs=verify_inputs)
         manifest, results, failed = _run_stage(f"scene graphs ({name})", run, cfg=cfg,
                                                rebuild_vocabulary=rebuild_vocabulary, export_format=export, force=force)
         nodes = sum(r["report"]["nodes"] for r in results)
         edges = sum(r["report"]["edges"] for r in results)
-        console.print(f"{name}: {len(results) - len(failed)} graphs, {nodes} nodes, {edges} edges, {len(failed)} "
-                      f"scans failed → {cfg.out / cfg.dataset}; manifest {manifest}")
+        console.print(f"now in {cfg.out / cfg.dataset}: {len(results) - len(failed)} graphs, {nodes} nodes, {edges} "
+                      f"edges, {len(failed)} scans failed; manifest {manifest}")
         code = max(code, 1 if failed else 0)
     raise typer.Exit(code)
 
@@ -392,8 +454,7 @@ def pack(out: Path = typer.Argument(..., help="output root to pack (holds manife
     with locked(out):
         done = pack_out(out, target_mb)
     for why in done["left"]:
-        console.print(f"[yellow]not packed[/] {why}: rerun the stage that wrote it, then pack again", highlight=False,
-                      soft_wrap=True)
+        say(f"{why}: rerun the stage that wrote it, then pack again", "not packed", "yellow")
     console.print(f"packed {done['shards']} shards into {done['files']} files under {out}", highlight=False)
     raise typer.Exit(1 if done["left"] else 0)
 
@@ -514,8 +575,7 @@ def report(out: Path = typer.Argument(..., help="output root a stage wrote (hold
             index = write_report(out, on_progress=progress, damaged=damaged)
     console.print(f"wrote {index}", highlight=False, soft_wrap=True)
     for (dataset, scan_id), why in sorted(damaged.items()):
-        console.print(f"[yellow]left out[/] {dataset} scan {scan_id}: {why}; rerun its stage", highlight=False,
-                      soft_wrap=True)
+        say(f"{dataset} scan {scan_id}: {why}; rerun its stage", "left out", "yellow")
     raise typer.Exit(1 if damaged else 0)
 
 
@@ -584,8 +644,7 @@ def _training_set(dataset: str) -> Path:
 
     path = cached_path(dataset)
     console.print(f"no --root given: training on a synthetic {dataset} set of {c.rooms} rooms × {1 + c.rescans} scans "
-                  f"× {c.frames} frames ({c.validation} rooms held out) in {path} (pass --root DIR for real data)",
-                  highlight=False)
+                  f"× {c.frames} frames ({c.validation} rooms held out) in {path} (pass --root DIR for real data)")
     if ready(path):
         console.print("  generated on an earlier run and kept (delete the folder to regenerate)")
         return path
@@ -600,11 +659,11 @@ def _retrieval_table(report: dict, title: str) -> None:
     """The paper's layout for the headline split (test): R@1/3/5 per scenario and candidate count,
     with chance and the reference rows; the other splits are in the JSON report."""
     for warning in report["warnings"]:
-        console.print(f"[yellow]warning:[/] {warning}", highlight=False, soft_wrap=True)
+        say(warning, "warning:", "yellow")
     split = report["headline"]
     if not any(report["retrieval"].get(split, {}).values()):
-        console.print(f"[yellow]no {split} query has a scene of another room in its split to be told from[/]: "
-                      "nothing to rank (generate more rooms)", highlight=False)
+        say("nothing to rank (generate more rooms)", f"no {split} query has a scene of another room in its "
+            "split to be told from:", "yellow")
         return
     table = Table(title=f"{title}, {split} split")
     for col in ("method", "scenario", "scenes", "queries", "R@1", "R@3", "R@5"):
