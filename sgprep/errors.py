@@ -51,7 +51,7 @@ class MissingFileError(DataError):
 
 #: optional packages → the extra of pyproject.toml that installs them
 EXTRAS = {"torch": "train", "dask": "dask", "distributed": "dask", "ray": "ray", "matplotlib": "viz",
-          "trimesh": "viz"}
+          "trimesh": "viz", "transformers": "features", "safetensors": "features", "faiss": "baselines"}
 
 
 def missing_extra(err: BaseException) -> DataError | None:

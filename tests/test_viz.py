@@ -266,14 +266,9 @@ def test_viz_without_its_extra_names_it(shards, tmp_path, monkeypatch):
     out, _, scan = shards
     monkeypatch.setitem(sys.modules, "matplotlib", None)
     monkeypatch.setitem(sys.modules, "trimesh", None)
-    with pytest.raises(DataError, match=re.escape("pip install 'sgprep[viz]'")):
-        plots.stats_plot(out, "3rscan")
-    from sgprep.viz.export import scan_glb
-
-    with pytest.raises(DataError, match=re.escape("pip install 'sgprep[viz]'")):
-        scan_glb(scan, tmp_path / "x.glb")
-    assert "matplotlib" in one_line(viz("stats", "-d", "3rscan", "--out", out, "--to", tmp_path))
-    assert "trimesh" in one_line(viz("glb", "-d", "3rscan", "--scan", scan.scan_id, "--out", out, "--to", tmp_path))
+    for name, kind, args in (("matplotlib", "stats", ()), ("trimesh", "glb", ("--scan", scan.scan_id))):
+        line = one_line(viz(kind, "-d", "3rscan", *args, "--out", out, "--to", tmp_path))
+        assert line == f"error: {name}: is not installed. pip install 'sgprep[viz]'", line
 
 
 def test_viz_changes_on_a_dataset_without_rescans_says_so(tmp_path):

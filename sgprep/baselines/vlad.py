@@ -15,10 +15,7 @@ def fit_vocabulary(tokens: np.ndarray, k: int = 32, seed: int = 0, iterations: i
     """(K, D) unit cluster centres of (N, D) tokens, by faiss's spherical K-means (centres
     re-normalised every iteration, points assigned by inner product = cosine, as AnyLoc's
     ``fast_pytorch_kmeans`` in ``mode="cosine"``)."""
-    try:
-        import faiss  # faiss-cpu: imported only when a vocabulary is fitted
-    except ImportError:
-        raise DataError("faiss", "is not installed", "pip install 'sgprep[baselines]' (faiss-cpu)") from None
+    import faiss  # faiss-cpu, only when a vocabulary is fitted; missing: the CLI's one line (errors.missing_extra)
 
     x = normalized(np.asarray(tokens, np.float32).reshape(len(tokens), -1))
     if len(x) < k:

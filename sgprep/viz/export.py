@@ -8,7 +8,6 @@ from pathlib import Path
 import numpy as np
 
 from sgprep.datasets.base import Scan
-from sgprep.errors import DataError
 from sgprep.geometry.transforms import transform_points
 from sgprep.viz.colors import palette
 
@@ -26,11 +25,8 @@ def frustum(camera, pose: np.ndarray, depth: float = FRUSTUM_M) -> tuple[np.ndar
 def scan_glb(scan: Scan, path: Path, every: int = 1) -> Path:
     """Write ``path``: node ``mesh`` coloured by instance (stable colours), nodes ``frame-<i>`` frustums
     of every ``every``-th frame with a usable pose."""
-    try:
-        import trimesh
-    except ImportError:
-        raise DataError("trimesh", "is not installed (the .glb export needs it)", "pip install 'sgprep[viz]'") \
-            from None
+    import trimesh  # a missing one is the CLI's one-line 'pip install sgprep[viz]' (errors.missing_extra)
+
     mesh = scan.mesh()
     colors = palette(scan.room_id, np.unique(mesh.instance))[mesh.instance.astype(np.int64)]
     scene = trimesh.Scene()

@@ -7,21 +7,17 @@ from pathlib import Path
 import numpy as np
 import pyarrow.dataset as pds
 
-from sgprep.errors import DataError
 from sgprep.store.layout import read_scan
 from sgprep.viz import text
 from sgprep.viz.pictures import caption, depth_picture, stack
 
 
 def _figure(rows: int, cols: int, size):
-    try:
-        import matplotlib
+    import matplotlib  # a missing one is the CLI's one-line 'pip install sgprep[viz]' (errors.missing_extra)
 
-        matplotlib.use("Agg")
-        from matplotlib import pyplot as plt
-    except ImportError:
-        raise DataError("matplotlib", "is not installed (sgprep's plots need it)", "pip install 'sgprep[viz]'") \
-            from None
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
     return plt, *plt.subplots(rows, cols, figsize=size, dpi=80, squeeze=False)
 
 
