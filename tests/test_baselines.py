@@ -11,10 +11,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sgprep.baselines.protocol import pessimistic_rank, ranked
-from sgprep.baselines.run import best_frame
-from sgprep.baselines.vlad import fit_vocabulary, vlad
-from sgprep.train.retrieval import Query, normalized, retrieval, scene_score
+pytest.importorskip("faiss")  # the baselines extra (faiss-cpu); .ci/run reruns this file once it is installed
+
+from sgprep.baselines.protocol import pessimistic_rank, ranked  # noqa: E402
+from sgprep.baselines.run import best_frame  # noqa: E402
+from sgprep.baselines.vlad import fit_vocabulary, vlad  # noqa: E402
+from sgprep.train.retrieval import Query, normalized, retrieval, scene_score  # noqa: E402
 
 
 # -- VLAD ---------------------------------------------------------------------------------------------
