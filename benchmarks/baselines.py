@@ -79,12 +79,15 @@ def baselines_on(out: str, dataset: str, k: int) -> None:
     for name, method, real in (("image-db", image_db, frames * s.k * 1536 * 4 / 1e6),
                                ("object-retrieval", object_retrieval, objects * 1536 * 4 / 1e6)):
         r = method(features, s)
+        times = ", ".join(f"{n} {ms:.2f}" for n, ms in r["retrieval_ms_per_query"].items())
         print(f"{name}: {r['storage_mb_per_scene']:.3f} MB per scene at {dims} dims ({real:.3f} at ViT-g/14's 1536), "
-              f"{r['retrieval_ms_per_query']:.2f} ms per query (+{r['embed_ms_per_query']:.2f} ms query embedding)")
-        for scenario, rows in r["retrieval"].items():
-            for row_name, row in rows.items():
-                print(f"  {scenario:8s} {row_name:4s} ({row['candidates']:2d} scenes, {row['queries']:3d} queries) "
-                      + "  ".join(f"R@{kk} {row[f'R@{kk}']:.3f} (chance {row[f'chance_R@{kk}']:.3f})" for kk in (1, 3, 5)))
+              f"ms per query {times} (+{r['embed_ms_per_query']:.2f} ms query embedding)")
+        for split, scenarios in r["retrieval"].items():
+            for scenario, rows in scenarios.items():
+                for row_name, row in rows.items():
+                    print(f"  {split:4s} {scenario:8s} {row_name:4s} ({row['candidates_min']:2d}–{row['candidates_max']:2d}"
+                          f" scenes, {row['queries']:3d} queries) " + "  ".join(
+                              f"R@{kk} {row[f'R@{kk}']:.3f} (chance {row[f'chance_R@{kk}']:.3f})" for kk in (1, 3, 5)))
     print(f"  scenes held out: {len(features.objects)}, mean frames {frames:.1f}, mean objects {objects:.1f}")
 
 

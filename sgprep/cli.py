@@ -722,16 +722,22 @@ def evaluate(dataset: str = DatasetOpt, out: Optional[Path] = OutOpt,
 
 
 def _baseline_table(report: dict, title: str) -> None:
-    """The paper's Table 1 layout: methods × (scenario, candidates) R@1/3/5, storage and time."""
+    """The paper's Table 1 layout on the headline split (test): methods × (scenario, candidates)
+    R@1/3/5 with chance, storage and time; the other splits are in the JSON report."""
     table = Table(title=title)
-    for col in ("method", "scenario", "scenes", "queries", "R@1", "R@3", "R@5", "MB/scene", "ms/query"):
+    for col in ("method", "split", "scenario", "scenes", "queries", "R@1", "R@3", "R@5", "MB/scene", "ms/query"):
         table.add_column(col)
     for method, r in report["methods"].items():
-        for scenario, settings in r["retrieval"].items():
+        split = r["headline"]
+        for scenario, settings in r["retrieval"].get(split, {}).items():
             for name, row in settings.items():
-                table.add_row(method, scenario, f"{name} ({row['candidates']})", str(row["queries"]),
-                              *(f"{row[f'R@{k}']:.3f}" for k in (1, 3, 5)), f"{r['storage_mb_per_scene']:.3f}",
-                              f"{r['retrieval_ms_per_query']:.2f}")
+                low, high = row["candidates_min"], row["candidates_max"]
+                scenes = f"{name} ({low})" if low == high else f"{name} ({low}–{high})"
+                table.add_row(method, split, scenario, scenes, str(row["queries"]),
+                              *(f"{row[f'R@{k}']:.3f} ({row[f'chance_R@{k}']:.2f})" for k in (1, 3, 5)),
+                              f"{r['storage_mb_per_scene']:.3f}", f"{r['retrieval_ms_per_query'][name]:.2f}")
+        if "static_omitted" in r:
+            say(f"{method}: no static rows: {r['static_omitted']}")
     console.print(table)
 
 

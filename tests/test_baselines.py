@@ -13,10 +13,9 @@ import pytest
 
 pytest.importorskip("faiss")  # the baselines extra (faiss-cpu); .ci/run reruns this file once it is installed
 
-from sgprep.baselines.protocol import pessimistic_rank, ranked  # noqa: E402
 from sgprep.baselines.run import best_frame  # noqa: E402
 from sgprep.baselines.vlad import fit_vocabulary, vlad  # noqa: E402
-from sgprep.train.retrieval import Query, normalized, retrieval, scene_score  # noqa: E402
+from sgprep.train.retrieval import Protocol, Query, normalized, retrieval, scene_score  # noqa: E402
 
 
 # -- VLAD ---------------------------------------------------------------------------------------------
@@ -77,25 +76,28 @@ def _rooms(n_rooms=30, frames=5, dims=16, seed=0, step=0.25):
     return database, queries, split_of, room_of, {f"ref{r}" for r in range(n_rooms)}
 
 
-def _image_db(database, queries, split_of, room_of, refs, window):
+def _image_db(database, queries, split_of, room_of, refs, window, scored=None):
+    """The test split's rows of the image database on ``database`` (``scored``: the frames scored,
+    when they differ from the ones the query vectors come from)."""
     vectors = {(q.scan_id, q.frame_idx): database[q.scan_id][1][q.frame_idx] for q in queries}
-    return ranked(queries, sorted(database), best_frame(database, vectors, window), split_of, room_of, refs)
+    score = best_frame(scored or database, vectors, window)
+    return retrieval(queries, database, Protocol(split_of, room_of, frozenset(refs)), score=score)["splits"]["test"]
 
 
-def test_same_candidates_and_ranks_as_evaluate():
-    """A patch–node score through ``ranked`` gives exactly ``retrieval``'s numbers: same draws, seeds, rule."""
+def test_a_score_passed_in_is_ranked_exactly_as_evaluates_own():
+    """The patch–node score passed as ``score=`` gives exactly ``retrieval``'s numbers: same draws,
+    seeds, ties; so a baseline's score is ranked on evaluate's protocol."""
     rng = np.random.default_rng(2)
     _, _, split_of, room_of, refs = _rooms(n_rooms=14)
     nodes = {s: rng.normal(size=(4, 8)) for s in room_of}
     queries = [Query(s, f, rng.normal(size=(6, 8)), np.array([0, 1, 1, 0, 2, 1])) for s in room_of for f in range(2)]
     queries.append(Query("ref0", 9, rng.normal(size=(6, 8)), np.zeros(6, int)))  # unlabelled
     unit = {s: normalized(e) for s, e in nodes.items()}
-    ours = ranked(queries, sorted(nodes), lambda q, c, _: scene_score(normalized(q.patches), unit[c]),
-                  split_of, room_of, refs, seed=7)
-    theirs = retrieval(queries, nodes, split_of, room_of, refs, seed=7)
-    for key in ("static", "temporal", "unlabelled"):
-        assert ours[key] == theirs[key]
-    assert set(ours["static"]) == {"N10", "all"}
+    protocol = Protocol(split_of, room_of, frozenset(refs), seed=7)
+    ours = retrieval(queries, nodes, protocol, score=lambda q, c, _: scene_score(normalized(q.patches), unit[c]))
+    theirs = retrieval(queries, nodes, protocol)
+    assert ours["splits"] == theirs["splits"] and ours["unlabelled"] == theirs["unlabelled"] == 1
+    assert set(ours["splits"]["test"]["static"]) == {"N10", "all"}
 
 
 def test_image_db_finds_the_room_and_shuffled_frames_give_chance():
@@ -106,8 +108,7 @@ def test_image_db_finds_the_room_and_shuffled_frames_give_chance():
     scans = sorted(database)
     pool = np.concatenate([database[s][1] for s in scans])[rng.permutation(len(scans) * 5)]
     shuffled = {s: (database[s][0], pool[i * 5:(i + 1) * 5]) for i, s in enumerate(scans)}
-    vectors = {(q.scan_id, q.frame_idx): database[q.scan_id][1][q.frame_idx] for q in queries}
-    bad = ranked(queries, scans, best_frame(shuffled, vectors, 1), split_of, room_of, refs)
+    bad = _image_db(database, queries, split_of, room_of, refs, window=1, scored=shuffled)
     row = bad["temporal"]["N10"]
     assert abs(row["R@1"] - row["chance_R@1"]) < 4 * np.sqrt(0.1 * 0.9 / row["queries"]) + 0.02
 
@@ -121,12 +122,6 @@ def test_static_without_exclusion_is_trivially_one():
               for w in (-1, 0, 6)}
     assert recall[-1] == 1.0 and recall[0] == 1.0
     assert recall[6] < 0.8
-
-
-def test_non_finite_and_tied_scores_rank_pessimistically():
-    assert pessimistic_rank(np.array([1.0, 1.0, 0.0])) == 1
-    assert pessimistic_rank(np.array([np.nan, 0.0, 0.0])) == 2
-    assert pessimistic_rank(np.array([1.0, np.nan, 0.0])) == 1
 
 
 # -- the pipeline: generated rooms, projected, random-init ViT features -------------------------------
@@ -169,13 +164,14 @@ def test_report_has_evaluates_layout_for_both_methods(featured, tmp_path):
                                    str(featured), "--k", "4", "--report", str(path)])
     assert res.exit_code == 0, res.output
     report = json.loads(path.read_text())
-    for method in ("image-db", "object-retrieval"):
-        r = report["methods"][method]
-        assert set(r["retrieval"]) == {"static", "temporal"}
-        for rows in r["retrieval"].values():
-            for row in rows.values():
-                assert {"R@1", "R@3", "R@5", "chance_R@1", "queries", "candidates"} <= set(row)
-        assert r["storage_mb_per_scene"] > 0 and r["retrieval_ms_per_query"] > 0
+    for method, scenarios in (("image-db", {"static", "temporal"}), ("object-retrieval", {"temporal"})):
+        r = report["methods"][method]  # object retrieval's map is made from the query frames: no static rows
+        assert set(r["scenarios"]) == scenarios and r["headline"] == "test"
+        rows = [row for split in r["retrieval"].values() for sc in split.values() for row in sc.values()]
+        assert rows and {sc for split in r["retrieval"].values() for sc in split} == scenarios
+        for row in rows:
+            assert {"R@1", "R@3", "R@5", "chance_R@1", "queries", "candidates_min", "candidates_max"} <= set(row)
+        assert r["storage_mb_per_scene"] > 0 and all(ms > 0 for ms in r["retrieval_ms_per_query"].values())
     # image-db stores K·D float32 numbers per frame, 2 frames per scene
     dims = 384
     assert report["methods"]["image-db"]["storage_mb_per_scene"] == pytest.approx(2 * 4 * dims * 4 / 1e6)
@@ -199,8 +195,8 @@ def test_constant_tokens_rank_pessimistically_to_zero(featured):
                      {s: np.ones_like(e) for s, e in real.objects.items()})
     for method in (image_db, object_retrieval):
         r = method(const, _small())
-        rows = [row for scenario in r["retrieval"].values() for row in scenario.values()]
-        assert rows and all(row[f"R@{k}"] == 0.0 for row in rows for k in (1, 3, 5) if k < row["candidates"])
+        rows = [row for split in r["retrieval"].values() for sc in split.values() for row in sc.values()]
+        assert rows and all(row[f"R@{k}"] == 0.0 for row in rows for k in (1, 3, 5) if k < row["candidates_min"])
 
 
 @pytest.mark.parametrize("args, text", [

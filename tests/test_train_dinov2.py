@@ -37,7 +37,7 @@ def trained(tmp_path_factory):
 
 def test_dinov2_tokens_train_above_twice_chance(trained):
     _, report = trained
-    row = report["retrieval"]["static"]["N10"]
+    row = report["retrieval"]["test"]["temporal"]["N10"]  # the maps use images (I): no static rows
     assert row["R@1"] >= 2 * row["chance_R@1"], row
     assert report["settings"]["patch_table"] == "patch_tokens"
 
@@ -57,6 +57,6 @@ def test_control_tokens_of_another_room_fail(trained):
             swapped = mine.set_column(2, "tokens", theirs.column("tokens").take(pa.array(take)))
             pq.write_table(swapped, dst / f"part-{scan}.parquet")
     report = train(out, "3rscan", TrainSettings(patch_table="patch_tokens_swapped", view_table="object_embeddings"))
-    row = report["retrieval"]["static"]["N10"]
+    row = report["retrieval"]["test"]["temporal"]["N10"]
     assert row["R@1"] < 2 * row["chance_R@1"], row
     shutil.rmtree(dst)

@@ -1,6 +1,7 @@
 """`sgprep baseline`: load the frozen features of one dataset's OUT, build each baseline's map and
-rank the held-out frames on evaluate's protocol (docs/baselines.md). One report, evaluate's layout
-per method under ``methods``.
+rank the held-out frames on evaluate's protocol, through :func:`sgprep.train.retrieval.retrieval`
+itself with the baseline's scene score (docs/baselines.md). One report, evaluate's layout per method
+under ``methods``.
 """
 
 from __future__ import annotations
@@ -11,13 +12,13 @@ from pathlib import Path
 
 import numpy as np
 
-from sgprep.baselines.protocol import Score, ranked
 from sgprep.baselines.vlad import fit_vocabulary, vlad
 from sgprep.errors import DataError
-from sgprep.train.benchmark import HELD_OUT, queries_of
+from sgprep.train.benchmark import HEADLINE, Options, protocol_of
 from sgprep.train.candidates import stable_seed
 from sgprep.train.index import ShardIndex
-from sgprep.train.retrieval import Query, normalized, retrieval
+from sgprep.train.inputs import HELD_OUT, queries_of
+from sgprep.train.retrieval import Query, Score, retrieval
 
 METHODS = ("image-db", "object-retrieval")
 
@@ -71,9 +72,11 @@ def load_features(out: str | Path, dataset: str) -> Features:
         raise DataError(folder, "is missing or empty",
                         f"run `sgprep features --dataset {dataset}`")
     tokens = {s: load_tokens(index, s) for s in scans}
-    flat = {(s, int(f)): t.reshape(-1) for s, (fi, ts) in tokens.items() for f, t in zip(fi, ts)}
-    held = [sc for split in HELD_OUT for sc in index.split_scans(split)]
-    return Features(index, tokens, queries_of(out, dataset, index, flat), load_objects(index, held))
+    held = {sc for split in HELD_OUT for sc in index.split_scans(split)}
+    flat = {(s, int(f)): t.reshape(-1) for s, (fi, ts) in tokens.items() if s in held for f, t in zip(fi, ts)}
+    width = next(iter(tokens.values()))[1].shape[2]
+    queries = queries_of(index, flat, width, str(folder), splits=HELD_OUT)[0]
+    return Features(index, tokens, queries, load_objects(index, sorted(held)))
 
 
 def vocabulary(features: Features, s: BaselineSettings) -> np.ndarray:
@@ -105,9 +108,11 @@ def image_db(features: Features, s: BaselineSettings, database: dict[str, tuple[
     embed_ms = 1000 * (time.perf_counter() - start) / max(1, len(query_vlad))
 
     score = best_frame(database, query_vlad, s.exclude_window)
-    result = ranked(features.queries, sorted(database), score, *_protocol(features.index), s.seed)
+    # the window keeps a static query's own frames out of its map, so static rows are scored
+    protocol, omitted = protocol_of(features.index, Options(s.seed, map_images=False))
+    result = retrieval(features.queries, database, protocol, score=score)
     storage = np.mean([v.size * 4 for _, v in database.values()]) / 1e6  # float32, as AnyLoc stores them
-    return _report(features.index, result, storage, embed_ms)
+    return _report(result, protocol, omitted, storage, embed_ms)
 
 
 def best_frame(database: dict[str, tuple[np.ndarray, np.ndarray]], queries: dict[tuple[str, int], np.ndarray],
@@ -146,24 +151,21 @@ def object_retrieval(features: Features, s: BaselineSettings) -> dict:
     if not objects:
         raise DataError(features.index.out / features.index.dataset / "object_embeddings", "has no held-out scan",
                         "run `sgprep features` on the val and test splits")
-    split_of, room_of, references = _protocol(features.index)
-    result = retrieval(features.queries, objects, split_of, room_of, references, s.seed)
+    # the objects' embeddings come from their top-K views, the query frames among them: a map with
+    # images, so static rows are left out as `sgprep evaluate` leaves them out (docs/data.md)
+    protocol, omitted = protocol_of(features.index, Options(s.seed, map_images=True))
+    result = retrieval(features.queries, objects, protocol)
     storage = np.mean([e.size * 4 for e in objects.values()]) / 1e6
-    return _report(features.index, result, storage, 0.0)
+    return _report(result, protocol, omitted, storage, 0.0)
 
 
-def _protocol(index: ShardIndex) -> tuple[dict, dict, set]:
-    """split_of, room_of and the reference scans, as ``evaluate_embeddings`` builds them."""
-    split_of = {sc: split for split in ("train", *HELD_OUT) for sc in index.splits[split]}
-    return split_of, index.room_of, {sc for sc in index.scans if index.room_of.get(sc) == sc}
-
-
-def _report(index: ShardIndex, result: dict, storage_mb: float, embed_ms: float) -> dict:
-    """evaluate's layout; datasets without reference scans are evaluated temporally only, as there."""
-    scenarios = ("static", "temporal") if index.has_reference else ("temporal",)
-    return {"retrieval": {k: v for k, v in result.items() if k in scenarios}, "unlabelled": result["unlabelled"],
-            "storage_mb_per_scene": float(storage_mb), "retrieval_ms_per_query": result["retrieval_ms_per_query"],
-            "embed_ms_per_query": embed_ms}
+def _report(result: dict, protocol, omitted: str | None, storage_mb: float, embed_ms: float) -> dict:
+    """evaluate's layout (``retrieval.<split>.<scenario>.<N>``, test the headline)."""
+    report = {"retrieval": result["splits"], "headline": HEADLINE, "scenarios": list(protocol.scenarios),
+              "unlabelled": result["unlabelled"], "storage_mb_per_scene": float(storage_mb),
+              "retrieval_ms_per_query": result["ms_per_query"], "retrieval_threads": result["threads"],
+              "embed_ms_per_query": embed_ms}
+    return report | ({"static_omitted": omitted} if omitted else {})
 
 
 def run(out: str | Path, dataset: str, methods: tuple[str, ...] = METHODS, s: BaselineSettings = BaselineSettings()

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 from threadpoolctl import threadpool_limits
@@ -43,6 +44,11 @@ KS = (1, 3, 5)
 SIZES = (10, 50)
 TEMPORAL_PAIRS = ("reference", "any")
 SCENARIOS = ("static", "temporal")
+
+
+#: score(query, scene id, scenario) → s(scene, query), higher is better: a scene score other than the
+#: patch–node one (the image database's best-matching frame, :mod:`sgprep.baselines.run`)
+Score = Callable[["Query", str, str], float]
 
 
 @dataclass(frozen=True)
@@ -136,7 +142,7 @@ class Protocol:
 
 
 def retrieval(queries: list[Query], nodes: dict[str, np.ndarray], protocol: Protocol,
-              node_classes: dict[str, np.ndarray] | None = None) -> dict:
+              node_classes: dict[str, np.ndarray] | None = None, score: Score | None = None) -> dict:
     """R@1/3/5 with chance levels per split, scenario and candidate count.
 
     Args:
@@ -145,15 +151,17 @@ def retrieval(queries: list[Query], nodes: dict[str, np.ndarray], protocol: Prot
         protocol: splits, rooms, seed, candidate counts, temporal pairing, scenarios.
         node_classes: scan id → (M,) node classes; with queries carrying ``classes``, scores are the
             semantic oracle's.
+        score: another scene score than the patch–node one (a baseline's, :mod:`sgprep.baselines`);
+            then ``nodes`` only names the scenes that have a map, and ``node_classes`` is unused.
     Returns:
         ``{"splits": {split: {scenario: {"N10"|"N50"|"all": row}}}, "unlabelled": int,
         "ms_per_query": {"N10"|…: ms}, "threads": 1}``; a row holds ``R@k``, ``chance_R@k`` (the
         mean over its queries of min(k, n)/n), ``queries``, ``candidates_min``, ``candidates_max``.
     """
-    unit = {s: normalized(e) for s, e in nodes.items()}
+    unit = {s: normalized(e) for s, e in nodes.items()} if score is None else {}
     rooms = protocol.rooms()
     pools: dict[str, list[str]] = {}
-    for s in sorted(unit):
+    for s in sorted(nodes):
         pools.setdefault(protocol.split_of.get(s), []).append(s)
     rows: dict = {}
     timing: dict[str, list[float]] = {}
@@ -161,15 +169,16 @@ def retrieval(queries: list[Query], nodes: dict[str, np.ndarray], protocol: Prot
     with threadpool_limits(limits=1, user_api="blas"):
         for q in labelled:
             split = protocol.split_of.get(q.scan_id)
-            patches = normalized(q.patches)
+            patches = normalized(q.patches) if score is None else None
             for scenario, target in protocol.targets(q.scan_id, rooms).items():
-                if target is None or target not in unit:
+                if target is None or target not in nodes:
                     continue
                 others = negatives(pools[split], protocol.room_of, protocol.room_of[q.scan_id], len(pools[split]),
                                    stable_seed(protocol.seed, scenario, q.scan_id, q.frame_idx))
                 for name, n in _settings(len(others) + 1, protocol.sizes):
                     start = time.perf_counter()
-                    scores = np.array([scene_score(patches, unit[c], q.classes,
+                    scores = np.array([score(q, c, scenario) if score else
+                                       scene_score(patches, unit[c], q.classes,
                                                    None if node_classes is None else node_classes[c])
                                        for c in [target] + others[:n - 1]])
                     rank = rank_of_target(scores)
