@@ -1,6 +1,7 @@
 """`sgprep train-minimal --features dinov2` on the 12-room set with a random-init 2-block ViT-S/14
-(block 1's value facet: the tokens still carry the pixels): it must clear 2× chance at N = 10,
-and the control, every frame's tokens replaced by another room's, must not."""
+(block 1's value facet: the tokens still carry the pixels): it must clear 2× chance at N = 10 and
+the untrained reference rows by tests/test_train.py's margin; the control, every frame's tokens
+replaced by another room's, must not clear that margin."""
 
 import json
 import shutil
@@ -39,24 +40,37 @@ def test_dinov2_tokens_train_above_twice_chance(trained):
     _, report = trained
     row = report["retrieval"]["test"]["temporal"]["N10"]  # the maps use images (I): no static rows
     assert row["R@1"] >= 2 * row["chance_R@1"], row
+    assert row["R@1"] >= _untrained(report) + MARGIN, (row, _untrained(report))  # learnt, not the untrained level
     assert report["settings"]["patch_table"] == "patch_tokens"
 
 
+#: The learning bar of tests/test_train.py: the trained model's test R@1 at N = 10 beats the better
+#: untrained reference row by this much (an untrained model already sits above chance; docs/data.md
+#: gives the numbers and a possible cause).
+MARGIN = 0.10
+
+
+def _untrained(report: dict) -> float:
+    return max(report["reference"][name]["test"]["temporal"]["N10"]["R@1"]
+               for name in ("untrained_model", "raw_descriptor_matcher"))
+
+
 def test_control_tokens_of_another_room_fail(trained):
+    """Every frame's tokens replaced by those of a frame of another room, drawn at random per frame
+    (a fixed room-to-room swap would be a mapping the model could learn): no better than chance."""
     out, _ = trained
     index = ShardIndex(out, "3rscan")
-    rooms = sorted({index.room_of[s] for s in index.scans})
-    by_room = {r: sorted(s for s in index.scans if index.room_of[s] == r) for r in rooms}
     src, dst = out / "3rscan" / "patch_tokens", out / "3rscan" / "patch_tokens_swapped"
     dst.mkdir()
-    for n, room in enumerate(rooms):
-        other = by_room[rooms[(n + 1) % len(rooms)]]
-        for k, scan in enumerate(by_room[room]):
-            mine, theirs = pq.read_table(src / f"part-{scan}.parquet"), pq.read_table(src / f"part-{other[k % len(other)]}.parquet")
-            take = np.arange(mine.num_rows) % theirs.num_rows
-            swapped = mine.set_column(2, "tokens", theirs.column("tokens").take(pa.array(take)))
-            pq.write_table(swapped, dst / f"part-{scan}.parquet")
+    tables = {scan: pq.read_table(src / f"part-{scan}.parquet") for scan in index.scans}
+    rng = np.random.default_rng(0)
+    for scan, mine in tables.items():
+        others = [s for s in index.scans if index.room_of[s] != index.room_of[scan]]
+        donors = [tables[others[i]] for i in rng.integers(len(others), size=mine.num_rows)]
+        tokens = [d.column("tokens")[int(rng.integers(d.num_rows))] for d in donors]
+        swapped = mine.set_column(2, "tokens", pa.array([t.as_py() for t in tokens], mine.schema.field("tokens").type))
+        pq.write_table(swapped, dst / f"part-{scan}.parquet")
     report = train(out, "3rscan", TrainSettings(patch_table="patch_tokens_swapped", view_table="object_embeddings"))
     row = report["retrieval"]["test"]["temporal"]["N10"]
-    assert row["R@1"] < 2 * row["chance_R@1"], row
+    assert row["R@1"] < _untrained(report) + MARGIN, (row, _untrained(report))  # nothing learnt beyond it
     shutil.rmtree(dst)
