@@ -27,7 +27,6 @@ from typer.testing import CliRunner  # noqa: E402
 from sgprep.cli import app  # noqa: E402
 from sgprep.config import load_config  # noqa: E402
 from sgprep.datasets import open_dataset  # noqa: E402
-from sgprep.errors import DataError  # noqa: E402
 from sgprep.graphs.build import run as build_graphs  # noqa: E402
 from sgprep.graphs.relations import STRUCTURE  # noqa: E402
 from sgprep.products.project import run as project  # noqa: E402
