@@ -2,13 +2,20 @@
 
 import os
 import sys
-from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
-try:
-    __version__ = version("sgprep")
-except PackageNotFoundError:  # running from a source tree that was never installed
-    __version__ = "0.0.0+unknown"
+
+def __getattr__(name: str) -> str:
+    """``sgprep.__version__``, read from the install's metadata when first asked for: importlib.metadata
+    costs more than the rest of this module, and the entry point must get to its Ctrl-C handler fast."""
+    if name != "__version__":
+        raise AttributeError(f"module 'sgprep' has no attribute {name!r}")
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("sgprep")
+    except PackageNotFoundError:  # running from a source tree that was never installed
+        return "0.0.0+unknown"
 
 
 def cache_root() -> Path:

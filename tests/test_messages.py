@@ -151,3 +151,45 @@ def test_a_rerun_says_what_it_did_apart_from_what_out_holds(tmp_path):
     assert "; 6 complete already and kept (--force recomputes them)" in again.stderr
     held = f"now in {out / '3rscan'}: 6 scans, 72 frames projected, 0 frames skipped, 0 scans failed"
     assert held in first.stderr and held in again.stderr
+
+
+# A Ctrl-C at a chosen moment of start-up: the interpreter sends itself SIGINT when the entry point
+# first imports ``module``, then runs sgprep as the console script or ``python -m sgprep`` does.
+CTRL_C_AT_IMPORT = """
+import importlib.abc, os, runpy, signal, sys
+class CtrlC(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path, target=None):
+        if name == {module!r}:
+            sys.meta_path.remove(self)
+            os.kill(os.getpid(), signal.SIGINT)
+        return None
+sys.meta_path.insert(0, CtrlC())
+sys.argv = ["sgprep", "check", "--dataset", "3rscan"]
+{entry}
+"""
+ENTRIES = {
+    "console script": "from importlib.metadata import entry_points\n"
+                      "sys.exit(entry_points(group='console_scripts', name='sgprep')[0].load()())",
+    "python -m sgprep": "runpy.run_module('sgprep', run_name='__main__', alter_sys=True)",
+}
+
+
+@pytest.mark.parametrize("entry", sorted(ENTRIES))
+@pytest.mark.parametrize("module", ["typer", "rich.console", "pydantic", "sgprep.config"])
+def test_ctrl_c_while_starting_is_one_line_and_exit_130(entry, module, tmp_path):
+    """Ctrl-C while the command's imports load (a slow disk, a cold cache: up to a second or more)
+    is one line and exit 130, as it is once the command runs."""
+    code = CTRL_C_AT_IMPORT.format(module=module, entry=ENTRIES[entry])
+    result = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True,
+                            timeout=120, env={**os.environ, "NO_COLOR": "1"})
+    assert result.returncode == 130, result.stderr
+    _one_line(result, "stopped: interrupted (Ctrl-C) while sgprep was starting: nothing was done")
+
+
+def test_the_ctrl_c_probe_interrupts_a_bare_import(tmp_path):
+    """Control: the same SIGINT without sgprep's entry point is Python's KeyboardInterrupt traceback,
+    so the probe above really interrupts start-up."""
+    code = CTRL_C_AT_IMPORT.format(module="rich.console", entry="from sgprep.cli import app\napp()")
+    result = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True,
+                            timeout=120)
+    assert result.returncode != 0 and "KeyboardInterrupt" in result.stderr, result.stderr
