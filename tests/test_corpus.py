@@ -1,11 +1,14 @@
 """The regression corpus of bad input (docs/reliability.md): every case breaks a copy of a small
-generated dataset in one way, runs the real ``sgprep`` CLI in subprocesses, and asserts
+generated dataset in one way, runs the real ``sgprep`` CLI in its own processes, and asserts
 
 * the exit code of ``check``, ``project`` and ``graphs`` (0 ok, 1 data faults, 2 run-level);
 * that the file at fault is named (in ``check --json`` findings, the scan's error, or stderr);
 * that no output shows a Python traceback;
 * the manifest's skip reasons (frame-level faults) and failed scans (scan-level faults);
 * that nothing was written outside ``--out`` (and nothing in the dataset was touched).
+
+Each command is a new process forked from a server that imported sgprep once (tests/forkserver.py):
+the same entry point as ``python -m sgprep``, without a second of imports per command.
 
 Cases are built from a rule per kind of fault (a file missing, empty or truncated; a frame
 file unreadable; an id out of range; a matrix holding NaN …), applied across both layouts.
@@ -26,6 +29,7 @@ import pyarrow.parquet as pq
 import pytest
 
 import faults as F
+from forkserver import ForkServer
 from sgprep.datasets.frames import (INVALID_POSE, MISSING_COLOUR, MISSING_POSE, NO_DEPTH_QA, UNREADABLE_COLOUR,
                                     UNREADABLE_POSE)
 from sgprep.datasets.scannet import EXPORT_DIRS
@@ -382,13 +386,19 @@ def _tree(top: Path, skip: Path) -> dict[str, tuple[int, int]]:
 UNPRIVILEGED = ["setpriv", "--bounding-set=-dac_override,-dac_read_search", "--"] if os.geteuid() == 0 else []
 
 
+ENV = {**os.environ, "COLUMNS": "400", "NO_COLOR": "1"}
+SERVER = ForkServer(ENV)
+
+
 def _sgprep(*args, cwd: Path, unprivileged: bool = False) -> subprocess.CompletedProcess:
-    env = {**os.environ, "COLUMNS": "400", "NO_COLOR": "1"}
-    prefix = UNPRIVILEGED if unprivileged else []
-    if prefix and not shutil.which(prefix[0]):
+    """``python -m sgprep ARGS`` in a new process: a child of the fork server (tests/forkserver.py),
+    or, to drop a capability, a subprocess of its own."""
+    if not (unprivileged and UNPRIVILEGED):
+        return SERVER.run(list(map(str, args)), cwd)
+    if not shutil.which(UNPRIVILEGED[0]):
         pytest.skip("running as root without setpriv: permissions cannot be tested")
-    return subprocess.run([*prefix, sys.executable, "-m", "sgprep", *map(str, args)], cwd=cwd, capture_output=True,
-                          text=True, env=env, timeout=300)
+    return subprocess.run([*UNPRIVILEGED, sys.executable, "-m", "sgprep", *map(str, args)], cwd=cwd,
+                          capture_output=True, text=True, env=ENV, timeout=300)
 
 
 def _no_traceback(result: subprocess.CompletedProcess) -> None:
