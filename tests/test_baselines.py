@@ -58,6 +58,27 @@ def test_vocabulary_is_seeded_and_refuses_too_few_tokens():
         fit_vocabulary(x[:4], 5)
 
 
+def test_the_vocabulary_is_fitted_on_every_token_given():
+    """faiss fits on a random 256 points per centre unless told otherwise: the vocabulary of 20,000
+    tokens must be the means of all of them (control: faiss's default, a sample, is not)."""
+    import faiss
+
+    rng = np.random.default_rng(4)
+    k, d = 4, 8
+    x = normalized(np.eye(d)[:k][rng.integers(0, k, 20_000)] + 0.1 * rng.normal(size=(20_000, d)))  # 4 clear clusters
+
+    def means_of_all(c):  # each centre the unit mean of the tokens nearest it
+        assign = np.argmax(x @ c.T, 1)
+        return normalized(np.stack([x[assign == j].mean(0) for j in range(k)]))
+
+    got = fit_vocabulary(x, k, seed=0)
+    assert np.abs(got - means_of_all(got)).max() < 1e-5
+    km = faiss.Kmeans(d, k, niter=25, seed=0, spherical=True)
+    km.train(x)
+    sample = normalized(km.centroids)
+    assert np.abs(sample - means_of_all(sample)).max() > 1e-3  # measured 0.015
+
+
 # -- protocol on synthetic rooms --------------------------------------------------------------------------
 
 def _rooms(n_rooms=30, frames=5, dims=16, seed=0, step=0.25):

@@ -21,7 +21,10 @@ def fit_vocabulary(tokens: np.ndarray, k: int = 32, seed: int = 0, iterations: i
     if len(x) < k:
         raise DataError("vocabulary", f"has {len(x)} training tokens for K = {k} clusters",
                         "lower baselines K (--k) or embed more training frames")
-    km = faiss.Kmeans(x.shape[1], k, niter=iterations, seed=seed % 2**31, spherical=True, verbose=False)
+    # every token given is used (faiss would otherwise fit on a random 256 per centre, and print a
+    # warning below 39 per centre): the seeded draw of them is the caller's
+    km = faiss.Kmeans(x.shape[1], k, niter=iterations, seed=seed % 2**31, spherical=True, verbose=False,
+                      min_points_per_centroid=1, max_points_per_centroid=max(1, -(-len(x) // k)))
     km.train(np.ascontiguousarray(x))
     return normalized(km.centroids)
 
