@@ -687,6 +687,11 @@ def _retrieval_table(report: dict, title: str) -> None:
                   "not scored", highlight=False)
 
 
+def _check_temporal(temporal: str) -> None:
+    if temporal not in ("reference", "any"):
+        raise DataError("--temporal", f"'{temporal}' is not 'reference' or 'any'", "see --help")
+
+
 @app.command()
 @_data_errors
 def evaluate(dataset: str = DatasetOpt, out: Optional[Path] = OutOpt,
@@ -699,46 +704,68 @@ def evaluate(dataset: str = DatasetOpt, out: Optional[Path] = OutOpt,
                                              "static rows are then not reported (they would see their own queries)"),
              partial: bool = typer.Option(False, help="score what is embedded when val/test scans or frames lack "
                                           "embeddings (warns with the coverage) instead of refusing"),
+             with_baselines: bool = typer.Option(False, help="also run `sgprep baseline image-db object-retrieval` "
+                                                 "(default settings) on the same candidate sets and seed, and print "
+                                                 "the paper's table: one row per method (docs/baselines.md)"),
              report: Optional[Path] = typer.Option(None, help="write the JSON report here"),
              sets: Optional[list[str]] = SetOpt, config: Optional[Path] = ConfigOpt) -> None:
     """Room retrieval on any model's embeddings, as SceneGraphLoc defines it: static and temporal
     R@1/3/5 among 10, 50 and all scenes of the query's split, per split (test shown, val in the
     report), pessimistic ties, with chance, the semantic oracle and a tie-rule control."""
-    import json
-
     from sgprep.train.benchmark import Options, evaluate_embeddings
     from sgprep.train.inputs import read_node_embeddings, read_patch_embeddings
 
-    if temporal not in ("reference", "any"):
-        raise DataError("--temporal", f"'{temporal}' is not 'reference' or 'any'", "see --help")
+    _check_temporal(temporal)
     cfg = load_config(dataset, config, parse_sets(sets), out=str(out) if out else None)
     options = Options(seed, temporal, map_images, partial, (str(patches), str(nodes)))
     result = evaluate_embeddings(cfg.out, dataset, read_patch_embeddings(patches), read_node_embeddings(nodes), options)
     _retrieval_table(result, f"room retrieval ({dataset})")
+    if with_baselines:
+        from sgprep.baselines.run import BaselineSettings, run
+
+        baselines = run(cfg.out, dataset, s=BaselineSettings(seed=seed, temporal=temporal))
+        result = baselines | {"methods": {"model": result, **baselines["methods"]}}
+        _methods_table(result, f"methods ({dataset})")
+        _keep_methods(cfg.out, dataset, result)
+    _write_report(result, report)
+
+
+def _methods_table(report: dict, title: str) -> None:
+    """The paper's Table 1 on the headline split (test), one row per method of ``report["methods"]``
+    (:func:`sgprep.baselines.table.methods_table`); the other splits are in the JSON report."""
+    from rich.measure import Measurement
+
+    from sgprep.baselines.table import methods_table
+
+    header, rows, notes = methods_table(report)
+    table = Table(title=f"{title}, test split: R@1/R@3/R@5 in % among N scenes, ms per query, MB per scene")
+    for col in header:
+        table.add_column(col, no_wrap=True)
+    for row in rows:
+        table.add_row(*row)
+    # as wide as it needs (a console never prints wider than itself): a cell is never cut, a wide
+    # table runs past a narrow terminal
+    width = Measurement.get(console, console.options.update_width(10_000), table).maximum
+    Console(stderr=True, highlight=False, width=max(console.width, width)).print(table)
+    for note in notes:
+        say(note, "note:", "yellow")
+
+
+def _keep_methods(out: Path, dataset: str, result: dict) -> None:
+    """Keep the methods report in OUT for `sgprep report` (:data:`sgprep.baselines.run.REPORT`)."""
+    from sgprep.baselines.run import save_report
+
+    console.print(f"methods table kept in {save_report(out, dataset, result)} (for `sgprep report`)")
+
+
+def _write_report(result: dict, report: Path | None) -> None:
+    """The JSON report at ``--report``, when given."""
+    import json
+
     if report:
         report.parent.mkdir(parents=True, exist_ok=True)
         report.write_text(json.dumps(result, indent=1) + "\n")
         console.print(f"report {report}")
-
-
-def _baseline_table(report: dict, title: str) -> None:
-    """The paper's Table 1 layout on the headline split (test): methods × (scenario, candidates)
-    R@1/3/5 with chance, storage and time; the other splits are in the JSON report."""
-    table = Table(title=title)
-    for col in ("method", "split", "scenario", "scenes", "queries", "R@1", "R@3", "R@5", "MB/scene", "ms/query"):
-        table.add_column(col)
-    for method, r in report["methods"].items():
-        split = r["headline"]
-        for scenario, settings in r["retrieval"].get(split, {}).items():
-            for name, row in settings.items():
-                low, high = row["candidates_min"], row["candidates_max"]
-                scenes = f"{name} ({low})" if low == high else f"{name} ({low}–{high})"
-                table.add_row(method, split, scenario, scenes, str(row["queries"]),
-                              *(f"{row[f'R@{k}']:.3f} ({row[f'chance_R@{k}']:.2f})" for k in (1, 3, 5)),
-                              f"{r['storage_mb_per_scene']:.3f}", f"{r['retrieval_ms_per_query'][name]:.2f}")
-        if "static_omitted" in r:
-            say(f"{method}: no static rows: {r['static_omitted']}")
-    console.print(table)
 
 
 @app.command()
@@ -751,20 +778,19 @@ def baseline(methods: list[str] = typer.Argument(..., help="image-db and/or obje
              vocabulary_split: str = typer.Option("train", help="split the VLAD vocabulary is fitted on (held-out "
                                                   "splits are refused: leakage)"),
              seed: int = typer.Option(0, help="seed of the candidate draws, as `sgprep evaluate --seed`"),
-             report: Optional[Path] = typer.Option(None, help="write the JSON report here"),
+             temporal: str = typer.Option("reference", help="temporal target, as `sgprep evaluate --temporal`"),
+             report: Optional[Path] = typer.Option(None, help="also write the JSON report here"),
              sets: Optional[list[str]] = SetOpt, config: Optional[Path] = ConfigOpt) -> None:
     """The paper's Table 1 baselines from sgprep's frozen features, on evaluate's protocol
     (docs/baselines.md): image-db (AnyLoc-style VLAD image database) and object-retrieval
     (OpenMask3D-style nearest object per patch). Run `sgprep features` first."""
-    import json
-
     from sgprep.baselines.run import BaselineSettings, run
 
+    _check_temporal(temporal)
     cfg = load_config(dataset, config, parse_sets(sets), out=str(out) if out else None)
-    settings = BaselineSettings(k=k, exclude_window=exclude_window, vocabulary_split=vocabulary_split, seed=seed)
+    settings = BaselineSettings(k=k, exclude_window=exclude_window, vocabulary_split=vocabulary_split, seed=seed,
+                                temporal=temporal)
     result = run(cfg.out, dataset, tuple(methods), settings)
-    _baseline_table(result, f"baselines ({dataset})")
-    if report:
-        report.parent.mkdir(parents=True, exist_ok=True)
-        report.write_text(json.dumps(result, indent=1) + "\n")
-        console.print(f"report {report}")
+    _methods_table(result, f"baselines ({dataset})")
+    _keep_methods(cfg.out, dataset, result)
+    _write_report(result, report)

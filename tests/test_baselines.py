@@ -149,19 +149,21 @@ def test_static_without_exclusion_is_trivially_one():
 
 @pytest.fixture(scope="module")
 def featured(tmp_path_factory) -> Path:
-    """4 rooms × (1 + 1 rescan) × 2 frames, 3 rooms held out (val/test), with patch_tokens and
-    object_embeddings of a random 2-block ViT-S/14; returns OUT."""
+    """6 rooms × (1 + 1 rescan) × 2 frames, 5 rooms held out (val/test), with scene graphs and the
+    patch_tokens and object_embeddings of a random 2-block ViT-S/14; returns OUT."""
     pytest.importorskip("torch")
     pytest.importorskip("transformers")
     from dinov2_files import save_official
     from sgprep.config import load_config
     from sgprep.features import extract
+    from sgprep.graphs import build
     from sgprep.products import project
     from sgprep.sample import write_rscan
 
     top = tmp_path_factory.mktemp("baselines")
-    write_rscan(top / "raw", rooms=4, rescans=1, frames=2, seed=5, detail=2.0, validation=3)
+    write_rscan(top / "raw", rooms=6, rescans=1, frames=2, seed=5, detail=2.0, validation=5)
     project.run(load_config("3rscan", root=str(top / "raw"), out=str(top / "out")))
+    build.run(load_config("3rscan", root=str(top / "raw"), out=str(top / "out")))  # nodes, for `evaluate`
     weights = save_official(top / "w" / "dinov2_vits14_pretrain.pth")
     extract.run(load_config("3rscan", root=str(top / "raw"), out=str(top / "out"), **{
         "features.backbone": "vits14", "features.block": 1, "features.crop_size": 28, "features.device": "cpu",
@@ -247,3 +249,104 @@ def test_features_missing_is_one_line(featured, tmp_path):
     shutil.rmtree(out / "3rscan" / "patch_tokens")
     res = CliRunner().invoke(app, ["baseline", "image-db", "--dataset", "3rscan", "--out", str(out)])
     assert res.exit_code == 2 and "sgprep features" in res.output
+
+
+# -- `sgprep evaluate --with-baselines`: the model's row beside the baselines' -------------------------
+
+def _model_files(out: Path, tmp_path: Path, constant: bool = False) -> tuple[Path, Path]:
+    """Parquet embeddings of a model that tells every (room, instance) apart (one-hot), or of a
+    constant one (every vector the same)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from sgprep.store.schemas import node_embedding_schema, patch_embedding_schema
+    from sgprep.train.index import ShardIndex
+
+    room_of = ShardIndex(out, "3rscan").room_of
+    nodes = pq.read_table(out / "3rscan" / "nodes", columns=["scan_id", "node_id"]).to_pylist()
+    slot = {p: i for i, p in enumerate(sorted({(room_of[n["scan_id"]], n["node_id"]) for n in nodes}))}
+
+    def vector(room, label):
+        return np.ones(len(slot)) if constant else np.eye(len(slot))[slot[(room, label)]] \
+            if (room, label) in slot else np.zeros(len(slot))
+
+    pq.write_table(pa.Table.from_pylist([{**n, "embedding": vector(room_of[n["scan_id"]], n["node_id"]).tolist()}
+                                         for n in nodes], node_embedding_schema()), tmp_path / "nodes.parquet")
+    rows = [{"scan_id": r["scan_id"], "frame_idx": r["frame_idx"], "embeddings": np.concatenate(
+        [vector(room_of[r["scan_id"]], lab) for lab in r["labels"]]).tolist()}
+        for r in pq.read_table(out / "3rscan" / "patches", columns=["scan_id", "frame_idx", "labels"]).to_pylist()]
+    pq.write_table(pa.Table.from_pylist(rows, patch_embedding_schema()), tmp_path / "patches.parquet")
+    return tmp_path / "patches.parquet", tmp_path / "nodes.parquet"
+
+
+def _evaluate(out: Path, files: tuple[Path, Path], report: Path, *args: str):
+    from typer.testing import CliRunner
+
+    from sgprep.cli import app
+
+    res = CliRunner().invoke(app, ["evaluate", "--dataset", "3rscan", "--out", str(out), "--patches", str(files[0]),
+                                   "--nodes", str(files[1]), "--no-map-images", "--report", str(report), *args],
+                             terminal_width=100)
+    assert res.exit_code == 0, res.output
+    return json.loads(report.read_text()), res.output
+
+
+def _cells(report: dict) -> dict[str, dict[str, str]]:
+    """method → header → cell of the printed table."""
+    from sgprep.baselines.table import methods_table
+
+    header, rows, _ = methods_table(report)
+    return {row[0]: dict(zip(header, row)) for row in rows}
+
+
+def test_evaluate_with_baselines_puts_every_method_in_one_table_and_report(featured, tmp_path):
+    from sgprep.baselines.run import REPORT
+
+    files = _model_files(featured, tmp_path)
+    alone, _ = _evaluate(featured, files, tmp_path / "alone.json")
+    report, printed = _evaluate(featured, files, tmp_path / "r.json", "--with-baselines")
+    methods = report["methods"]
+    assert set(methods) == {"model", "image-db", "object-retrieval"}
+    timed = "retrieval_ms_per_query"  # the model's part is `evaluate`'s own report, unchanged but for the clock
+    assert {k: v for k, v in methods["model"].items() if k != timed} == {k: v for k, v in alone.items() if k != timed}
+    assert json.loads((featured / "3rscan" / REPORT).read_text()) == report  # kept in OUT for `sgprep report`
+    assert report["settings"]["seed"] == 0 and report["settings"]["temporal"] == "reference"
+    # same candidate sets: every method's temporal rows have the same queries, scene counts and chance
+    keys = ("queries", "candidates_min", "candidates_max", "chance_R@1", "chance_R@3", "chance_R@5")
+    temporal = {m: {split: {n: tuple(row[k] for k in keys) for n, row in r["retrieval"][split]["temporal"].items()}
+                    for split in r["retrieval"]} for m, r in methods.items()}
+    assert temporal["model"] and temporal["model"] == temporal["image-db"] == temporal["object-retrieval"]
+
+    cells = _cells(report)
+    assert list(cells) == ["model", "image-db", "object-retrieval", "chance"]
+    header = list(cells["model"])
+    assert header[0] == "method" and header[-1] == "MB/scene" and len(header) == 2 + 3 * 3
+    assert [h.split()[0] for h in header[1:-1]] == ["10"] * 3 + ["50"] * 3 + ["all"] * 3
+    test = methods["model"]["retrieval"]["test"]
+    assert set(test["temporal"]) == {"all"}  # too few test scenes for N = 10 and 50: their cells say so
+    all_temporal = next(h for h in header if h.startswith("all") and "temporal" in h)
+    assert cells["model"][all_temporal] == "100.0/100.0/100.0"  # one-hot embeddings: perfect
+    assert cells["model"]["10 temporal"] == cells["model"]["50 temporal"] == "—"
+    chance = test["temporal"]["all"]
+    assert cells["chance"][all_temporal] == "/".join(f"{100 * chance[f'chance_R@{k}']:.1f}" for k in (1, 3, 5))
+    assert cells["image-db"]["MB/scene"] == f"{methods['image-db']['storage_mb_per_scene']:.3f}"
+    for name in cells:
+        assert name in printed
+    assert "100.0/100.0/100.0" in printed  # a cell is never folded, even on a narrow terminal
+
+
+def test_a_methods_row_is_its_own_method_and_a_constant_model_is_zero(featured, tmp_path):
+    """Controls: a baseline's row changes when the baseline does (it is not the model's copied), and a
+    constant model's row is the pessimistic 0 while the baselines' are not."""
+    report, _ = _evaluate(featured, _model_files(featured, tmp_path, constant=True), tmp_path / "r.json",
+                          "--with-baselines")
+    cells = _cells(report)
+    all_temporal = next(h for h in cells["model"] if h.startswith("all") and "temporal" in h)
+    n = report["methods"]["model"]["retrieval"]["test"]["temporal"]["all"]["candidates_max"]
+    assert n == 5 and cells["model"][all_temporal] == "0.0/0.0/100.0"  # R@5 among 5 scenes is 1 for any model
+    assert cells["chance"][all_temporal] == "20.0/60.0/100.0" and not cells["image-db"][all_temporal].startswith("0.0/")
+    changed = json.loads(json.dumps(report))
+    row = changed["methods"]["image-db"]["retrieval"]["test"]["temporal"]["all"]
+    row["R@1"] = 1 - row["R@1"]
+    assert _cells(changed)["image-db"][all_temporal] != cells["image-db"][all_temporal]
+    assert _cells(changed)["model"] == cells["model"]

@@ -14,6 +14,7 @@ import numpy as np
 
 from sgprep.baselines.vlad import fit_vocabulary, vlad
 from sgprep.errors import DataError
+from sgprep.store.shards import write_json_atomic
 from sgprep.train.benchmark import HEADLINE, Options, protocol_of
 from sgprep.train.candidates import stable_seed
 from sgprep.train.index import ShardIndex
@@ -21,6 +22,9 @@ from sgprep.train.inputs import HELD_OUT, queries_of
 from sgprep.train.retrieval import Query, Score, retrieval
 
 METHODS = ("image-db", "object-retrieval")
+#: Where `sgprep baseline` and `sgprep evaluate --with-baselines` keep their last report in OUT, for
+#: `sgprep report` (relative to ``OUT/<dataset>``)
+REPORT = Path("evaluation") / "methods.json"
 
 
 @dataclass(frozen=True)
@@ -28,14 +32,16 @@ class BaselineSettings:
     """``k``: VLAD clusters (AnyLoc: 8, 16 or 32); ``exclude_window``: in the static setting a query
     never matches a frame of its own scan within ±window frame indices (itself included at 0);
     ``vocabulary_split``: the split whose tokens fit the vocabulary (only ``train``: the held-out
-    scenes are what is evaluated); ``max_tokens``: tokens drawn (seeded) to fit it; ``seed``: the
-    candidate draws' seed, as ``sgprep evaluate --seed``."""
+    scenes are what is evaluated); ``max_tokens``: tokens drawn (seeded) to fit it; ``seed`` and
+    ``temporal``: the candidate draws' seed and the temporal pairing, as ``sgprep evaluate --seed
+    --temporal``."""
 
     k: int = 32
     exclude_window: int = 10
     vocabulary_split: str = "train"
     max_tokens: int = 100_000
     seed: int = 0
+    temporal: str = "reference"
 
 
 @dataclass
@@ -109,7 +115,7 @@ def image_db(features: Features, s: BaselineSettings, database: dict[str, tuple[
 
     score = best_frame(database, query_vlad, s.exclude_window)
     # the window keeps a static query's own frames out of its map, so static rows are scored
-    protocol, omitted = protocol_of(features.index, Options(s.seed, map_images=False))
+    protocol, omitted = protocol_of(features.index, Options(s.seed, s.temporal, map_images=False))
     result = retrieval(features.queries, database, protocol, score=score)
     storage = np.mean([v.size * 4 for _, v in database.values()]) / 1e6  # float32, as AnyLoc stores them
     return _report(result, protocol, omitted, storage, embed_ms)
@@ -153,7 +159,7 @@ def object_retrieval(features: Features, s: BaselineSettings) -> dict:
                         "run `sgprep features` on the val and test splits")
     # the objects' embeddings come from their top-K views, the query frames among them: a map with
     # images, so static rows are left out as `sgprep evaluate` leaves them out (docs/data.md)
-    protocol, omitted = protocol_of(features.index, Options(s.seed, map_images=True))
+    protocol, omitted = protocol_of(features.index, Options(s.seed, s.temporal, map_images=True))
     result = retrieval(features.queries, objects, protocol)
     storage = np.mean([e.size * 4 for e in objects.values()]) / 1e6
     return _report(result, protocol, omitted, storage, 0.0)
@@ -178,3 +184,12 @@ def run(out: str | Path, dataset: str, methods: tuple[str, ...] = METHODS, s: Ba
     build = {"image-db": image_db, "object-retrieval": object_retrieval}
     return {"methods": {m: build[m](features, s) for m in methods}, "settings": s.__dict__.copy(),
             "dataset": dataset}
+
+
+def save_report(out: str | Path, dataset: str, report: dict) -> Path:
+    """Write ``report`` to ``OUT/<dataset>/`` :data:`REPORT` atomically (it replaces the last one);
+    returns the path."""
+    path = Path(out) / dataset / REPORT
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(path, report)
+    return path

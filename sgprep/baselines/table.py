@@ -1,0 +1,76 @@
+"""The paper's Table 1 as plain cells, from a report with ``methods`` (``sgprep baseline``, ``sgprep
+evaluate --with-baselines``): one row per method, per candidate count the static and the temporal
+R@1/3/5 (in %, as the paper) and the retrieval time per query, then the storage per scene. The CLI
+prints it with rich and ``sgprep report`` writes it as HTML; both take these cells, so they agree.
+Headline split (test) only; the other splits are in the JSON.
+"""
+
+from __future__ import annotations
+
+from sgprep.baselines.run import METHODS
+
+SIZES = ("N10", "N50", "all")
+SCENARIOS = ("static", "temporal")
+MISSING = "—"  # a row the protocol does not give (the paper's "--")
+
+
+def method_order(methods: dict) -> list[str]:
+    """The evaluated model(s) first, in name order, then the baselines in :data:`METHODS` order
+    (a report written as sorted JSON loses the order it was made in)."""
+    return sorted(methods, key=lambda m: (m in METHODS, METHODS.index(m) if m in METHODS else 0, m))
+
+
+def _recall(row: dict | None, prefix: str = "") -> str:
+    """'R@1/R@3/R@5' in % with one decimal, or :data:`MISSING`."""
+    return MISSING if row is None else "/".join(f"{100 * row[f'{prefix}R@{k}']:.1f}" for k in (1, 3, 5))
+
+
+def _row(report: dict, scenario: str, size: str) -> dict | None:
+    return report["retrieval"].get(report["headline"], {}).get(scenario, {}).get(size)
+
+
+def _scenes(methods: dict, size: str) -> str:
+    """'N10' → '10'; 'all' → 'all n' or 'all n–m' (the scene counts over every method's rows)."""
+    rows = [r for m in methods.values() for sc in SCENARIOS if (r := _row(m, sc, size))]
+    if size != "all":
+        return size[1:]
+    if not rows:
+        return "all"
+    low, high = min(r["candidates_min"] for r in rows), max(r["candidates_max"] for r in rows)
+    return f"all {low}" if low == high else f"all {low}–{high}"
+
+
+def methods_table(report: dict) -> tuple[list[str], list[list[str]], list[str]]:
+    """(header, rows, notes) of ``report["methods"]`` (each method in ``sgprep evaluate``'s layout).
+
+    The header names per candidate count (``10``, ``50``, ``all 13``) ``<N> static`` and ``<N>
+    temporal`` (cells 'R@1/R@3/R@5' in %) and ``<N> ms/query``, then ``MB/scene``. The last row is chance, cell by cell from the first method
+    (in :func:`method_order`) that has that row: the methods share candidate sets. Notes: why a
+    method has no static rows."""
+    methods = report["methods"]
+    order = method_order(methods)
+    header = ["method"]
+    for size in SIZES:
+        scenes = _scenes(methods, size)
+        header += [f"{scenes} static", f"{scenes} temporal", f"{scenes} ms/query"]
+    header.append("MB/scene")
+    rows, chance = [], ["chance"]
+    for name in order:
+        m, cells = methods[name], [name]
+        for size in SIZES:
+            cells += [_recall(_row(m, sc, size)) for sc in SCENARIOS]
+            ms = m["retrieval_ms_per_query"].get(size)
+            cells.append(MISSING if ms is None else f"{ms:.2f}")
+        rows.append(cells + [f"{m['storage_mb_per_scene']:.3f}"])
+    for size in SIZES:
+        for sc in SCENARIOS:
+            first = next((r for name in order if (r := _row(methods[name], sc, size))), None)
+            chance.append(_recall(first, "chance_"))
+        chance.append("")
+    rows.append(chance + [""])
+    why: dict[str, list[str]] = {}
+    for name in order:
+        if "static_omitted" in methods[name]:
+            why.setdefault(methods[name]["static_omitted"], []).append(name)
+    notes = [f"no static rows for {', '.join(names)}: {reason}" for reason, names in why.items()]
+    return header, rows, notes
