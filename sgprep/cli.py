@@ -572,7 +572,8 @@ def report(out: Path = typer.Argument(..., help="output root a stage wrote (hold
         damaged = damaged_scans(out)
         with _progress() as bar:
             task = bar.add_task("report", total=None)
-            index = write_report(out, on_progress=progress, damaged=damaged)
+            index = write_report(out, on_progress=progress, damaged=damaged,
+                                 on_note=lambda note: say(note, "warning:", "yellow"))
     console.print(f"wrote {index}", highlight=False, soft_wrap=True)
     for (dataset, scan_id), why in sorted(damaged.items()):
         say(f"{dataset} scan {scan_id}: {why}; rerun its stage", "left out", "yellow")

@@ -296,9 +296,9 @@ def report(shards):
     out, _, _ = shards
     calls = []
 
-    def recorded(folder, on_progress, damaged):
+    def recorded(folder, on_progress, damaged, **kw):
         return write_report(folder, damaged=damaged, on_progress=lambda done, total: (calls.append((done, total)),
-                                                                                      on_progress(done, total)))
+                                                                                      on_progress(done, total)), **kw)
 
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(module, "write_report", recorded)
@@ -349,6 +349,56 @@ def test_the_report_opens_in_a_real_browser(shards, report, tmp_path):
     control.write_text(_page("control", "<img src='missing.png'><script>console.error('broken')</script>"))
     dom, console = _open(browser, control)
     assert 'data-broken="1"' in dom and any("broken" in line for line in console)
+
+
+def _methods_report() -> dict:
+    """A methods report in `sgprep evaluate`'s layout per method: a model and image-db, test split."""
+    def method(r1, ms, mb):
+        row = {"R@1": r1, "R@3": 0.7, "R@5": 0.9, "chance_R@1": 0.1, "chance_R@3": 0.3, "chance_R@5": 0.5,
+               "queries": 20, "candidates_min": 10, "candidates_max": 10}
+        return {"retrieval": {"test": {"temporal": {"N10": row}}, "val": {"temporal": {"N10": {**row, "R@1": 1.0}}}},
+                "headline": "test", "storage_mb_per_scene": mb, "retrieval_ms_per_query": {"N10": ms}}
+    return {"methods": {"image-db": method(0.4, 3.25, 47.8), "model": method(0.5, 0.3, 0.044)}, "dataset": "3rscan"}
+
+
+def _methods_html(index: Path) -> list[list[str]]:
+    """The cells of the index's methods table, row by row (header first); [] without one."""
+    page = index.read_text()
+    if "<table class='methods'>" not in page:
+        return []
+    table = page.split("<table class='methods'>")[1].split("</table>")[0]
+    return [re.findall(r"<t[hd][^>]*>(.*?)</t[hd]>", row) for row in re.findall(r"<tr>(.*?)</tr>", table)]
+
+
+def test_the_report_shows_the_methods_table_and_warns_once_for_a_damaged_one(shards, report):
+    import html as markup
+
+    from sgprep.baselines.run import REPORT, save_report
+    from sgprep.baselines.table import methods_table
+
+    out = shards[0]
+    assert _methods_html(report[0]) == []  # control: no methods report in OUT, no table
+    path = save_report(out, "3rscan", _methods_report())
+    try:
+        result = CliRunner().invoke(app, ["report", str(out)])
+        assert result.exit_code == 0 and "warning" not in result.output, result.output
+        header, rows, _ = methods_table(_methods_report())
+        shown = [[markup.unescape(c) for c in row] for row in _methods_html(report[0])]
+        assert shown == [header, *rows] and [r[0] for r in shown[1:]] == ["model", "image-db", "chance"]
+        assert shown[1][header.index("10 temporal")] == "50.0/70.0/90.0" and shown[2][-1] == "47.800"  # test, not val
+        browser = _chromium()
+        if browser:
+            dom, console = _open(browser, report[0])
+            assert dom.count("<table class=\"methods\">") == 1 and console == [], console
+        for damaged in ("{not json", json.dumps({"methods": {"model": {"headline": "test"}}})):
+            path.write_text(damaged)
+            result = CliRunner().invoke(app, ["report", str(out)])
+            warnings = [line for line in result.output.splitlines() if line.startswith("warning:")]
+            assert result.exit_code == 0 and len(warnings) == 1 and str(out / "3rscan" / REPORT) in warnings[0], \
+                result.output
+            assert "Traceback" not in result.output and _methods_html(report[0]) == []  # the report is still written
+    finally:
+        shutil.rmtree(path.parent)
 
 
 def test_the_glb_holds_the_coloured_mesh_and_one_frustum_per_frame(shards, tmp_path):

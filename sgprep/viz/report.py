@@ -3,7 +3,9 @@ server, no CDN, a few lines of inline JS):
 
 * ``index.html`` — one table row per scan of every dataset: split, room, reference or rescan, frames
   projected and skipped, objects, failures and warnings (red), pose-QA outliers and a thumbnail;
-  click a header to sort, type in the box (or open ``index.html#q=TEXT``) to filter rows.
+  click a header to sort, type in the box (or open ``index.html#q=TEXT``) to filter rows. Below it,
+  per dataset whose ``OUT/<dataset>/evaluation/methods.json`` exists (the last ``sgprep baseline`` or
+  ``sgprep evaluate --with-baselines``, docs/baselines.md), the paper's Table 1 of its methods.
 * ``<dataset>/<scan>/index.html`` — a page per projected scan: navigation (index, previous, next,
   its reference and rescans), its manifest report in sentences, a strip of frames with their patch
   labels, the most-seen non-structural objects, and its pictures as thumbnails that open the full
@@ -22,6 +24,8 @@ from typing import Callable
 
 import numpy as np
 
+from sgprep.baselines.run import REPORT
+from sgprep.baselines.table import methods_table
 from sgprep.datasets import open_dataset
 from sgprep.store.layout import read_scan
 from sgprep.store.manifest import damaged_scans
@@ -71,11 +75,13 @@ def _cell(value, sort=None, bad: bool = False) -> str:
 
 def write_report(out: str | Path, threshold: float = 0.5,
                  on_progress: Callable[[int, int], None] | None = None,
-                 damaged: dict[tuple[str, str], str] | None = None) -> Path:
+                 damaged: dict[tuple[str, str], str] | None = None,
+                 on_note: Callable[[str], None] | None = None) -> Path:
     """Write ``OUT/report/index.html`` and one page per projected scan; returns the index path.
     ``on_progress(done, total)`` is called once before the first scan and after each. A scan with a
     damaged shard (``damaged``, as :func:`sgprep.store.manifest.damaged_scans` gives it, computed when
-    None) gets a row saying so instead of a page."""
+    None) gets a row saying so instead of a page; a methods report that cannot be read is left out
+    with one ``on_note`` line."""
     out = Path(out)
     manifest = json.loads((out / "manifest.json").read_text())
     damaged = damaged_scans(out) if damaged is None else damaged
@@ -110,16 +116,41 @@ def write_report(out: str | Path, threshold: float = 0.5,
             if on_progress:
                 on_progress(done, total)
     index = folder / "index.html"
-    index.write_text(_page("sgprep report", _index_body(out, rows, stats)))
+    index.write_text(_page("sgprep report", _index_body(out, rows, stats, _methods(out, list(sections), on_note))))
     return index
 
 
-def _index_body(out: Path, rows: list[str], stats: list[str]) -> str:
+def _index_body(out: Path, rows: list[str], stats: list[str], methods: str) -> str:
     head = "".join(f"<th>{_e(c)}</th>" for c in COLUMNS)
     return (f"<p>{len(rows)} scans in {_e(out.resolve())}. Click a column's header to sort by it; type to keep "
             "the rows that contain the text.</p><p><input id='filter' placeholder='filter, e.g. a room, val, "
             f"rescan' size='40'></p><table id='scans'><thead><tr>{head}</tr></thead><tbody>{''.join(rows)}"
-            f"</tbody></table>{TABLE_JS}<h2>statistics</h2>{''.join(stats)}")
+            f"</tbody></table>{TABLE_JS}{methods}<h2>statistics</h2>{''.join(stats)}")
+
+
+def _methods(out: Path, datasets: list[str], on_note: Callable[[str], None] | None) -> str:
+    """Each dataset's methods table (:func:`sgprep.baselines.table.methods_table`) from its
+    ``OUT/<dataset>/evaluation/methods.json``; none without the file; a file that cannot be read as
+    one is left out, with one note."""
+    parts = []
+    for dataset in datasets:
+        path = out / dataset / REPORT
+        if not path.is_file():
+            continue
+        try:
+            header, rows, notes = methods_table(json.loads(path.read_text()))
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:  # damaged or not one
+            if on_note:
+                on_note(f"{path} cannot be read as a methods report ({type(err).__name__}: {err}): rerun `sgprep "
+                        "baseline` or `sgprep evaluate --with-baselines`; the report leaves its table out")
+            continue
+        head = "".join(f"<th>{_e(c)}</th>" for c in header)
+        body = "".join("<tr>" + "".join(_cell(c) for c in row) + "</tr>" for row in rows)
+        parts.append(f"<h2>{_e(dataset)}: methods (test split)</h2><p>Room retrieval R@1/R@3/R@5 in % among N "
+                     f"scenes, retrieval ms per query and MB per scene, from {_e(path.relative_to(out))} "
+                     f"(docs/baselines.md).</p><table class='methods'><thead><tr>{head}</tr></thead><tbody>{body}"
+                     "</tbody></table>" + "".join(f"<p>{_e(n)}</p>" for n in notes))
+    return "".join(parts)
 
 
 def _failed_row(dataset: str, split: str, scan_id: str, report: dict) -> str:
