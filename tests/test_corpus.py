@@ -587,3 +587,110 @@ def test_bad_weights(case: str, samples: Path, tmp_path: Path):
     assert result.returncode == 2, result.stderr[-2000:]
     lines = [line for line in result.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and text in lines[0], result.stderr
+
+
+# -- bad runs of `sgprep baseline`: run-level faults (docs/reliability.md, "baseline runs") -------------
+# The rule: features missing or of more than one network (table vs table, scan vs scan), a listed
+# shard gone, a vocabulary split that is held out (leakage) or has no features, K beyond its tokens,
+# a flag value it does not know, faiss not installed: one line naming the folder, shard or flag and
+# the fix, exit 2, and OUT is left as it was (no methods report).
+@pytest.fixture(scope="module")
+def baseline_outs(tmp_path_factory) -> dict[str, Path]:
+    """OUTs of one generated 3RScan set (4 rooms × 2 scans × 2 frames, 3 rooms held out): "projected"
+    (no features), "featured" (a random 2-block ViT-S/14 on every split), "held-out-only" (features
+    of val and test only: no training tokens for a vocabulary) and "none" (an empty folder)."""
+    for extra in ("torch", "transformers", "faiss"):
+        pytest.importorskip(extra)
+    from dinov2_files import save_official
+    from sgprep.config import load_config
+    from sgprep.features import extract
+    from sgprep.products import project
+
+    base = tmp_path_factory.mktemp("corpus-baselines")
+    write_rscan(base / "root", rooms=4, rescans=1, frames=2, seed=5, detail=2.0, validation=3)
+    weights = save_official(base / "w" / "dinov2_vits14_pretrain.pth")
+    features = {"features.backbone": "vits14", "features.block": 1, "features.crop_size": 28,
+                "features.device": "cpu", "features.weights": str(weights)}
+    project.run(load_config("3rscan", root=str(base / "root"), out=str(base / "projected")))
+    for name, splits in (("featured", ("all",)), ("held-out-only", ("val", "test"))):
+        shutil.copytree(base / "projected", base / name)
+        for split in splits:
+            extract.run(load_config("3rscan", root=str(base / "root"), out=str(base / name), split=split, **features))
+    (base / "none").mkdir()
+    return {name: base / name for name in ("projected", "featured", "held-out-only", "none")}
+
+
+def _first_shard(out: Path, table: str, split: str) -> Path:
+    from sgprep.train.index import ShardIndex
+
+    return out / "3rscan" / table / f"part-{ShardIndex(out, '3rscan').split_scans(split)[0]}.parquet"
+
+
+def _other_network(table: str, split: str, **origin) -> Callable[[Path], Path]:
+    """A fault: the first ``split`` scan's ``table`` shard rewritten as another network's features
+    (``origin`` over its metadata; ``dims`` also widens every vector, each twice over); returns it."""
+    import pyarrow as pa
+
+    def fault(out: Path) -> Path:
+        path = _first_shard(out, table, split)
+        t = pq.read_table(path)
+        meta = json.loads(t.schema.metadata[b"sgprep"])
+        if "dims" in origin:  # object_embeddings: list (views) of vectors, each repeated to the new width
+            rows = [[v + v for v in views] for views in t.column("embeddings").to_pylist()]
+            vector = t.schema.field("embeddings").type.value_type
+            t = t.set_column(t.schema.get_field_index("embeddings"), "embeddings",
+                             pa.array(rows, pa.list_(pa.list_(vector.value_type, 2 * vector.list_size))))
+        pq.write_table(t.replace_schema_metadata({"sgprep": json.dumps({**meta, **origin})}), path)
+        return path
+
+    return fault
+
+
+def _drop(table: str, split: str) -> Callable[[Path], Path]:
+    def fault(out: Path) -> Path:
+        path = _first_shard(out, table, split)
+        path.unlink()
+        return path
+
+    return fault
+
+
+BASELINE_CASES = {  # case → (OUT, fault of a copy of it (returns the file to name), args, text, modules not installed)
+    "no-out": ("none", None, ("image-db",), "manifest.json: is missing", ()),
+    "no-features": ("projected", None, ("image-db",), "patch_tokens: is missing or empty", ()),
+    "object-embeddings-of-another-backbone": ("featured", _other_network("object_embeddings", "test", backbone="vitb14",
+                                                                         dims=768),
+                                              ("object-retrieval",), "backbone vitb14, dims 768", ()),
+    "patch-tokens-of-other-weights": ("featured", _other_network("patch_tokens", "val", weights_sha256="0" * 64),
+                                      ("image-db",), "weights_sha256 " + "0" * 64, ()),
+    "listed-shard-missing": ("featured", _drop("patch_tokens", "train"), ("image-db",),
+                             "is listed in manifest.json but missing", ()),
+    "vocabulary-on-val": ("featured", None, ("image-db", "--vocabulary-split", "val"), "leaks", ()),
+    "vocabulary-on-test": ("featured", None, ("image-db", "--vocabulary-split", "test"), "leaks", ()),
+    "empty-training-split": ("held-out-only", None, ("image-db",), "vocabulary split 'train': has no scan with "
+                             "patch_tokens", ()),
+    "k-beyond-the-training-tokens": ("featured", None, ("image-db", "--k", "100000"), "training tokens", ()),
+    "unknown-method": ("featured", None, ("nearest-neighbour",), "is not a method", ()),
+    "unknown-temporal": ("featured", None, ("image-db", "--temporal", "later"), "--temporal", ()),
+    "faiss-missing": ("featured", None, ("image-db",), "faiss: is not installed. pip install 'sgprep[baselines]'",
+                      ("faiss",)),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BASELINE_CASES))
+def test_bad_baseline_runs(case: str, baseline_outs: dict[str, Path], tmp_path: Path):
+    source, fault, args, text, missing = BASELINE_CASES[case]
+    out = tmp_path / "out"
+    shutil.copytree(baseline_outs[source], out)
+    named = fault(out) if fault else None
+    # the CLI in a subprocess; a module set to None in sys.modules cannot be imported, as if not installed
+    start = f"import sys; sys.modules.update(dict.fromkeys({list(missing)!r})); from sgprep.cli import app; app()"
+    result = subprocess.run([sys.executable, "-c", start, "baseline", *args, "--dataset", "3rscan", "--out", str(out)],
+                            cwd=tmp_path, capture_output=True, text=True, timeout=300,
+                            env={**os.environ, "COLUMNS": "400", "NO_COLOR": "1"})
+    _no_traceback(result)
+    assert result.returncode == 2, result.stdout[-2000:] + result.stderr[-2000:]
+    lines = [line for line in (result.stdout + result.stderr).splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error:") and text in lines[0], lines
+    assert named is None or str(named) in lines[0], lines
+    assert not (out / "3rscan" / "evaluation").exists()  # nothing kept of a failed run

@@ -55,6 +55,19 @@ class Features:
     objects: dict[str, np.ndarray]
 
 
+#: What makes two feature shards comparable: the same network, layer, facet, width and weights
+ORIGIN = ("backbone", "block", "facet", "dims", "weights_sha256")
+
+
+def origin_of(table) -> dict:
+    """The :data:`ORIGIN` of a feature shard (``patch_tokens`` or ``object_embeddings``), from its
+    ``sgprep`` schema metadata (:func:`sgprep.features.extract.table_metadata`)."""
+    import json
+
+    meta = json.loads((table.schema.metadata or {}).get(b"sgprep", b"{}"))
+    return {k: meta.get(k) for k in ORIGIN}
+
+
 def load_tokens(index: ShardIndex, scan_id: str) -> tuple[np.ndarray, np.ndarray]:
     """(F,) frame indices and (F, P, D) float32 tokens of one scan's ``patch_tokens`` shard."""
     import json
@@ -67,6 +80,25 @@ def load_tokens(index: ShardIndex, scan_id: str) -> tuple[np.ndarray, np.ndarray
             values.reshape(len(table), meta["rows"] * meta["cols"], meta["dims"]))
 
 
+def one_origin(index: ShardIndex, shards: list[tuple[str, str]]) -> None:
+    """Refuse features of more than one origin among the (table, scan) ``shards``: a VLAD vocabulary,
+    a database and queries, or patches and objects, of two networks do not compare (and their widths
+    may differ); one line naming the first shard that differs and the one it differs from."""
+    first = None
+    for table, scan_id in shards:
+        origin = origin_of(index.read(table, scan_id, columns=[]))
+        if first is None:
+            first = (table, scan_id, origin)
+        elif origin != first[2]:
+            wrong = {k: v for k, v in origin.items() if v != first[2][k]}
+            said = ", ".join(f"{k} {v}" for k, v in wrong.items())
+            was = ", ".join(f"{k} {first[2][k]}" for k in wrong)
+            raise DataError(index.shard_path(table, scan_id), f"holds features of {said}, but "
+                            f"{index.shard_path(*first[:2])} holds {was}",
+                            f"rerun `sgprep features --dataset {index.dataset} --force` so that every scan's "
+                            "features come from one network")
+
+
 def load_features(out: str | Path, dataset: str) -> Features:
     """The tokens of every scan with a ``patch_tokens`` shard, the held-out frames as queries and the
     held-out scans' object embeddings."""
@@ -77,8 +109,10 @@ def load_features(out: str | Path, dataset: str) -> Features:
     if not scans:
         raise DataError(folder, "is missing or empty",
                         f"run `sgprep features --dataset {dataset}`")
-    tokens = {s: load_tokens(index, s) for s in scans}
     held = {sc for split in HELD_OUT for sc in index.split_scans(split)}
+    one_origin(index, [("patch_tokens", s) for s in scans] +
+               [("object_embeddings", s) for s in sorted(held) if index.rows("object_embeddings", s)])
+    tokens = {s: load_tokens(index, s) for s in scans}
     flat = {(s, int(f)): t.reshape(-1) for s, (fi, ts) in tokens.items() if s in held for f, t in zip(fi, ts)}
     width = next(iter(tokens.values()))[1].shape[2]
     queries = queries_of(index, flat, width, str(folder), splits=HELD_OUT)[0]

@@ -12,7 +12,7 @@ import pyarrow.parquet as pq
 
 from sgprep.errors import DataError
 from sgprep.graphs.io import read_rows
-from sgprep.store.layout import read_folder_scan, read_scan, scan_rows
+from sgprep.store.layout import locate, read_folder_scan, read_scan, scan_rows
 
 
 class ShardIndex:
@@ -41,17 +41,29 @@ class ShardIndex:
         wanted = set(self.scans) if split == "all" else set(self.splits[split])
         return [s for s in self.scans if s in wanted]
 
+    def shard_path(self, table: str, scan_id: str) -> Path:
+        """The file that holds one scan's rows of ``table`` (its per-scan name when none is listed)."""
+        where = locate(self.out, self.dataset, table, scan_id)
+        return where[0] if where else self.out / self.dataset / table / f"part-{scan_id}.parquet"
+
     def read(self, table: str, scan_id: str, columns=None):
         """One scan's rows of ``table`` (an Arrow table), per-scan or packed (:mod:`sgprep.store.layout`)."""
-        rows = read_scan(self.out, self.dataset, table, scan_id, columns)
+        rows = self._listed(table, scan_id, lambda: read_scan(self.out, self.dataset, table, scan_id, columns))
         if rows is None:
-            raise DataError(self.out / self.dataset / table / f"part-{scan_id}.parquet", "is missing",
-                            "rerun the stage that writes it")
+            raise DataError(self.shard_path(table, scan_id), "is missing", "rerun the stage that writes it")
         return rows
 
     def rows(self, table: str, scan_id: str) -> int:
-        """How many rows one scan has in ``table``, from the Parquet footer."""
-        return scan_rows(self.out, self.dataset, table, scan_id)
+        """How many rows one scan has in ``table``, from the Parquet footer (0 when none is listed)."""
+        return self._listed(table, scan_id, lambda: scan_rows(self.out, self.dataset, table, scan_id))
+
+    def _listed(self, table: str, scan_id: str, read):
+        """``read()``, with a shard the manifest lists but the disk lacks as one line naming it."""
+        try:
+            return read()
+        except FileNotFoundError:
+            raise DataError(self.shard_path(table, scan_id), "is listed in manifest.json but missing",
+                            "rerun the stage that writes it") from None
 
 
 def load_graphs(out: Path, dataset: str, scan_ids: list[str], resolution: int = 64,
