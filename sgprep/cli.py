@@ -747,7 +747,7 @@ def _methods_table(report: dict, title: str) -> None:
     # as wide as it needs (a console never prints wider than itself): a cell is never cut, a wide
     # table runs past a narrow terminal
     width = Measurement.get(console, console.options.update_width(10_000), table).maximum
-    Console(stderr=True, highlight=False, width=max(console.width, width)).print(table)
+    Console(stderr=True, markup=False, highlight=False, width=max(console.width, width)).print(table)
     for note in notes:
         say(note, "note:", "yellow")
 

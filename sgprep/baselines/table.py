@@ -31,9 +31,9 @@ def _row(report: dict, scenario: str, size: str) -> dict | None:
 
 def _scenes(methods: dict, size: str) -> str:
     """'N10' → '10'; 'all' → 'all n' or 'all n–m' (the scene counts over every method's rows)."""
-    rows = [r for m in methods.values() for sc in SCENARIOS if (r := _row(m, sc, size))]
     if size != "all":
         return size[1:]
+    rows = [r for m in methods.values() for sc in SCENARIOS if (r := _row(m, sc, size))]
     if not rows:
         return "all"
     low, high = min(r["candidates_min"] for r in rows), max(r["candidates_max"] for r in rows)
@@ -44,9 +44,9 @@ def methods_table(report: dict) -> tuple[list[str], list[list[str]], list[str]]:
     """(header, rows, notes) of ``report["methods"]`` (each method in ``sgprep evaluate``'s layout).
 
     The header names per candidate count (``10``, ``50``, ``all 13``) ``<N> static`` and ``<N>
-    temporal`` (cells 'R@1/R@3/R@5' in %) and ``<N> ms/query``, then ``MB/scene``. The last row is chance, cell by cell from the first method
-    (in :func:`method_order`) that has that row: the methods share candidate sets. Notes: why a
-    method has no static rows."""
+    temporal`` (cells 'R@1/R@3/R@5' in %) and ``<N> ms/query``, then ``MB/scene``. The last row is
+    chance, cell by cell from the first method (in :func:`method_order`) that has that row: the
+    methods share candidate sets. Notes: why a method has no static rows."""
     methods = report["methods"]
     order = method_order(methods)
     header = ["method"]
