@@ -14,6 +14,7 @@ import numpy as np
 
 from sgprep.baselines.vlad import fit_vocabulary, vlad
 from sgprep.errors import DataError
+from sgprep.store.shards import write_json_atomic
 from sgprep.train.benchmark import HEADLINE, Options, protocol_of
 from sgprep.train.candidates import stable_seed
 from sgprep.train.index import ShardIndex
@@ -21,6 +22,9 @@ from sgprep.train.inputs import HELD_OUT, queries_of
 from sgprep.train.retrieval import Query, Score, retrieval
 
 METHODS = ("image-db", "object-retrieval")
+#: Where `sgprep baseline` and `sgprep evaluate --with-baselines` keep their last report in OUT, for
+#: `sgprep report` (relative to ``OUT/<dataset>``)
+REPORT = Path("evaluation") / "methods.json"
 
 
 @dataclass(frozen=True)
@@ -28,14 +32,16 @@ class BaselineSettings:
     """``k``: VLAD clusters (AnyLoc: 8, 16 or 32); ``exclude_window``: in the static setting a query
     never matches a frame of its own scan within ±window frame indices (itself included at 0);
     ``vocabulary_split``: the split whose tokens fit the vocabulary (only ``train``: the held-out
-    scenes are what is evaluated); ``max_tokens``: tokens drawn (seeded) to fit it; ``seed``: the
-    candidate draws' seed, as ``sgprep evaluate --seed``."""
+    scenes are what is evaluated); ``max_tokens``: tokens drawn (seeded) to fit it; ``seed`` and
+    ``temporal``: the candidate draws' seed and the temporal pairing, as ``sgprep evaluate --seed
+    --temporal``."""
 
     k: int = 32
     exclude_window: int = 10
     vocabulary_split: str = "train"
     max_tokens: int = 100_000
     seed: int = 0
+    temporal: str = "reference"
 
 
 @dataclass
@@ -47,6 +53,19 @@ class Features:
     tokens: dict[str, tuple[np.ndarray, np.ndarray]]
     queries: list[Query]
     objects: dict[str, np.ndarray]
+
+
+#: What makes two feature shards comparable: the same network, layer, facet, width and weights
+ORIGIN = ("backbone", "block", "facet", "dims", "weights_sha256")
+
+
+def origin_of(table) -> dict:
+    """The :data:`ORIGIN` of a feature shard (``patch_tokens`` or ``object_embeddings``), from its
+    ``sgprep`` schema metadata (:func:`sgprep.features.extract.table_metadata`)."""
+    import json
+
+    meta = json.loads((table.schema.metadata or {}).get(b"sgprep", b"{}"))
+    return {k: meta.get(k) for k in ORIGIN}
 
 
 def load_tokens(index: ShardIndex, scan_id: str) -> tuple[np.ndarray, np.ndarray]:
@@ -61,6 +80,25 @@ def load_tokens(index: ShardIndex, scan_id: str) -> tuple[np.ndarray, np.ndarray
             values.reshape(len(table), meta["rows"] * meta["cols"], meta["dims"]))
 
 
+def one_origin(index: ShardIndex, shards: list[tuple[str, str]]) -> None:
+    """Refuse features of more than one origin among the (table, scan) ``shards``: a VLAD vocabulary,
+    a database and queries, or patches and objects, of two networks do not compare (and their widths
+    may differ); one line naming the first shard that differs and the one it differs from."""
+    first = None
+    for table, scan_id in shards:
+        origin = origin_of(index.read(table, scan_id, columns=[]))
+        if first is None:
+            first = (table, scan_id, origin)
+        elif origin != first[2]:
+            wrong = {k: v for k, v in origin.items() if v != first[2][k]}
+            said = ", ".join(f"{k} {v}" for k, v in wrong.items())
+            was = ", ".join(f"{k} {first[2][k]}" for k in wrong)
+            raise DataError(index.shard_path(table, scan_id), f"holds features of {said}, but "
+                            f"{index.shard_path(*first[:2])} holds {was}",
+                            f"rerun `sgprep features --dataset {index.dataset} --force` so that every scan's "
+                            "features come from one network")
+
+
 def load_features(out: str | Path, dataset: str) -> Features:
     """The tokens of every scan with a ``patch_tokens`` shard, the held-out frames as queries and the
     held-out scans' object embeddings."""
@@ -71,8 +109,10 @@ def load_features(out: str | Path, dataset: str) -> Features:
     if not scans:
         raise DataError(folder, "is missing or empty",
                         f"run `sgprep features --dataset {dataset}`")
-    tokens = {s: load_tokens(index, s) for s in scans}
     held = {sc for split in HELD_OUT for sc in index.split_scans(split)}
+    one_origin(index, [("patch_tokens", s) for s in scans] +
+               [("object_embeddings", s) for s in sorted(held) if index.rows("object_embeddings", s)])
+    tokens = {s: load_tokens(index, s) for s in scans}
     flat = {(s, int(f)): t.reshape(-1) for s, (fi, ts) in tokens.items() if s in held for f, t in zip(fi, ts)}
     width = next(iter(tokens.values()))[1].shape[2]
     queries = queries_of(index, flat, width, str(folder), splits=HELD_OUT)[0]
@@ -109,7 +149,7 @@ def image_db(features: Features, s: BaselineSettings, database: dict[str, tuple[
 
     score = best_frame(database, query_vlad, s.exclude_window)
     # the window keeps a static query's own frames out of its map, so static rows are scored
-    protocol, omitted = protocol_of(features.index, Options(s.seed, map_images=False))
+    protocol, omitted = protocol_of(features.index, Options(s.seed, s.temporal, map_images=False))
     result = retrieval(features.queries, database, protocol, score=score)
     storage = np.mean([v.size * 4 for _, v in database.values()]) / 1e6  # float32, as AnyLoc stores them
     return _report(result, protocol, omitted, storage, embed_ms)
@@ -153,7 +193,7 @@ def object_retrieval(features: Features, s: BaselineSettings) -> dict:
                         "run `sgprep features` on the val and test splits")
     # the objects' embeddings come from their top-K views, the query frames among them: a map with
     # images, so static rows are left out as `sgprep evaluate` leaves them out (docs/data.md)
-    protocol, omitted = protocol_of(features.index, Options(s.seed, map_images=True))
+    protocol, omitted = protocol_of(features.index, Options(s.seed, s.temporal, map_images=True))
     result = retrieval(features.queries, objects, protocol)
     storage = np.mean([e.size * 4 for e in objects.values()]) / 1e6
     return _report(result, protocol, omitted, storage, 0.0)
@@ -178,3 +218,12 @@ def run(out: str | Path, dataset: str, methods: tuple[str, ...] = METHODS, s: Ba
     build = {"image-db": image_db, "object-retrieval": object_retrieval}
     return {"methods": {m: build[m](features, s) for m in methods}, "settings": s.__dict__.copy(),
             "dataset": dataset}
+
+
+def save_report(out: str | Path, dataset: str, report: dict) -> Path:
+    """Write ``report`` to ``OUT/<dataset>/`` :data:`REPORT` atomically (it replaces the last one);
+    returns the path."""
+    path = Path(out) / dataset / REPORT
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(path, report)
+    return path
