@@ -200,6 +200,29 @@ def test_report_has_evaluates_layout_for_both_methods(featured, tmp_path):
     assert report["methods"]["image-db"]["storage_mb_per_scene"] == pytest.approx(2 * 4 * dims * 4 / 1e6)
 
 
+def test_a_window_longer_than_the_scans_is_said_not_scored_silently(featured):
+    """2 frames per scan: the default window (10) leaves no static target a frame to match, so every
+    static query ranks its own scan last. The table says so, naming the count and the flag; with the
+    window at 0 (the query itself excluded, the other frame left) it says nothing. A negative window
+    (a query matching itself) is refused."""
+    from typer.testing import CliRunner
+
+    from sgprep.baselines.run import load_features
+    from sgprep.cli import app
+
+    def run(*args):
+        return CliRunner().invoke(app, ["baseline", "image-db", "--dataset", "3rscan", "--out", str(featured), "--k",
+                                        "4", *args])
+
+    wide, zero, negative = run(), run("--exclude-window", "0"), run("--exclude-window", "-1")
+    queries = len(load_features(featured, "3rscan").queries)
+    assert wide.exit_code == zero.exit_code == 0, wide.output + zero.output
+    assert (f"image-db: {queries} of {queries} queries have no frame of their own scan outside the ±10 exclusion "
+            "window") in wide.output and "--exclude-window" in wide.output
+    assert "exclusion window" not in zero.output
+    assert negative.exit_code == 2 and "error: --exclude-window: is -1, below 0" in negative.output, negative.output
+
+
 @pytest.mark.parametrize("split", ["val", "test"])
 def test_a_vocabulary_of_held_out_scenes_is_refused(featured, split):
     from sgprep.baselines.run import image_db, load_features

@@ -152,7 +152,11 @@ def image_db(features: Features, s: BaselineSettings, database: dict[str, tuple[
     protocol, omitted = protocol_of(features.index, Options(s.seed, s.temporal, map_images=False))
     result = retrieval(features.queries, database, protocol, score=score)
     storage = np.mean([v.size * 4 for _, v in database.values()]) / 1e6  # float32, as AnyLoc stores them
-    return _report(result, protocol, omitted, storage, embed_ms)
+    report = _report(result, protocol, omitted, storage, embed_ms)
+    blind = sum(not (np.abs(database[q.scan_id][0] - q.frame_idx) > s.exclude_window).any() for q in features.queries)
+    if blind and "static" in protocol.scenarios:
+        report["static_no_frame_outside_window"] = [int(blind), len(features.queries), s.exclude_window]
+    return report
 
 
 def best_frame(database: dict[str, tuple[np.ndarray, np.ndarray]], queries: dict[tuple[str, int], np.ndarray],
@@ -214,6 +218,9 @@ def run(out: str | Path, dataset: str, methods: tuple[str, ...] = METHODS, s: Ba
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
         raise DataError("baseline", f"{unknown} is not a method", f"choose from {list(METHODS)}")
+    if s.exclude_window < 0:  # -1 would let a query match itself: static R@1 = 1.0 by construction
+        raise DataError("--exclude-window", f"is {s.exclude_window}, below 0: a query would match itself",
+                        "give 0 (the query itself excluded) or more")
     features = load_features(out, dataset)
     build = {"image-db": image_db, "object-retrieval": object_retrieval}
     return {"methods": {m: build[m](features, s) for m in methods}, "settings": s.__dict__.copy(),

@@ -46,7 +46,8 @@ def methods_table(report: dict) -> tuple[list[str], list[list[str]], list[str]]:
     The header names per candidate count (``10``, ``50``, ``all 13``) ``<N> static`` and ``<N>
     temporal`` (cells 'R@1/R@3/R@5' in %) and ``<N> ms/query``, then ``MB/scene``. The last row is
     chance, cell by cell from the first method (in :func:`method_order`) that has that row: the
-    methods share candidate sets. Notes: why a method has no static rows."""
+    methods share candidate sets. Notes: why a method has no static rows, and how many static targets
+    the exclusion window left without a frame."""
     methods = report["methods"]
     order = method_order(methods)
     header = ["method"]
@@ -73,4 +74,9 @@ def methods_table(report: dict) -> tuple[list[str], list[list[str]], list[str]]:
         if "static_omitted" in methods[name]:
             why.setdefault(methods[name]["static_omitted"], []).append(name)
     notes = [f"no static rows for {', '.join(names)}: {reason}" for reason, names in why.items()]
+    for name in order:  # a static target with no frame to match ranks last: say so, or 0 reads as a result
+        if blind := methods[name].get("static_no_frame_outside_window"):
+            notes.append(f"{name}: {blind[0]} of {blind[1]} queries have no frame of their own scan outside the "
+                         f"±{blind[2]} exclusion window, so their static target cannot rank first: lower "
+                         "--exclude-window below the scans' frame counts")
     return header, rows, notes
