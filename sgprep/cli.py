@@ -706,6 +706,7 @@ def evaluate(dataset: str = DatasetOpt, out: Optional[Path] = OutOpt,
     report), pessimistic ties, with chance, the semantic oracle and a tie-rule control."""
     import json
 
+    from sgprep.store.shards import write_text_atomic
     from sgprep.train.benchmark import Options, evaluate_embeddings
     from sgprep.train.inputs import read_node_embeddings, read_patch_embeddings
 
@@ -716,8 +717,7 @@ def evaluate(dataset: str = DatasetOpt, out: Optional[Path] = OutOpt,
     result = evaluate_embeddings(cfg.out, dataset, read_patch_embeddings(patches), read_node_embeddings(nodes), options)
     _retrieval_table(result, f"room retrieval ({dataset})")
     if report:
-        report.parent.mkdir(parents=True, exist_ok=True)
-        report.write_text(json.dumps(result, indent=1) + "\n")
+        write_text_atomic(report, json.dumps(result, indent=1) + "\n")
         console.print(f"report {report}")
 
 
@@ -759,12 +759,12 @@ def baseline(methods: list[str] = typer.Argument(..., help="image-db and/or obje
     import json
 
     from sgprep.baselines.run import BaselineSettings, run
+    from sgprep.store.shards import write_text_atomic
 
     cfg = load_config(dataset, config, parse_sets(sets), out=str(out) if out else None)
     settings = BaselineSettings(k=k, exclude_window=exclude_window, vocabulary_split=vocabulary_split, seed=seed)
     result = run(cfg.out, dataset, tuple(methods), settings)
     _baseline_table(result, f"baselines ({dataset})")
     if report:
-        report.parent.mkdir(parents=True, exist_ok=True)
-        report.write_text(json.dumps(result, indent=1) + "\n")
+        write_text_atomic(report, json.dumps(result, indent=1) + "\n")
         console.print(f"report {report}")

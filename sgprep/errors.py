@@ -42,6 +42,12 @@ def _rebuild(cls, path, problem, fix):
     return err
 
 
+class OutputError(DataError):
+    """A fault of the output folder or an output file (a symbolic link where sgprep writes, a disk
+    that refuses a write): run-level wherever it is raised, inside a scan too, since every later
+    scan would meet it alike (docs/reliability.md)."""
+
+
 class MissingFileError(DataError):
     """A file the layout requires is absent (a kind of :class:`DataError`, so readers and checks can
     tell "missing" from "unreadable")."""
@@ -81,3 +87,14 @@ def environment_fault(err: OSError, where: str | Path) -> DataError | None:
         return None
     path = err.filename if err.filename is not None else "<stdout>" if err.errno == errno.EPIPE else where
     return DataError(path, f"{os.strerror(err.errno).lower()} ({errno.errorcode[err.errno]})", ENVIRONMENT[err.errno])
+
+
+def output_fault(err: OSError, out: str | Path) -> OutputError:
+    """``err``, met on the output folder ``out``, as the run-level error naming its file (``out``
+    when the OS named none, as pyarrow's writes do)."""
+    known = environment_fault(err, out)
+    if known is not None:
+        return OutputError(known.path, known.problem, known.fix)
+    name = errno.errorcode.get(err.errno, "no errno")
+    return OutputError(err.filename or out, f"cannot be used ({(err.strerror or str(err)).lower()}, {name})",
+                       "check the disk --out is on, or pass another --out")

@@ -130,6 +130,9 @@ RSCAN = [
     # scan-level faults: the scan is reported with a one-line reason, the other scans go on
     Case("scan-folder-unreadable", "3rscan", lambda r: (r / F.rscan_ids(r)[1]).chmod(0), project=1, failed=1,
          names="cannot be read (Permission denied)", unprivileged=True),
+    # an OS refusal on one of a scan's files is that scan's fault wherever it is read (here by graphs only)
+    Case("scan-file-unreadable", "scannet", lambda r: F.scannet_file(r, ".txt").chmod(0), graphs=1,
+         names="cannot be read (Permission denied)", unprivileged=True),
     Case("object-id-over-65535", "3rscan", lambda r: F.set_object_id(r, 0, F.first_object_id(r), 70000),
          project=1, graphs=1, failed=1, names="labels.instances.annotated.v2.ply"),
     Case("transform-nan", "3rscan", lambda r: F.set_rescan_field(r, "transform", F.nan_matrix()),
@@ -257,6 +260,25 @@ OUT = [
          out_fault=lambda o, r: F.symlink_out(o, ".README.md.tmp")),
     Case("manifest-temp-symlink", "3rscan", NO_FAULT, check=None,
          out_fault=lambda o, r: F.symlink_out(o, ".manifest.json.tmp")),
+    # every file sgprep writes goes through one helper (store.shards.replacing): a symbolic link at
+    # its name is refused, run-level, naming it, and its target is untouched; a link at a name
+    # sgprep does not write is none of its business (the controls, exit 0)
+    Case("shard-symlink", "3rscan", NO_FAULT, check=None, project=2, names="patches/part-",
+         out_fault=lambda o, r: F.symlink_out(o, f"3rscan/patches/part-{F.rscan_ids(r)[0]}.parquet")),
+    Case("card-symlink", "3rscan", NO_FAULT, check=None, project=2, names="README.md",
+         out_fault=lambda o, r: F.symlink_out(o, "README.md")),
+    Case("report-index-symlink", "3rscan", NO_FAULT, check=None, project=None, setup=("project",), report=2,
+         names="report/index.html", out_fault=lambda o, r: F.symlink_out(o, "report/index.html")),
+    Case("report-stats-picture-symlink", "3rscan", NO_FAULT, check=None, project=None, setup=("project",), report=2,
+         names="report/3rscan/stats.png", out_fault=lambda o, r: F.symlink_out(o, "report/3rscan/stats.png")),
+    Case("report-scan-picture-symlink", "3rscan", NO_FAULT, check=None, project=None, setup=("project",), report=2,
+         names="frame-0.jpg", out_fault=lambda o, r: F.symlink_out(o, f"report/3rscan/{F.rscan_ids(r)[0]}/frame-0.jpg")),
+    Case("report-folder-symlink", "3rscan", NO_FAULT, check=None, project=None, setup=("project",), report=2,
+         names="report", out_fault=lambda o, r: F.linked_folder(o, "report")),
+    Case("report-unwritten-name-symlink", "3rscan", NO_FAULT, check=None, project=None, setup=("project",), report=0,
+         out_fault=lambda o, r: F.symlink_out(o, "report/notes.txt")),
+    Case("table-folder-unwritable", "3rscan", NO_FAULT, check=None, project=2, names="patches", unprivileged=True,
+         out_fault=lambda o, r: (o / "3rscan" / "patches").mkdir(parents=True, mode=0o500)),
 ]
 
 

@@ -142,6 +142,23 @@ def test_round_trip_and_exports(built):
         assert len(s) == len({tuple(sorted(e)) for e in loaded.edges()})
 
 
+@pytest.mark.parametrize("file_format", ["json", "graphml"])
+def test_an_export_never_writes_through_a_symbolic_link(built, tmp_path, file_format):
+    from sgprep.errors import OutputError
+    from sgprep.graphs.io import export
+
+    _, out, results = built
+    graph = load_graph(out, "3rscan", results[0]["scan_id"])
+    victim, link, plain = tmp_path / "VICTIM", tmp_path / f"linked.{file_format}", tmp_path / f"plain.{file_format}"
+    victim.write_text("not sgprep's")
+    link.symlink_to(victim)
+    with pytest.raises(OutputError, match="is a symbolic link"):
+        export(graph, link, file_format)
+    assert victim.read_text() == "not sgprep's" and link.is_symlink()
+    export(graph, plain, file_format)  # the control: a plain name is written
+    assert plain.stat().st_size > 1000 and not plain.is_symlink()
+
+
 def _scenegraphloc_root(edges) -> int:
     """The original's rule, as written there: ``argmax(bincount(pairs.flatten()))`` over the
     de-duplicated (subject, object) pairs of instance ids."""

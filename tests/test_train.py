@@ -54,6 +54,22 @@ def test_a_second_run_reuses_the_generated_set(trained):
     assert "generated on an earlier run" in result.output and "first use" not in result.output
 
 
+def test_a_symbolic_link_at_the_report_or_checkpoint_is_refused_before_training(tmp_path):
+    from sgprep.errors import DataError, OutputError
+
+    victim, report = tmp_path / "VICTIM", tmp_path / "train" / "report.json"
+    victim.write_text("not sgprep's")
+    report.parent.mkdir()
+    for link in (report, report.with_suffix(".pt")):
+        link.symlink_to(victim)
+        with pytest.raises(OutputError, match=f"{link}: is a symbolic link"):
+            train(tmp_path / "out", "3rscan", TrainSettings(epochs=1), report)
+        link.unlink()
+    assert victim.read_text() == "not sgprep's"
+    with pytest.raises(DataError, match="manifest.json: is missing"):  # the control: without a link it
+        train(tmp_path / "out", "3rscan", TrainSettings(epochs=1), report)  # gets to reading OUT (empty here)
+
+
 def test_seeded_runs_reproduce_on_any_thread_count_and_modalities_switch(trained):
     import torch
 

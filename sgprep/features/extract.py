@@ -47,7 +47,7 @@ class FeatureJob:
 def feature_scan(job: FeatureJob, threads: int = 1) -> dict:
     """Compute and write one scan's two tables; returns its manifest entry. Bad data is reported, not raised."""
     report = {"frames": 0, "objects": 0, "views": 0, "error": None}
-    with scan_errors(job.scan_id, report) as failed:
+    with scan_errors(job.scan_id, report, job.cfg.out) as failed:
         tables = scan_tables(job, threads)
         folder, meta = Path(job.cfg.out) / job.cfg.dataset, table_metadata(job)
         shards = {}

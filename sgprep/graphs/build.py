@@ -54,7 +54,7 @@ def graph_scan(job: GraphJob, threads: int = 1) -> dict:
     """Build and write one scan's graph; returns its manifest entry. Bad data is reported, not raised."""
     report = {"nodes": 0, "edges": 0, "too_few_points": [], "missing_from_objects_json": [], "dropped_edges": {},
               "padded_nodes": 0, "oov_attributes": [], "no_relationships": False, "error": None}
-    with scan_errors(job.scan_id, report) as failed:
+    with scan_errors(job.scan_id, report, job.cfg.out) as failed:
         tables = scan_tables(job, report)
     if report["error"]:
         return failed

@@ -15,6 +15,7 @@ import numpy as np
 from sgprep.errors import DataError
 from sgprep.store.layout import read_scan
 from sgprep.store.schemas import graph_table_name
+from sgprep.store.shards import replacing, write_text_atomic
 
 
 def read_rows(out: str | Path, dataset: str, table: str, scan_id: str, source: str = "annotations") -> list[dict]:
@@ -66,12 +67,12 @@ def structure_edges(graph: nx.MultiDiGraph) -> np.ndarray:
 
 def export(graph: nx.MultiDiGraph, path: Path, file_format: str) -> None:
     """Write node-link JSON or GraphML (lists and dicts become JSON strings in GraphML)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
     if file_format == "json":
-        path.write_text(json.dumps(nx.node_link_data(graph, edges="edges"), sort_keys=True) + "\n")
+        write_text_atomic(path, json.dumps(nx.node_link_data(graph, edges="edges"), sort_keys=True) + "\n")
         return
     flat = nx.MultiDiGraph(**graph.graph)
     enc = lambda d: {k: json.dumps(v) if isinstance(v, (list, dict)) else v for k, v in d.items()}  # noqa: E731
     flat.add_nodes_from((n, enc(d)) for n, d in graph.nodes(data=True))
     flat.add_edges_from((a, b, k, enc(d)) for a, b, k, d in graph.edges(keys=True, data=True))
-    nx.write_graphml(flat, path)
+    with replacing(path) as fh:
+        nx.write_graphml(flat, fh)

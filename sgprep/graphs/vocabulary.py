@@ -48,6 +48,5 @@ def vocabulary(cfg: Config, splits: dict, rebuild: bool = False) -> dict:
         if saved.get("coarse") != fresh["coarse"]:
             raise DataError(path, "was built with another predicate_map", "pass --rebuild-vocabulary to replace it")
         return saved
-    path.parent.mkdir(parents=True, exist_ok=True)
     write_json_atomic(path, fresh)
     return fresh

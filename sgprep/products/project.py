@@ -46,7 +46,7 @@ def project_scan(job: ScanJob, on_frame: Callable[[], None] | None = None, threa
     skipped and counted.
     """
     report: dict = {"frames": 0, "projected": 0, "skipped": {}, "never_visible": [], "error": None}
-    with scan_errors(job.scan_id, report) as failed:
+    with scan_errors(job.scan_id, report, job.cfg.out) as failed:
         return _project(job, report, on_frame, threads)
     return failed
 

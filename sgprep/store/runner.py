@@ -13,9 +13,12 @@ import threading
 import time
 from collections import deque
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Callable, Iterator
 
-from sgprep.errors import DataError
+from sgprep.errors import DataError, OutputError, output_fault
+from sgprep.io.files import os_problem
+from sgprep.store.manifest import inside
 
 #: errnos of a write that cannot succeed for any scan: they end the run (docs/reliability.md, run-level)
 OUTPUT_FAULTS = (errno.ENOSPC, errno.EDQUOT, errno.EROFS)
@@ -26,22 +29,36 @@ class ScanFailure(dict):
 
 
 @contextmanager
-def scan_errors(scan_id: str, report: dict) -> Iterator[ScanFailure]:
+def scan_errors(scan_id: str, report: dict, out: str | Path) -> Iterator[ScanFailure]:
     """Turn a scan's failure into its manifest entry, so one bad scan never stops the others.
 
-    A DataError (bad data) becomes ``report["error"]``; a full or read-only disk ends the run; any
-    other exception is reported as a bug with its type, still without a traceback. Use as
-    ``with scan_errors(...) as failed: …`` and return ``failed`` once ``report["error"]`` is set.
+    A DataError (bad data) becomes ``report["error"]``; so does an OS error on one of the scan's
+    input files (permission denied, an I/O error), naming it. A fault of the output folder ``out``
+    (an :class:`OutputError`, an OS error on a file in it or naming no file, a full or read-only
+    disk) ends the run: every later scan would meet it alike. Any other exception is reported as
+    a bug with its type, still without a traceback. Use as ``with scan_errors(...) as failed: …``
+    and return ``failed`` once ``report["error"]`` is set.
     """
     failed = ScanFailure(scan_id=scan_id, shards={}, report=report)
     try:
         yield failed
+    except OutputError:
+        raise
     except DataError as err:
         report["error"] = str(err)
+    except OSError as err:
+        if err.errno is None:  # a library's own error dressed as OSError (no OS call failed): a bug
+            report["error"] = _internal(scan_id, err)
+        elif err.errno in OUTPUT_FAULTS or not err.filename or inside(out, Path(err.filename)):
+            raise output_fault(err, out) from None
+        else:
+            report["error"] = str(os_problem(err.filename, err))
     except Exception as err:  # noqa: BLE001 - a bug must cost one scan, not the run
-        if isinstance(err, OSError) and err.errno in OUTPUT_FAULTS:  # the disk: every scan would fail alike
-            raise
-        report["error"] = f"scan {scan_id}: internal error {type(err).__name__}: {err} (a bug in sgprep: please report it)"
+        report["error"] = _internal(scan_id, err)
+
+
+def _internal(scan_id: str, err: Exception) -> str:
+    return f"scan {scan_id}: internal error {type(err).__name__}: {err} (a bug in sgprep: please report it)"
 
 
 @contextmanager

@@ -1,8 +1,11 @@
 """Parquet shards (zstd, atomic writes, schema metadata) and atomic JSON files.
 
-Every file is written under a fresh temporary name beside its target, created with ``O_EXCL`` and
-``O_NOFOLLOW`` (so never an existing file, nor the target of a symbolic link someone left there),
-then renamed over the target: readers see the old file or the new one, never half of one.
+Every file sgprep writes (shards, the manifest, the card, the report's pages and pictures, exports,
+checkpoints, JSON reports) goes through :func:`replacing`: a target that is a symbolic link is
+refused (an :class:`~sgprep.errors.OutputError`, run-level), and the bytes go to a fresh temporary
+name beside it, created with ``O_EXCL`` and ``O_NOFOLLOW`` (so never an existing file, nor the
+target of a link someone left there), then renamed over the target: readers see the old file or
+the new one, never half of one.
 """
 
 from __future__ import annotations
@@ -17,6 +20,8 @@ from typing import BinaryIO, Iterator
 
 import pyarrow as pa
 import pyarrow.parquet as pq
+
+from sgprep.errors import OutputError
 
 
 def sha256(path: Path) -> str:
@@ -40,9 +45,21 @@ def create_new(path: Path) -> BinaryIO:
     return os.fdopen(os.open(path, flags, 0o666), "wb")  # 0o666: the user's umask decides, as for open()
 
 
+def refuse_link(path: Path) -> Path:
+    """``path``, unless a symbolic link is there (an OutputError): writing through it would change
+    its target, and replacing it would drop a link someone made on purpose. A command that writes
+    only at its end (a training run) calls it first, so that it stops before the work."""
+    if Path(path).is_symlink():
+        raise OutputError(path, "is a symbolic link", "remove it: sgprep writes this file itself, never through a link")
+    return Path(path)
+
+
 @contextmanager
 def replacing(path: Path) -> Iterator[BinaryIO]:
-    """A new file to write that replaces ``path`` when the block ends; nothing changes on an error."""
+    """A new file to write that replaces ``path`` when the block ends (its folder created if
+    needed); nothing changes on an error. A symbolic link at ``path`` is refused (:func:`refuse_link`)."""
+    path = refuse_link(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = fresh_temp(path)
     try:
         with create_new(tmp) as fh:
@@ -54,17 +71,21 @@ def replacing(path: Path) -> Iterator[BinaryIO]:
 
 def write_shard(table: pa.Table, path: Path, metadata: dict) -> dict:
     """Write ``table`` to ``path`` atomically (temp name + rename); returns its manifest entry."""
-    path.parent.mkdir(parents=True, exist_ok=True)
     table = table.replace_schema_metadata({"sgprep": json.dumps(metadata, sort_keys=True)})
     with replacing(path) as fh:
         pq.write_table(table, fh, compression="zstd", row_group_size=50_000)
     return {"rows": table.num_rows, "bytes": path.stat().st_size, "sha256": sha256(path)}
 
 
-def write_text_atomic(path: Path, text: str) -> None:
-    """Write ``text`` via a temporary file and a rename: readers see the old file or the new one."""
+def write_bytes_atomic(path: Path, data: bytes) -> None:
+    """Write ``data`` via a temporary file and a rename (:func:`replacing`)."""
     with replacing(path) as fh:
-        fh.write(text.encode())
+        fh.write(data)
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    """Write ``text`` (UTF-8) via a temporary file and a rename: readers see the old file or the new one."""
+    write_bytes_atomic(path, text.encode())
 
 
 def write_json_atomic(path: Path, data) -> None:

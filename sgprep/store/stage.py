@@ -17,7 +17,7 @@ from sgprep.config import Config
 from sgprep.datasets import Dataset, open_dataset
 from sgprep.errors import DataError
 from sgprep.store.card import write_card
-from sgprep.store.manifest import Manifest, inside
+from sgprep.store.manifest import Manifest, own_folder
 from sgprep.store.shards import sha256
 from sgprep.store.runner import run_scans, usable_cpus
 
@@ -74,10 +74,8 @@ def run_stage(cfg: Config, stage: Stage, splits: dict, scans: list[str], on_scan
               **serial_kwargs) -> tuple[Path, list[dict]]:
     """Run ``stage`` over ``scans``, resuming: returns (manifest path, one entry per scan, reused ones
     marked ``"reused": True``). The manifest is written after every scan."""
-    for table in stage.tables:  # never write into, or remove from, a folder outside --out
-        if not inside(cfg.out, Path(cfg.out) / cfg.dataset / table):
-            raise DataError(Path(cfg.out) / cfg.dataset / table, "is a symbolic link out of --out",
-                            "make it a plain folder (to keep the outputs on another disk, link --out itself)")
+    for table in stage.tables:
+        own_folder(cfg.out, Path(cfg.out) / cfg.dataset / table)
     manifest = Manifest(cfg.out, cfg.dataset, stage.name)
     stale = manifest.begin(cfg, stage.settings, splits, stage.extra, force)
     dataset = open_dataset(cfg.dataset, cfg.root)

@@ -103,7 +103,7 @@ def feature_scan(job: FeatureJob, threads: int = 1) -> dict:
     """Write one scan's ``patch_features`` and ``object_view_features``; returns its manifest entry."""
     cfg, scan_id = job.cfg, job.scan_id
     report = {"frames": 0, "objects": 0, "error": None}
-    with scan_errors(scan_id, report) as failed:
+    with scan_errors(scan_id, report, cfg.out) as failed:
         scan = open_dataset(cfg.dataset, cfg.root).scan(scan_id)
         folder = Path(cfg.out) / cfg.dataset
         kept = set(_read(cfg, "patches", scan_id, ["frame_idx"]).column("frame_idx").to_pylist())

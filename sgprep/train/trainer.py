@@ -18,6 +18,7 @@ from pathlib import Path
 
 import torch
 
+from sgprep.store.shards import refuse_link, replacing, write_text_atomic
 from sgprep.train.data import FrameDataset
 from sgprep.train.index import ShardIndex, load_graphs
 from sgprep.train.evaluate import embed, evaluate, held_out_features
@@ -43,6 +44,8 @@ def train(out: Path, dataset: str, s: TrainSettings, report_path: Path | None = 
 
 
 def _train(out: Path, dataset: str, s: TrainSettings, report_path: Path | None) -> dict:
+    for path in (report_path, report_path.with_suffix(".pt")) if report_path else ():
+        refuse_link(path)  # before the training, not after it
     torch.manual_seed(s.seed)
     torch.use_deterministic_algorithms(True)
     out = Path(out)
@@ -73,10 +76,9 @@ def _train(out: Path, dataset: str, s: TrainSettings, report_path: Path | None) 
     trained = embed(features, graphs, patch_enc, node_enc)
     report = {"settings": s.__dict__, "loss": history, **evaluate(out, dataset, features, graphs, trained, untrained, s)}
     if report_path is not None:
-        report_path.parent.mkdir(parents=True, exist_ok=True)
-        report_path.write_text(json.dumps(report, indent=1) + "\n")
-        torch.save({"patch": patch_enc.state_dict(), "node": node_enc.state_dict(), "settings": s.__dict__},
-                   report_path.with_suffix(".pt"))
+        write_text_atomic(report_path, json.dumps(report, indent=1) + "\n")
+        with replacing(report_path.with_suffix(".pt")) as fh:
+            torch.save({"patch": patch_enc.state_dict(), "node": node_enc.state_dict(), "settings": s.__dict__}, fh)
     return report
 
 

@@ -9,6 +9,7 @@ import numpy as np
 
 from sgprep.datasets.base import Scan
 from sgprep.geometry.transforms import transform_points
+from sgprep.store.shards import write_bytes_atomic
 from sgprep.viz.colors import palette
 
 FRUSTUM_M = 0.25  # depth of a drawn frustum
@@ -39,6 +40,5 @@ def scan_glb(scan: Scan, path: Path, every: int = 1) -> Path:
         points, faces = frustum(camera, frame.pose)
         shape = trimesh.Trimesh(points, faces, vertex_colors=np.tile([40, 40, 40, 255], (5, 1)), process=False)
         scene.add_geometry(shape, node_name=f"frame-{frame.index}", geom_name=f"frame-{frame.index}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(scene.export(file_type="glb"))
+    write_bytes_atomic(path, scene.export(file_type="glb"))
     return path

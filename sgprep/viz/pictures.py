@@ -27,6 +27,7 @@ from sgprep.io.images import decode_png16, encode_png
 from sgprep.products.frame import face_labels
 from sgprep.products.patches import patch_edges, patch_index
 from sgprep.store.layout import read_scan
+from sgprep.store.shards import write_bytes_atomic
 from sgprep.viz import text
 from sgprep.viz.colors import ink, object_color, palette
 
@@ -35,13 +36,13 @@ LEGEND_W = 190
 
 
 def save_picture(image: np.ndarray, path: Path, quality: int = 88) -> Path:
-    """Write an RGB picture as PNG (lossless) or, for a ``.jpg`` path, JPEG; parents created."""
-    path.parent.mkdir(parents=True, exist_ok=True)
+    """Write an RGB picture as PNG (lossless) or, for a ``.jpg`` path, JPEG; parents created, a
+    symbolic link at ``path`` refused (:func:`sgprep.store.shards.replacing`)."""
     if path.suffix == ".jpg":
         data = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])[1]
-        path.write_bytes(data.tobytes())
+        write_bytes_atomic(path, data.tobytes())
     else:
-        path.write_bytes(encode_png(image))
+        write_bytes_atomic(path, encode_png(image))
     return path
 
 

@@ -24,7 +24,8 @@ import numpy as np
 
 from sgprep.datasets import open_dataset
 from sgprep.store.layout import read_scan
-from sgprep.store.manifest import damaged_scans
+from sgprep.store.manifest import damaged_scans, own_folder
+from sgprep.store.shards import write_text_atomic
 from sgprep.viz import text
 from sgprep.viz.pictures import fit_height, frame_picture, object_sheet, patch_tint, save_picture, seen_objects
 from sgprep.viz.plans import changes_picture, graph_picture
@@ -79,7 +80,7 @@ def write_report(out: str | Path, threshold: float = 0.5,
     out = Path(out)
     manifest = json.loads((out / "manifest.json").read_text())
     damaged = damaged_scans(out) if damaged is None else damaged
-    folder = out / "report"
+    folder = own_folder(out, out / "report")
     sections = {d: s for d, s in sorted(manifest["datasets"].items()) if "project" in s}
     total, done, rows, stats = sum(len(s["project"]["scans"]) for s in sections.values()), 0, [], []
     if on_progress:
@@ -110,7 +111,7 @@ def write_report(out: str | Path, threshold: float = 0.5,
             if on_progress:
                 on_progress(done, total)
     index = folder / "index.html"
-    index.write_text(_page("sgprep report", _index_body(out, rows, stats)))
+    write_text_atomic(index, _page("sgprep report", _index_body(out, rows, stats)))
     return index
 
 
@@ -153,7 +154,7 @@ def _scan_page(out: Path, folder: Path, dataset: str, scan, entry: dict, cfg: di
             _objects_table(out, dataset, scan, seen)]
     body.append(_figures(here, _pictures(out, dataset, scan, frames, p, section, threshold, seen)))
     path = here / "index.html"
-    path.write_text(_page(f"{dataset} scan {scan.scan_id}", "".join(body), _nav(scan.scan_id, pages)))
+    write_text_atomic(path, _page(f"{dataset} scan {scan.scan_id}", "".join(body), _nav(scan.scan_id, pages)))
     skipped = report.get("frames", 0) - report.get("projected", 0)
     never = len(report.get("never_visible", []))
     warnings = ([f"frames skipped: {skipped}"] if skipped else []) + ([f"objects never visible: {never}"] if never else [])
