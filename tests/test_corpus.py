@@ -166,6 +166,8 @@ RSCAN = [
         "objects"][0].update(attributes={"color": "white"})), project=1, failed=2, names="objects.json"),
     Case("obb-centre-nan", "3rscan", lambda r: F.edit_json(F.rscan_file(r, "semseg.v2.json"), lambda d: d[
         "segGroups"][0]["obb"]["centroid"].__setitem__(0, float("nan"))), graphs=1, names="semseg.v2.json"),
+    Case("semseg-group-lacks-id", "3rscan", lambda r: F.edit_json(F.rscan_file(r, "semseg.v2.json"), lambda d: d[
+        "segGroups"][0].pop("id")), graphs=1, names="segGroups[0] has no 'id'"),
     Case("mesh-empty", "3rscan", lambda r: F.empty_mesh(F.rscan_file(r, "labels.instances.annotated.v2.ply")),
          project=1, graphs=1, failed=1, names="labels.instances.annotated.v2.ply"),
     # run-level faults: one line naming the flag or path, exit 2
@@ -203,6 +205,23 @@ SCANNET = [
     Case("aggregation-object-id-twice", "scannet", lambda r: F.edit_json(F.scannet_file(r, ".aggregation.json"),
          lambda d: d["segGroups"][1].update(id=d["segGroups"][0]["id"], objectId=d["segGroups"][0]["objectId"])),
          project=1, failed=1, names=".aggregation.json"),
+    # a segGroup field missing or of another shape is a fault of its file: the scan fails, naming it and the group
+    Case("aggregation-group-lacks-label", "scannet", lambda r: F.edit_json(F.scannet_file(r, ".aggregation.json"),
+         lambda d: d["segGroups"][1].pop("label")), project=1, graphs=1, failed=1, names="segGroups[1] has no 'label'"),
+    Case("aggregation-group-lacks-object-id", "scannet", lambda r: F.edit_json(F.scannet_file(r, ".aggregation.json"),
+         lambda d: d["segGroups"][0].pop("objectId")), project=1, graphs=1, failed=1,
+         names="segGroups[0] has no 'objectId'"),
+    Case("aggregation-object-id-a-string", "scannet", lambda r: F.edit_json(F.scannet_file(r, ".aggregation.json"),
+         lambda d: d["segGroups"][0].update(objectId="0")), project=1, graphs=1, failed=1,
+         names="segGroups[0] has 'objectId' '0', not an integer"),
+    Case("aggregation-label-a-number", "scannet", lambda r: F.edit_json(F.scannet_file(r, ".aggregation.json"),
+         lambda d: d["segGroups"][0].update(label=7)), project=1, graphs=1, failed=1,
+         names="segGroups[0] has 'label' '7', not a string"),
+    Case("aggregation-segments-a-number", "scannet", lambda r: F.edit_json(F.scannet_file(r, ".aggregation.json"),
+         lambda d: d["segGroups"][0].update(segments=5)), project=1, graphs=1, failed=1,
+         names="segGroups[0] has 'segments' '5'"),
+    Case("scan-folder-unreadable-scannet", "scannet", lambda r: (r / "scans" / F.scannet_ids(r)[1]).chmod(0),
+         project=1, failed=1, names="cannot be read (Permission denied)", unprivileged=True),
     Case("mesh-empty-scannet", "scannet", lambda r: [F.empty_mesh(F.scannet_file(r, s)) for s in (
         "_vh_clean_2.ply", "_vh_clean_2.labels.ply")] and F.edit_json(F.scannet_file(
             r, "_vh_clean_2.0.010000.segs.json"), lambda d: d.update(segIndices=[])),

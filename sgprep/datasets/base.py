@@ -17,6 +17,7 @@ from typing import ClassVar, Iterator, Protocol, runtime_checkable
 import numpy as np
 
 from sgprep.datasets.frames import Frame
+from sgprep.errors import DataError
 from sgprep.geometry.camera import Camera
 from sgprep.geometry.transforms import invert_rigid
 
@@ -39,6 +40,34 @@ def safe_id(scan_id: str) -> bool:
     """A scan id is used as a folder and a file name: it must be one plain path component
     (letters, digits, ``_ . -``, no ``..``), so it can reach outside neither ``--root`` nor ``--out``."""
     return bool(_SAFE_ID.match(scan_id)) and ".." not in scan_id
+
+
+def _count(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+
+#: a segGroup field of an annotation JSON (ScanNet's aggregation, 3RScan's semseg) → (test, its shape in words)
+GROUP_FIELDS = {"id": (_count, "an integer ≥ 0"), "objectId": (_count, "an integer ≥ 0"),
+                "label": (lambda v: isinstance(v, str), "a string"),
+                "segments": (lambda v: isinstance(v, list) and all(map(_count, v)), "a list of integers ≥ 0")}
+
+
+def checked_groups(path: Path, groups: list, required: tuple[str, ...], optional: tuple[str, ...] = ()) -> list[dict]:
+    """``groups``, the segGroups of the annotation file ``path``, once each holds its ``required``
+    fields (and the ``optional`` ones, where present) in their :data:`GROUP_FIELDS` shape; else a
+    DataError naming the file and the group (its index in segGroups): a value outside its documented
+    shape is a fault of its file, never reinterpreted (docs/reliability.md)."""
+    for n, group in enumerate(groups):
+        if not isinstance(group, dict):
+            raise DataError(path, f"segGroups[{n}] is not an object", "re-download it")
+        for name in required + tuple(f for f in optional if f in group):
+            test, shape = GROUP_FIELDS[name]
+            if name not in group:
+                raise DataError(path, f"segGroups[{n}] has no '{name}'", "re-download it")
+            if not test(group[name]):
+                raise DataError(path, f"segGroups[{n}] has '{name}' {str(group[name])[:40]!r}, not {shape}",
+                                "re-download it")
+    return groups
 
 
 class InstanceMesh(Protocol):

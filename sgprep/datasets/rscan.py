@@ -21,7 +21,7 @@ from typing import Iterator
 
 import numpy as np
 
-from sgprep.datasets.base import ObjectChanges, OrientedBox, Relationship, RigidChange, safe_id
+from sgprep.datasets.base import ObjectChanges, OrientedBox, Relationship, RigidChange, checked_groups, safe_id
 from sgprep.datasets.frames import Frame, read_pose
 from sgprep.datasets.splits import rscan_splits
 from sgprep.errors import DataError, MissingFileError
@@ -488,8 +488,11 @@ class RScanScan:
         return np.asarray(load_json(self.path(SEGS_FILE), "segIndices"), dtype=np.int64)
 
     def seg_groups(self) -> list[dict]:
-        """``semseg.v2.json`` segGroups, as stored (``id``, ``objectId``, ``label``, ``segments``, ``obb``…)."""
-        return load_json(self.path(SEMSEG_FILE), "segGroups")
+        """``semseg.v2.json`` segGroups, as stored (``id``, ``objectId``, ``label``, ``segments``, ``obb``…),
+        each with ``id`` and ``segments`` (and ``objectId``, ``label`` where present) in their
+        documented shape (:func:`~sgprep.datasets.base.checked_groups`)."""
+        path = self.path(SEMSEG_FILE)
+        return checked_groups(path, load_json(path, "segGroups"), ("id", "segments"), ("objectId", "label"))
 
     def object_boxes(self) -> dict[int, OrientedBox]:
         """The annotated ``obb`` of every segGroup that has one, by instance id."""

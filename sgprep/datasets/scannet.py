@@ -22,7 +22,7 @@ from typing import Iterator
 
 import numpy as np
 
-from sgprep.datasets.base import ObjectChanges
+from sgprep.datasets.base import ObjectChanges, checked_groups
 from sgprep.datasets.frames import Frame, read_pose
 from sgprep.datasets.base import PREDICATES
 from sgprep.datasets.splits import scannet_splits
@@ -248,12 +248,18 @@ class ScanNetScan:
         value = self.meta().get("axisAlignment")
         return np.eye(4) if value is None else parse_matrix(self.path(".txt"), "axisAlignment", value)
 
+    def seg_groups(self) -> list[dict]:
+        """The aggregation's segGroups, each with ``objectId``, ``label`` and ``segments`` (and ``id``
+        where present) in their documented shape (:func:`~sgprep.datasets.base.checked_groups`)."""
+        path = self.path(".aggregation.json")
+        return checked_groups(path, load_json(path, "segGroups"), ("objectId", "label", "segments"), ("id",))
+
     def objects(self) -> dict[int, ScanNetObject]:
         """Aggregation segGroups by sgprep instance id (``objectId + 1``), labels mapped through the TSV."""
         path = self.path(".aggregation.json")
         label_map = self.dataset.label_map
         out = {}
-        for g in load_json(path, "segGroups"):
+        for g in self.seg_groups():
             label = g["label"]
             row = label_map.get(label)
             if row is None:

@@ -10,7 +10,6 @@ import numpy as np
 from sgprep.datasets.check.report import Collector, Report, check_frames
 from sgprep.datasets.scannet import ScanNet, ScanNetScan
 from sgprep.errors import DataError
-from sgprep.io.text import load_json
 
 
 def check_scannet(root: str | Path, on_scan: Callable[[str], None] | None = None, quick: bool = False,
@@ -30,7 +29,9 @@ def check_scannet(root: str | Path, on_scan: Callable[[str], None] | None = None
         c.add("misnamed", entry, "is not a sceneXXXX_YY folder: no stage reads it", "rename it sceneXXXX_YY")
     for scan_id in ds.scan_ids():
         report.scans += 1
-        _check_scannet_scan(ds.scan(scan_id), c, quick, on_frame)
+        scan = c.run("scan-folder", lambda: ds.scan(scan_id))  # an unreadable folder: that scan's error
+        if scan is not None:
+            _check_scannet_scan(scan, c, quick, on_frame)
         if on_scan:
             on_scan(scan_id)
     if not report.scans:
@@ -73,10 +74,10 @@ def _check_scannet_frames(scan: ScanNetScan, c: Collector, quick: bool, on_frame
 
 def _check_scannet_annotation(scan: ScanNetScan, c: Collector) -> None:
     agg_path = scan.path(".aggregation.json")
-    groups = load_json(agg_path, "segGroups")
+    groups = scan.seg_groups()
     owner: dict[int, int] = {}
     for g in groups:
-        if int(g["id"]) != int(g["objectId"]):
+        if g.get("id", g["objectId"]) != g["objectId"]:
             c.add("aggregation", agg_path, f"segGroup id {g['id']} has objectId {g['objectId']}", "they must agree")
         for s in g["segments"]:
             if s in owner:
