@@ -23,8 +23,14 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parents[1]
 
 
+def _env(tree: Path) -> dict:
+    """The environment that runs ``tree``'s sgprep: the tree first on PYTHONPATH, then what was there."""
+    path = os.pathsep.join([str(tree)] + ([os.environ["PYTHONPATH"]] if os.environ.get("PYTHONPATH") else []))
+    return {**os.environ, "PYTHONPATH": path, "NO_COLOR": "1"}
+
+
 def _run(tree: Path, args: list[str]) -> float:
-    env = {**os.environ, "PYTHONPATH": str(tree), "NO_COLOR": "1"}
+    env = _env(tree)
     start = time.perf_counter()
     done = subprocess.run([sys.executable, "-m", "sgprep", *args], env=env, capture_output=True, text=True)
     if done.returncode not in (0, 1):
@@ -42,7 +48,7 @@ def main() -> None:
         root = HERE / "sample_data" / dataset
         scans = json.loads(subprocess.run([sys.executable, "-m", "sgprep", "check", "--dataset", dataset, "--root",
                                            str(root), "--json", "--quick"], capture_output=True, text=True,
-                                          env={**os.environ, "PYTHONPATH": str(HERE)}).stdout)["scans"]
+                                          env=_env(HERE)).stdout)["scans"]
         times: dict[tuple[str, str], list[float]] = {}
         with tempfile.TemporaryDirectory() as tmp:
             for n in range(opts.rounds + 1):

@@ -4,7 +4,6 @@ import pytest
 
 from sgprep.errors import DataError
 from sgprep.io.images import color_size, decode_color, decode_pgm16, encode_jpeg, encode_png, encode_pgm16
-from sgprep.io.jpeg_scan import jpeg_body_problem
 from sgprep.io.obj import read_obj, write_obj
 from sgprep.io.ply import read_ply, write_ply
 from sgprep.io.sens import SensFile, SensHeader, write_sens
@@ -128,17 +127,17 @@ def test_colour_size_reads_the_header_as_decoding_would(encode):
 @pytest.mark.parametrize("params", [[], [cv2.IMWRITE_JPEG_QUALITY, 100], [cv2.IMWRITE_JPEG_RST_INTERVAL, 3],
                                     [cv2.IMWRITE_JPEG_SAMPLING_FACTOR, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444]],
                          ids=["420", "q100", "restarts", "444"])
-def test_jpeg_body_walk_passes_every_valid_layout_and_fails_a_corrupt_body(params):
+def test_every_valid_jpeg_layout_decodes_as_opencv_does_and_a_corrupt_body_is_refused(params):
     img = np.random.default_rng(1).integers(0, 256, (67, 93, 3)).astype(np.uint8)
     for image in (img, img[:, :, 0]):  # colour (interleaved scan) and grey (one component)
         data = cv2.imencode(".jpg", image, params)[1].tobytes()
-        assert jpeg_body_problem(data) is None
+        opencv = cv2.cvtColor(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        assert np.array_equal(decode_color(data), opencv)
         mid = len(data) // 2
         for patch in (bytes(32), np.random.default_rng(2).integers(0, 256, 32).astype(np.uint8).tobytes()):
             bad = data[:mid] + patch + data[mid + 32:]  # header and end marker intact: OpenCV decodes it
             assert cv2.imdecode(np.frombuffer(bad, np.uint8), cv2.IMREAD_UNCHANGED) is not None
-            assert jpeg_body_problem(bad) is not None
-            with pytest.raises(ValueError, match="body is corrupt"):
+            with pytest.raises(ValueError, match="Corrupt JPEG data"):
                 decode_color(bad)
 
 

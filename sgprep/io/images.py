@@ -1,4 +1,5 @@
-"""Image codecs for the frame files: JPEG/PNG through OpenCV (RGB order), 16-bit PGM by hand.
+"""Image codecs for the frame files: JPEG through libjpeg-turbo in strict mode (simplejpeg), PNG
+through OpenCV (RGB order), 16-bit PGM by hand.
 
 The PGM writer matches ScanNet's SensorData exporter (``P5``, a comment line, big-endian uint16,
 maxval 65535), which OpenCV, PIL and imageio all read.
@@ -10,6 +11,7 @@ import re
 
 import cv2
 import numpy as np
+import simplejpeg
 
 _PGM = re.compile(rb"^P5\s+(?:#[^\n]*\n\s*)*(\d+)\s+(?:#[^\n]*\n\s*)*(\d+)\s+(?:#[^\n]*\n\s*)*(\d+)\s")
 
@@ -26,18 +28,21 @@ def _truncated(data: bytes) -> bool:
 
 def decode_color(data: bytes) -> np.ndarray:
     """JPEG/PNG bytes → (H, W, 3) uint8 RGB. Raises ``ValueError`` when empty, truncated or undecodable,
-    or when a JPEG's entropy-coded body does not hold the blocks its header declares (OpenCV would
-    return smeared pixels with only a warning on stderr)."""
+    or when a JPEG's entropy-coded body does not hold the blocks its header declares.
+
+    A JPEG is decoded by libjpeg-turbo with its warnings made errors (simplejpeg's ``strict``): a
+    code in no Huffman table, a marker before the last block or bytes after it, which OpenCV (the
+    same libjpeg) only prints on stderr while returning smeared pixels. The pixels are OpenCV's
+    (the same library and the same default DCT and upsampling)."""
     if not data:
         raise ValueError("is empty")
     if _truncated(data):
         raise ValueError("is truncated")
     if data[:2] == b"\xff\xd8":
-        from sgprep.io.jpeg_scan import jpeg_body_problem  # numba: imported where pixels are decoded
-
-        problem = jpeg_body_problem(data)
-        if problem:
-            raise ValueError(f"its body is corrupt: {problem}")
+        try:
+            return simplejpeg.decode_jpeg(data, colorspace="RGB", strict=True)
+        except ValueError as err:  # libjpeg's own words, e.g. "Corrupt JPEG data: bad Huffman code"
+            raise ValueError(f"not a decodable JPEG ({err})") from None
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if img is None:
         raise ValueError("not a decodable colour image")
