@@ -763,9 +763,10 @@ def _write_report(result: dict, report: Path | None) -> None:
     """The JSON report at ``--report``, when given."""
     import json
 
+    from sgprep.store.shards import write_text_atomic
+
     if report:
-        report.parent.mkdir(parents=True, exist_ok=True)
-        report.write_text(json.dumps(result, indent=1) + "\n")
+        write_text_atomic(report, json.dumps(result, indent=1) + "\n")
         console.print(f"report {report}")
 
 

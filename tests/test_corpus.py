@@ -134,6 +134,9 @@ RSCAN = [
     # scan-level faults: the scan is reported with a one-line reason, the other scans go on
     Case("scan-folder-unreadable", "3rscan", lambda r: (r / F.rscan_ids(r)[1]).chmod(0), project=1, failed=1,
          names="cannot be read (Permission denied)", unprivileged=True),
+    # an OS refusal on one of a scan's files is that scan's fault wherever it is read (here by graphs only)
+    Case("scan-file-unreadable", "scannet", lambda r: F.scannet_file(r, ".txt").chmod(0), graphs=1,
+         names="cannot be read (Permission denied)", unprivileged=True),
     Case("object-id-over-65535", "3rscan", lambda r: F.set_object_id(r, 0, F.first_object_id(r), 70000),
          project=1, graphs=1, failed=1, names="labels.instances.annotated.v2.ply"),
     Case("transform-nan", "3rscan", lambda r: F.set_rescan_field(r, "transform", F.nan_matrix()),
@@ -167,6 +170,8 @@ RSCAN = [
         "objects"][0].update(attributes={"color": "white"})), project=1, failed=2, names="objects.json"),
     Case("obb-centre-nan", "3rscan", lambda r: F.edit_json(F.rscan_file(r, "semseg.v2.json"), lambda d: d[
         "segGroups"][0]["obb"]["centroid"].__setitem__(0, float("nan"))), graphs=1, names="semseg.v2.json"),
+    Case("semseg-group-lacks-id", "3rscan", lambda r: F.edit_json(F.rscan_file(r, "semseg.v2.json"), lambda d: d[
+        "segGroups"][0].pop("id")), graphs=1, names="segGroups[0] has no 'id'"),
     Case("mesh-empty", "3rscan", lambda r: F.empty_mesh(F.rscan_file(r, "labels.instances.annotated.v2.ply")),
          project=1, graphs=1, failed=1, names="labels.instances.annotated.v2.ply"),
     # run-level faults: one line naming the flag or path, exit 2
@@ -204,6 +209,23 @@ SCANNET = [
     Case("aggregation-object-id-twice", "scannet", lambda r: F.edit_json(F.scannet_file(r, ".aggregation.json"),
          lambda d: d["segGroups"][1].update(id=d["segGroups"][0]["id"], objectId=d["segGroups"][0]["objectId"])),
          project=1, failed=1, names=".aggregation.json"),
+    # a segGroup field missing or of another shape is a fault of its file: the scan fails, naming it and the group
+    Case("aggregation-group-lacks-label", "scannet", lambda r: F.edit_json(F.scannet_file(r, ".aggregation.json"),
+         lambda d: d["segGroups"][1].pop("label")), project=1, graphs=1, failed=1, names="segGroups[1] has no 'label'"),
+    Case("aggregation-group-lacks-object-id", "scannet", lambda r: F.edit_json(F.scannet_file(r, ".aggregation.json"),
+         lambda d: d["segGroups"][0].pop("objectId")), project=1, graphs=1, failed=1,
+         names="segGroups[0] has no 'objectId'"),
+    Case("aggregation-object-id-a-string", "scannet", lambda r: F.edit_json(F.scannet_file(r, ".aggregation.json"),
+         lambda d: d["segGroups"][0].update(objectId="0")), project=1, graphs=1, failed=1,
+         names="segGroups[0] has 'objectId' '0', not an integer"),
+    Case("aggregation-label-a-number", "scannet", lambda r: F.edit_json(F.scannet_file(r, ".aggregation.json"),
+         lambda d: d["segGroups"][0].update(label=7)), project=1, graphs=1, failed=1,
+         names="segGroups[0] has 'label' '7', not a string"),
+    Case("aggregation-segments-a-number", "scannet", lambda r: F.edit_json(F.scannet_file(r, ".aggregation.json"),
+         lambda d: d["segGroups"][0].update(segments=5)), project=1, graphs=1, failed=1,
+         names="segGroups[0] has 'segments' '5'"),
+    Case("scan-folder-unreadable-scannet", "scannet", lambda r: (r / "scans" / F.scannet_ids(r)[1]).chmod(0),
+         project=1, failed=1, names="cannot be read (Permission denied)", unprivileged=True),
     Case("mesh-empty-scannet", "scannet", lambda r: [F.empty_mesh(F.scannet_file(r, s)) for s in (
         "_vh_clean_2.ply", "_vh_clean_2.labels.ply")] and F.edit_json(F.scannet_file(
             r, "_vh_clean_2.0.010000.segs.json"), lambda d: d.update(segIndices=[])),
@@ -261,6 +283,25 @@ OUT = [
          out_fault=lambda o, r: F.symlink_out(o, ".README.md.tmp")),
     Case("manifest-temp-symlink", "3rscan", NO_FAULT, check=None,
          out_fault=lambda o, r: F.symlink_out(o, ".manifest.json.tmp")),
+    # every file sgprep writes goes through one helper (store.shards.replacing): a symbolic link at
+    # its name is refused, run-level, naming it, and its target is untouched; a link at a name
+    # sgprep does not write is none of its business (the controls, exit 0)
+    Case("shard-symlink", "3rscan", NO_FAULT, check=None, project=2, names="patches/part-",
+         out_fault=lambda o, r: F.symlink_out(o, f"3rscan/patches/part-{F.rscan_ids(r)[0]}.parquet")),
+    Case("card-symlink", "3rscan", NO_FAULT, check=None, project=2, names="README.md",
+         out_fault=lambda o, r: F.symlink_out(o, "README.md")),
+    Case("report-index-symlink", "3rscan", NO_FAULT, check=None, project=None, setup=("project",), report=2,
+         names="report/index.html", out_fault=lambda o, r: F.symlink_out(o, "report/index.html")),
+    Case("report-stats-picture-symlink", "3rscan", NO_FAULT, check=None, project=None, setup=("project",), report=2,
+         names="report/3rscan/stats.png", out_fault=lambda o, r: F.symlink_out(o, "report/3rscan/stats.png")),
+    Case("report-scan-picture-symlink", "3rscan", NO_FAULT, check=None, project=None, setup=("project",), report=2,
+         names="frame-0.jpg", out_fault=lambda o, r: F.symlink_out(o, f"report/3rscan/{F.rscan_ids(r)[0]}/frame-0.jpg")),
+    Case("report-folder-symlink", "3rscan", NO_FAULT, check=None, project=None, setup=("project",), report=2,
+         names="report", out_fault=lambda o, r: F.linked_folder(o, "report")),
+    Case("report-unwritten-name-symlink", "3rscan", NO_FAULT, check=None, project=None, setup=("project",), report=0,
+         out_fault=lambda o, r: F.symlink_out(o, "report/notes.txt")),
+    Case("table-folder-unwritable", "3rscan", NO_FAULT, check=None, project=2, names="patches", unprivileged=True,
+         out_fault=lambda o, r: (o / "3rscan" / "patches").mkdir(parents=True, mode=0o500)),
 ]
 
 
