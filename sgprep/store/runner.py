@@ -145,7 +145,12 @@ def run_scans(fn: Callable, jobs: list, processes: int, on_scan: Callable[[dict]
     # a remote worker's cores are its own business: one frame thread per task there
     threads = 1 if address else max(1, cores // processes)
     if executor == "dask":
-        finished = _dask(fn, jobs, processes, threads, address, no_workers or (60.0, 600.0, lambda _: None))
+        if no_workers is None:  # the config's defaults (a run through a stage always passes its own)
+            from sgprep.config import Config
+
+            no_workers = (Config.model_fields["workers_warn_s"].default, Config.model_fields["workers_fail_s"].default,
+                          lambda _: None)
+        finished = _dask(fn, jobs, processes, threads, address, no_workers)
     elif executor == "ray":  # only Ray schedules GPUs per task
         finished = _ray(fn, jobs, processes, threads, address, gpus=gpus)
     else:
