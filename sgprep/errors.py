@@ -77,7 +77,10 @@ ENVIRONMENT = {errno.ENOSPC: "free space on that disk, or pass --out another one
                errno.EROFS: "pass --out a folder on a writable file system",
                errno.EACCES: "give your user access to it, or pass another path",
                errno.EPERM: "give your user access to it, or pass another path",
-               errno.EPIPE: "the program reading sgprep's output closed it early"}
+               errno.EPIPE: "the program reading sgprep's output closed it early",
+               errno.EMFILE: "raise the open-file limit (ulimit -n) or lower --jobs",
+               errno.ENFILE: "the system's open-file table is full: stop other programs or lower --jobs",
+               errno.ENOMEM: "free memory, or lower --jobs"}
 
 
 def environment_fault(err: OSError, where: str | Path) -> DataError | None:

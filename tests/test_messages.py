@@ -193,3 +193,25 @@ def test_the_ctrl_c_probe_interrupts_a_bare_import(tmp_path):
     result = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True,
                             timeout=120)
     assert result.returncode != 0 and "KeyboardInterrupt" in result.stderr, result.stderr
+
+
+@pytest.mark.parametrize("code", ["EMFILE", "ENFILE", "ENOMEM"])
+def test_a_machine_limit_met_on_an_input_file_ends_the_run(code, tmp_path):
+    """Too many open files, a full file table, no memory: met while one scan reads its input, yet the
+    machine's fault, which every later scan would meet alike: run-level (the CLI's one line, exit 2),
+    not that scan's input error. Control: permission denied on the same file is the scan's error."""
+    import errno
+
+    from sgprep.errors import OutputError
+    from sgprep.store.runner import scan_errors
+
+    source = tmp_path / "root" / "scan" / "mesh.ply"
+    number = getattr(errno, code)
+    with pytest.raises(OutputError) as raised:
+        with scan_errors("scan", {}, tmp_path / "out"):
+            raise OSError(number, os.strerror(number), str(source))
+    assert str(raised.value).startswith(f"{source}: {os.strerror(number).lower()} ({code}).")
+    report = {}
+    with scan_errors("scan", report, tmp_path / "out"):
+        raise OSError(errno.EACCES, os.strerror(errno.EACCES), str(source))
+    assert report["error"].startswith(f"{source}: cannot be read (Permission denied)"), report

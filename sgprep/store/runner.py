@@ -21,7 +21,9 @@ from sgprep.io.files import os_problem
 from sgprep.store.manifest import inside
 
 #: errnos of a write that cannot succeed for any scan: they end the run (docs/reliability.md, run-level)
-OUTPUT_FAULTS = (errno.ENOSPC, errno.EDQUOT, errno.EROFS)
+# run-level wherever they are met: a full or read-only disk, and the machine's own limits (open
+# files, memory), which every later scan would meet alike even when an input file is the one named
+OUTPUT_FAULTS = (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EMFILE, errno.ENFILE, errno.ENOMEM)
 
 
 class ScanFailure(dict):
