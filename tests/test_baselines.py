@@ -217,7 +217,7 @@ def test_a_window_longer_than_the_scans_is_said_not_scored_silently(featured):
     wide, zero, negative = run(), run("--exclude-window", "0"), run("--exclude-window", "-1")
     queries = len(load_features(featured, "3rscan").queries)
     assert wide.exit_code == zero.exit_code == 0, wide.output + zero.output
-    assert (f"image-db: {queries} of {queries} queries have no frame of their own scan outside the ±10 exclusion "
+    assert (f"image-db: {queries} of {queries} held-out queries (val and test) have no frame of their own scan outside the ±10 exclusion "
             "window") in wide.output and "--exclude-window" in wide.output
     assert "exclusion window" not in zero.output
     assert negative.exit_code == 2 and "error: --exclude-window: is -1, below 0" in negative.output, negative.output

@@ -76,7 +76,7 @@ def methods_table(report: dict) -> tuple[list[str], list[list[str]], list[str]]:
     notes = [f"no static rows for {', '.join(names)}: {reason}" for reason, names in why.items()]
     for name in order:  # a static target with no frame to match ranks last: say so, or 0 reads as a result
         if blind := methods[name].get("static_no_frame_outside_window"):
-            notes.append(f"{name}: {blind[0]} of {blind[1]} queries have no frame of their own scan outside the "
+            notes.append(f"{name}: {blind[0]} of {blind[1]} held-out queries (val and test) have no frame of their own scan outside the "
                          f"±{blind[2]} exclusion window, so their static target cannot rank first: lower "
                          "--exclude-window below the scans' frame counts")
     return header, rows, notes
