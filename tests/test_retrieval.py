@@ -197,3 +197,28 @@ def test_the_semantic_oracle_is_not_one_by_construction():
     wiped = [Query(q.scan_id, q.frame_idx, q.patches, q.labels, np.full(len(q.labels), -1))
              for q in with_classes(noisy, class_of)]  # no class known: the oracle is the model
     assert _ranked(wiped, nodes, split_of, room_of, references, node_classes=node_classes)["static"]["N10"] == model
+
+
+def test_knowing_only_which_scans_are_references_beats_chance_temporally():
+    """Why a model that cannot localise still scores ~2× chance at N = 10 (docs/data.md): in the
+    temporal scenario a rescan's target is its reference, while most distractors are rescans, so a
+    score that only prefers reference scans (a prior a model can learn from node features) ranks the
+    target first among about a quarter of the candidates. 24 rooms of a reference and two rescans, as
+    train-minimal's set; ties broken by seeded noise. Control: the noise alone scores chance."""
+    from sgprep.train.candidates import stable_seed
+
+    scans = {f"r{r:02d}_{k}": r for r in range(ROOMS) for k in (0, 1, 2)}
+    room_of, split_of = {s: f"room{r}" for s, r in scans.items()}, dict.fromkeys(scans, "test")
+    references = frozenset(s for s in scans if s.endswith("_0"))
+    queries = [Query(s, f, np.zeros((1, 1), np.float32), np.ones(1, np.int64)) for s in scans for f in range(4)]
+
+    def scorer(prior: float):
+        def score(q, scene, scenario):
+            return prior * (scene in references) + stable_seed(0, q.scan_id, q.frame_idx, scene) / 2**64
+        return score
+
+    protocol = Protocol(split_of, room_of, references, scenarios=("temporal",))
+    rows = {p: retrieval(queries, dict.fromkeys(scans), protocol, score=scorer(p))["splits"]["test"]["temporal"]["N10"]
+            for p in (1.0, 0.0)}
+    assert rows[1.0]["R@1"] >= 1.6 * rows[1.0]["chance_R@1"], rows  # measured 0.247 (chance 0.10)
+    assert abs(rows[0.0]["R@1"] - 0.1) < 0.06, rows  # measured 0.111; 288 queries: 3 σ of a binomial is 0.053
