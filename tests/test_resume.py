@@ -158,15 +158,20 @@ def test_kill_9_then_rerun_gives_the_uninterrupted_bytes(six_scans, tmp_path):
     reference = _bytes(out)
     shutil.rmtree(out)
     for share in (0.35, 0.6, 0.85):  # of an uninterrupted run: during start-up, early scans, late scans
-        proc = subprocess.Popen([sys.executable, "-m", "sgprep", *map(str, command)], cwd=tmp_path,
-                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        workers: set[int] = set()
-        deadline = time.monotonic() + share * duration
-        while time.monotonic() < deadline and proc.poll() is None:
-            workers |= _descendants(proc.pid)
-            time.sleep(0.02)
-        if proc.poll() is not None:
-            pytest.skip("the run finished before it could be killed (machine faster than expected)")
+        # a run quicker than the reference (the machine got quieter) is retried with an earlier kill
+        for attempt in range(4):
+            proc = subprocess.Popen([sys.executable, "-m", "sgprep", *map(str, command)], cwd=tmp_path,
+                                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            workers: set[int] = set()
+            deadline = time.monotonic() + share * duration / 2 ** attempt
+            while time.monotonic() < deadline and proc.poll() is None:
+                workers |= _descendants(proc.pid)
+                time.sleep(0.02)
+            if proc.poll() is None:
+                break
+            shutil.rmtree(out, ignore_errors=True)
+        else:
+            pytest.fail(f"4 runs in a row finished before their kill at {share:.0%} of the reference run")
         proc.send_signal(signal.SIGKILL)
         proc.wait()
         stop = time.monotonic() + 5
