@@ -518,12 +518,11 @@ def viz(kind: str = typer.Argument(..., help=", ".join(VIZ_KINDS)),
 
 def _written_root(out: Path, dataset: str) -> Path | None:
     """The dataset root ``project`` wrote ``out`` from (its manifest's config), None when unknown."""
-    import json
+    from sgprep.store.manifest import MANIFEST, read_manifest
 
     try:
-        return Path(json.loads((Path(out) / "manifest.json").read_text())["datasets"][dataset]["project"]["config"]
-                    ["root"])
-    except (OSError, ValueError, KeyError, TypeError):
+        return Path(read_manifest(Path(out) / MANIFEST)["datasets"][dataset]["project"]["config"]["root"])
+    except (OSError, DataError, KeyError, TypeError):
         return None
 
 

@@ -28,7 +28,7 @@ from sgprep.baselines.run import REPORT
 from sgprep.baselines.table import methods_table
 from sgprep.datasets import open_dataset
 from sgprep.store.layout import read_scan
-from sgprep.store.manifest import damaged_scans, own_folder
+from sgprep.store.manifest import MANIFEST, damaged_scans, own_folder, read_manifest
 from sgprep.store.shards import write_text_atomic
 from sgprep.viz import text
 from sgprep.viz.pictures import fit_height, frame_picture, object_sheet, patch_tint, save_picture, seen_objects
@@ -84,7 +84,7 @@ def write_report(out: str | Path, threshold: float = 0.5,
     None) gets a row saying so instead of a page; a methods report that cannot be read is left out
     with one ``on_note`` line."""
     out = Path(out)
-    manifest = json.loads((out / "manifest.json").read_text())
+    manifest = read_manifest(out / MANIFEST)  # checked: no path it lists leaves OUT
     damaged = damaged_scans(out) if damaged is None else damaged
     folder = own_folder(out, out / "report")
     sections = {d: s for d, s in sorted(manifest["datasets"].items()) if "project" in s}
