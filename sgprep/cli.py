@@ -688,8 +688,10 @@ def _retrieval_table(report: dict, title: str) -> None:
 
 
 def _check_temporal(temporal: str) -> None:
-    if temporal not in ("reference", "any"):
-        raise DataError("--temporal", f"'{temporal}' is not 'reference' or 'any'", "see --help")
+    from sgprep.train.retrieval import TEMPORAL_PAIRS
+
+    if temporal not in TEMPORAL_PAIRS:
+        raise DataError("--temporal", f"'{temporal}' is not {' or '.join(map(repr, TEMPORAL_PAIRS))}", "see --help")
 
 
 @app.command()
