@@ -20,9 +20,9 @@ from sgprep.errors import DataError, OutputError, output_fault
 from sgprep.io.files import os_problem
 from sgprep.store.manifest import inside
 
-#: errnos of a write that cannot succeed for any scan: they end the run (docs/reliability.md, run-level)
-# run-level wherever they are met: a full or read-only disk, and the machine's own limits (open
-# files, memory), which every later scan would meet alike even when an input file is the one named
+#: errnos that end the run wherever they are met (docs/reliability.md, run-level): a full or read-only
+#: disk, and the machine's own limits (open files, memory), which every later scan would meet alike
+#: even when the file named is one of a scan's inputs
 OUTPUT_FAULTS = (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EMFILE, errno.ENFILE, errno.ENOMEM)
 
 
