@@ -56,9 +56,9 @@ def _child(main, request: dict) -> None:
     code = 1
     try:
         signal.alarm(request["timeout"])
+        for fd, name in ((0, os.devnull), (1, request["stdout"]), (2, request["stderr"])):  # first: a failure shows
+            os.dup2(os.open(name, os.O_RDWR if fd == 0 else os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600), fd)
         os.chdir(request["cwd"])
-        for fd, name in ((0, os.devnull), (1, request["stdout"]), (2, request["stderr"])):
-            os.dup2(os.open(name, os.O_RDWR if fd == 0 else os.O_WRONLY | os.O_TRUNC), fd)
         sys.argv = ["sgprep", *request["args"]]
         main()
         code = 0
@@ -88,7 +88,6 @@ class ForkServer:
             atexit.register(self.proc.kill)
         with tempfile.TemporaryDirectory() as folder:
             out, err = Path(folder, "stdout"), Path(folder, "stderr")
-            out.touch(), err.touch()
             request = dict(args=args, cwd=str(cwd), stdout=str(out), stderr=str(err), timeout=timeout)
             self.proc.stdin.write(json.dumps(request) + "\n")
             self.proc.stdin.flush()
