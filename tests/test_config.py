@@ -77,13 +77,13 @@ def test_the_bundled_sample_is_found_from_any_directory(tmp_path, monkeypatch):
 
 
 def test_progress_totals_are_known_up_front_with_any_jobs(tmp_path):
-    from sgprep.cli import _frame_counts
+    from sgprep.cli.common import frame_counts
     from sgprep.datasets import select_scans
 
-    from sgprep.cli import _config
+    from sgprep.cli.common import run_config
 
-    cfg = _config("3rscan", None, ["project.frame_step=2"], out=str(tmp_path / "o"))
-    counts = _frame_counts(cfg, select_scans(cfg)[1])
+    cfg = run_config("3rscan", None, ["project.frame_step=2"], out=str(tmp_path / "o"))
+    counts = frame_counts(cfg, select_scans(cfg)[1])
     assert len(counts) == 6 and all(n == 6 for n in counts.values())  # 12 frames, every second one
     for jobs in ("1", "2"):
         result = _run("project", "--dataset", "3rscan", "--out", str(tmp_path / jobs), "--jobs", jobs,
