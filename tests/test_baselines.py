@@ -235,10 +235,18 @@ def test_a_vocabulary_of_held_out_scenes_is_refused(featured, split):
 def test_constant_tokens_rank_pessimistically_to_zero(featured):
     from sgprep.baselines.run import Features, image_db, load_features, object_retrieval
 
+    def one_hot(a: np.ndarray) -> np.ndarray:
+        # a constant whose unit vector is exact: every cosine is exactly 1.0 under any BLAS kernel, so the
+        # ties are real ties (a constant of ones normalises to 1/sqrt(D), whose dot products can differ in
+        # the last bit between rows of one matrix product, and break ties by rounding)
+        out = np.zeros_like(a)
+        out[..., 0] = 1
+        return out
+
     real = load_features(featured, "3rscan")
-    const = Features(real.index, {s: (f, np.ones_like(t)) for s, (f, t) in real.tokens.items()},
-                     [Query(q.scan_id, q.frame_idx, np.ones_like(q.patches), q.labels) for q in real.queries],
-                     {s: np.ones_like(e) for s, e in real.objects.items()})
+    const = Features(real.index, {s: (f, one_hot(t)) for s, (f, t) in real.tokens.items()},
+                     [Query(q.scan_id, q.frame_idx, one_hot(q.patches), q.labels) for q in real.queries],
+                     {s: one_hot(e) for s, e in real.objects.items()})
     for method in (image_db, object_retrieval):
         r = method(const, _small())
         rows = [row for split in r["retrieval"].values() for sc in split.values() for row in sc.values()]
