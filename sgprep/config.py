@@ -9,10 +9,10 @@ from __future__ import annotations
 
 from importlib import resources
 from pathlib import Path
-from typing import Literal, Optional
+from typing import Annotated, Literal, Optional
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, NonNegativeInt, PositiveInt, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, NonNegativeInt, PositiveInt, ValidationError, field_validator
 
 from sgprep.errors import DataError
 
@@ -22,6 +22,15 @@ DATASETS: tuple[str, ...] = ("3rscan", "scannet")
 
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+#: The largest image side sgprep renders or projects at (pixels): above the largest camera of the
+#: supported datasets (ScanNet++'s DSLR, 6048 wide), below sizes whose buffers exhaust memory
+#: (100000×100000 would need 10¹⁰ pixels per buffer)
+MAX_SIDE = 8192
+#: The largest object crop (pixels): 518 = 37 patches of 14, the largest size DINOv2 was trained at
+MAX_CROP = 518
+Side = Annotated[int, Field(ge=1, le=MAX_SIDE)]
 
 
 class SampleConfig(_Strict):
@@ -35,16 +44,25 @@ class SampleConfig(_Strict):
     invalid_pose: bool = Field(False, description="ScanNet only: one all -inf pose per scan, as in real data")
     export: bool = Field(False, description="ScanNet only: also write SensReader's color/ depth/ pose/ intrinsic/")
     validation: Optional[NonNegativeInt] = Field(
-        None, description="rooms marked validation (the last ones; resplit divides them into val and test); "
-        "null: every third room from the second on")
+        None, description="rooms marked validation (the last ones; resplit divides them into val and test), at "
+        "most `rooms`; null: every third room from the second on")
+
+    @field_validator("validation")
+    @classmethod
+    def _within_rooms(cls, value, info):
+        rooms = info.data.get("rooms")
+        if value is not None and rooms is not None and value > rooms:
+            raise ValueError(f"is more than the {rooms} room(s) generated")
+        return value
 
 
 class ProjectConfig(_Strict):
     """``sgprep project``: projecting instance meshes into frames, and the products made from it."""
 
     engine: Literal["zbuffer", "embree"] = Field(description="projection engine (zbuffer is the faster one here)")
-    resolution: Optional[tuple[PositiveInt, PositiveInt]] = Field(
-        description="(width, height) to project at, intrinsics scaled about pixel centres; null = native")
+    resolution: Optional[tuple[Side, Side]] = Field(
+        description=f"(width, height) to project at, each at most {MAX_SIDE}, intrinsics scaled about pixel "
+        "centres; null = native")
     frame_step: int = Field(ge=1, description="project every n-th frame")
     patch_grid: tuple[PositiveInt, PositiveInt] = Field(description="(rows, cols) of the patch grid, in the stored orientation")
     patch_rule: Literal["sgprep", "vlsg"] = Field(description="patch label rule (docs/products.md)")
@@ -89,7 +107,8 @@ class FeaturesConfig(_Strict):
     std: tuple[float, float, float] = Field(description="RGB standard deviation divided by")
     drop_cls: bool = Field(description="patch_tokens keep only the patch tokens (no CLS)")
     l2_norm: bool = Field(description="L2-normalise every token (before the level mean of objects)")
-    crop_size: PositiveInt = Field(description="object crops are resized to crop_size × crop_size (bicubic)")
+    crop_size: int = Field(ge=1, le=MAX_CROP, description="object crops are resized to crop_size × crop_size "
+                           f"(bicubic), at most {MAX_CROP}")
     keep_levels: bool = Field(description="object_embeddings also keep each crop level's CLS token")
     dtype: Literal["float16", "float32"] = Field(description="storage type of the tokens (the model runs in float32)")
     device: Literal["auto", "cpu", "cuda"] = Field(description="auto: CUDA when available")

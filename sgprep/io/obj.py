@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from sgprep.errors import DataError
+from sgprep.io.files import write_text_atomic
 
 
 def read_obj(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
@@ -38,4 +39,4 @@ def write_obj(path: str | Path, vertices: np.ndarray, faces: np.ndarray, uv: np.
     lines += [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in np.asarray(vertices).tolist()]
     lines += [f"vt {u:.6f} {v:.6f}" for u, v in np.asarray(uv).tolist()]
     lines += [f"f {a}/{a} {b}/{b} {c}/{c}" for a, b, c in (np.asarray(faces) + 1).tolist()]
-    Path(path).write_text("\n".join(lines) + "\n")
+    write_text_atomic(Path(path), "\n".join(lines) + "\n")

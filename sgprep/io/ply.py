@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from sgprep.errors import DataError, MissingFileError
-from sgprep.io.files import os_problem, read_regular
+from sgprep.io.files import os_problem, read_regular, replacing
 
 _TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
@@ -185,7 +185,7 @@ def write_ply(path: str | Path, vertex: list[tuple[str, np.ndarray]], faces: np.
         header += [f"element face {len(faces)}", "property list uchar int vertex_indices"]
     header.append("end_header")
     faces = np.zeros((0, 3), np.int32) if faces is None else np.asarray(faces, dtype=np.int32).reshape(-1, 3)
-    with open(path, "wb") as fh:
+    with replacing(Path(path)) as fh:
         fh.write(("\n".join(header) + "\n").encode("ascii"))
         if binary:
             table = np.empty(n, np.dtype([(name, "<" + np.dtype(a.dtype).str[1:]) for name, a in vertex]))

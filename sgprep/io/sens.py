@@ -26,7 +26,7 @@ from typing import BinaryIO, Iterable
 import numpy as np
 
 from sgprep.errors import DataError
-from sgprep.io.files import os_problem
+from sgprep.io.files import os_problem, replacing
 from sgprep.io.images import color_size, decode_color
 
 COLOR_COMPRESSION = {-1: "unknown", 0: "raw", 1: "png", 2: "jpeg"}
@@ -192,7 +192,7 @@ def write_sens(path: str | Path, header: SensHeader, frames: Iterable[tuple[np.n
         frames: ``(pose (4, 4), jpeg bytes, depth (h, w) uint16)`` per frame, in order.
     """
     name = header.sensor_name.encode("utf-8")
-    with open(path, "wb") as fh:
+    with replacing(Path(path)) as fh:
         fh.write(struct.pack("<IQ", 4, len(name)) + name)
         for m in (header.intrinsic_color, header.extrinsic_color, header.intrinsic_depth, header.extrinsic_depth):
             fh.write(np.asarray(m, "<f4").reshape(16).tobytes())

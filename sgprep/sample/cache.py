@@ -19,6 +19,7 @@ from typing import Callable
 
 from sgprep import cache_root
 from sgprep.config import SampleConfig
+from sgprep.io.files import write_text_atomic
 
 #: The generated set: enough rooms for N = 10 in the test split, small enough for ~1 min on 2 cores.
 TRAINING_SET = SampleConfig(rooms=12, rescans=2, frames=6, seed=3, detail=2.0, validation=8)
@@ -48,7 +49,7 @@ def cached(dataset: str, write: Callable[[Path], object], cfg: SampleConfig = TR
     work = Path(tempfile.mkdtemp(prefix=final.name + ".", dir=final.parent))
     try:
         write(work)
-        (work / _DONE).write_text(json.dumps({"dataset": dataset, **cfg.model_dump()}, indent=1) + "\n")
+        write_text_atomic(work / _DONE, json.dumps({"dataset": dataset, **cfg.model_dump()}, indent=1) + "\n")
         if final.exists():  # an older interrupted attempt (no marker), or another run won the race
             if ready(final):
                 return final, False

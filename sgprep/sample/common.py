@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sgprep.io.files import write_text_atomic
 from sgprep.sample.room import Room, RoomMesh
 
 
@@ -61,7 +62,7 @@ def rounded(values, digits: int = 6) -> list:
 
 
 def write_json(path: Path, data) -> None:
-    path.write_text(json.dumps(data, indent=1) + "\n")
+    write_text_atomic(path, json.dumps(data, indent=1) + "\n")
 
 
 def scan_points(mesh: RoomMesh, to_scan: np.ndarray) -> np.ndarray:

@@ -14,6 +14,7 @@ import sgprep.datasets.rscan as layout
 from sgprep.datasets.base import PREDICATES
 from sgprep.geometry.camera import RAW_TO_UPRIGHT, Camera
 from sgprep.geometry.transforms import invert_rigid, to_column_major
+from sgprep.io.files import output_folder, replacing, write_bytes_atomic, write_text_atomic
 from sgprep.io.images import encode_jpeg, encode_pgm16, encode_png
 from sgprep.io.obj import write_obj
 from sgprep.io.ply import write_ply
@@ -67,8 +68,8 @@ def _zip_write(zf: zipfile.ZipFile, name: str, data: bytes) -> None:
 
 def _write_scan(folder: Path, scan_id: str, room: Room, to_scan: np.ndarray, frames: int, rng, detail: float,
                 on_frame: Callable[[], None] | None) -> tuple[list[dict], list]:
-    """Write one scan folder; returns its objects.json records and relationships."""
-    folder.mkdir(parents=True, exist_ok=True)
+    """Write one scan folder (made by :func:`~sgprep.io.files.output_folder`); returns its
+    objects.json records and relationships."""
     mesh = build_mesh(room, detail, rng)
     points = scan_points(mesh, to_scan)
     records = {o.id: o for o in room.objects if o.id}
@@ -96,8 +97,8 @@ def _write_scan(folder: Path, scan_id: str, room: Room, to_scan: np.ndarray, fra
             mesh.rgb[mesh.instance == oid][0]
     uv = np.stack([(tile_of % tiles + 0.5) / tiles, 1 - (tile_of // tiles + 0.5) / tiles], 1)
     write_obj(folder / layout.OBJ_FILE, points, mesh.faces, uv, layout.MTL_FILE)
-    (folder / layout.MTL_FILE).write_text(f"newmtl material_0\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nmap_Kd {layout.TEXTURE_FILE}\n")
-    (folder / layout.TEXTURE_FILE).write_bytes(encode_png(atlas))
+    write_text_atomic(folder / layout.MTL_FILE, f"newmtl material_0\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nmap_Kd {layout.TEXTURE_FILE}\n")
+    write_bytes_atomic(folder / layout.TEXTURE_FILE, encode_png(atlas))
     write_json(folder / layout.SEGS_FILE, {"params": SEGS_PARAMS,
                                         "sceneId": scan_id, "segIndices": mesh.segment.tolist()})
     groups = []
@@ -127,8 +128,7 @@ def _write_sequence(path: Path, renderer: Renderer, room: Room, to_scan: np.ndar
     # The device is held portrait: the raw camera is the upright one turned 90°, so rotating the
     # stored image clockwise gives the upright view (pose_up = pose_raw @ RAW_TO_UPRIGHT).
     raw_poses = [to_scan @ p @ invert_rigid(RAW_TO_UPRIGHT) for p in camera_path(room, frames, rng)]
-    tmp = path.with_suffix(".zip.tmp")
-    with zipfile.ZipFile(tmp, "w") as zf:
+    with replacing(path) as fh, zipfile.ZipFile(fh, "w") as zf:
         _zip_write(zf, layout.INFO_FILE, info_text(color, depth, frames).encode("ascii"))
         for i, pose in enumerate(raw_poses):
             _zip_write(zf, f"frame-{i:06d}.color.jpg", encode_jpeg(renderer.color(color, pose)))
@@ -137,7 +137,6 @@ def _write_sequence(path: Path, renderer: Renderer, room: Room, to_scan: np.ndar
                        ("\n".join(" ".join(f"{x:.6f}" for x in row) for row in pose) + "\n").encode("ascii"))
             if on_frame:
                 on_frame()
-    tmp.replace(path)
 
 
 def write_rscan(out: str | Path, rooms: int = 2, rescans: int = 2, frames: int = 12, seed: int = 0,
@@ -154,8 +153,7 @@ def write_rscan(out: str | Path, rooms: int = 2, rescans: int = 2, frames: int =
         detail: mesh grid cells per metre (triangle count grows with its square).
         extra_boxes: boxes added to every room's floor (for stress tests and benchmarks).
     """
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_folder(out)
     rng = np.random.default_rng(seed)
     meta, objects, rels, written = [], [], [], []
     held_out = held_out_rooms(rooms, validation)
@@ -169,7 +167,7 @@ def write_rscan(out: str | Path, rooms: int = 2, rescans: int = 2, frames: int =
             to_ref = random_frame(rng)
             versions.append((_scan_id(rng), later, to_ref, changes))
         for scan_id, version, to_ref, changes in versions:
-            objs, rel = _write_scan(out / scan_id, scan_id, version, invert_rigid(to_ref), frames, rng, detail, on_frame)
+            objs, rel = _write_scan(output_folder(out, out / scan_id), scan_id, version, invert_rigid(to_ref), frames, rng, detail, on_frame)
             objects.append({"scan": scan_id, "objects": objs})
             rels.append({"scan": scan_id, "relationships": rel, "objects": {o["id"]: o["label"] for o in objs}})
             written.append(scan_id)
@@ -186,10 +184,11 @@ def write_rscan(out: str | Path, rooms: int = 2, rescans: int = 2, frames: int =
     write_json(out / layout.META_FILE, meta)
     write_json(out / layout.OBJECTS_FILE, {"scans": objects})
     write_json(out / layout.RELATIONSHIPS_FILE, {"scans": rels})
-    (out / layout.PREDICATES_FILE).write_text("\n".join(PREDICATES) + "\n")
-    (out / "classes.txt").write_text("".join(f"{c.global_id}\t{c.label}\t{c.label} (synthetic sample class)\t"
-                                             f"{c.material}\n" for c in CLASSES.values()))
-    (out / layout.MAPPING_FILE).write_text(
+    write_text_atomic(out / layout.PREDICATES_FILE, "\n".join(PREDICATES) + "\n")
+    write_text_atomic(out / "classes.txt", "".join(f"{c.global_id}\t{c.label}\t{c.label} (synthetic sample class)\t"
+                                                   f"{c.material}\n" for c in CLASSES.values()))
+    write_text_atomic(
+        out / layout.MAPPING_FILE,
         "Global ID,Label,NYU40 ID,NYU40 Mapping,Eigen13 ID,Eigen13 Mapping,RIO27 ID,RIO27 Mapping,RIO7 ID,"
         "RIO7 Mapping,#sum,#train,#test,#val\n"
         + "".join(f"{c.global_id},{c.label},{c.nyu40},{c.label},{c.eigen13},{c.label},{c.rio27},{c.label},0,-,0,0,0,0\n"

@@ -11,6 +11,7 @@ import numpy as np
 from sgprep.datasets.scannet import LABEL_MAP_FILE
 from sgprep.geometry.camera import Camera
 from sgprep.geometry.transforms import invert_rigid
+from sgprep.io.files import output_folder, write_bytes_atomic, write_text_atomic
 from sgprep.io.images import encode_jpeg, encode_png
 from sgprep.io.ply import write_ply
 from sgprep.io.sens import SensHeader, write_sens
@@ -39,7 +40,7 @@ def _mat(m: np.ndarray) -> str:
 
 def _write_scan(folder: Path, scan_id: str, room, to_scan: np.ndarray, frames: int, rng, detail: float,
                 invalid_pose: bool, export: bool, on_frame) -> None:
-    folder.mkdir(parents=True, exist_ok=True)
+    """Write one scan folder (made by :func:`~sgprep.io.files.output_folder`)."""
     mesh = build_mesh(room, detail, rng)
     points = scan_points(mesh, to_scan).astype(np.float32)
     _write_annotated_mesh(folder, scan_id, room, mesh, points, rng)
@@ -55,7 +56,7 @@ def _write_scan(folder: Path, scan_id: str, room, to_scan: np.ndarray, frames: i
             "fy_depth": f"{depth.fy:.6f}", "mx_color": f"{color.cx:.6f}", "mx_depth": f"{depth.cx:.6f}",
             "my_color": f"{color.cy:.6f}", "my_depth": f"{depth.cy:.6f}", "numColorFrames": frames,
             "numDepthFrames": frames, "numIMUmeasurements": 0, "sceneType": room.kind.title()}
-    (folder / f"{scan_id}.txt").write_text("".join(f"{k} = {v}\n" for k, v in meta.items()))
+    write_text_atomic(folder / f"{scan_id}.txt", "".join(f"{k} = {v}\n" for k, v in meta.items()))
     if export:
         _write_export(folder, images, stored, color, depth)
 
@@ -117,15 +118,19 @@ def _write_sens(path: Path, renderer: Renderer, color: Camera, depth: Camera, po
 
 def _write_export(folder: Path, images, stored, color: Camera, depth: Camera) -> None:
     """What ScanNet's SensReader writes with --export_color/depth/poses/intrinsics."""
-    for sub in ("color", "depth", "pose", "intrinsic"):
-        (folder / sub).mkdir(exist_ok=True)
+    sub = {name: output_folder(folder, folder / name) for name in ("color", "depth", "pose", "intrinsic")}
     for i, ((jpeg, d), pose) in enumerate(zip(images, stored)):
-        (folder / "color" / f"{i}.jpg").write_bytes(jpeg)
-        (folder / "depth" / f"{i}.png").write_bytes(encode_png(d))
-        np.savetxt(folder / "pose" / f"{i}.txt", pose, fmt="%f")
+        write_bytes_atomic(sub["color"] / f"{i}.jpg", jpeg)
+        write_bytes_atomic(sub["depth"] / f"{i}.png", encode_png(d))
+        write_text_atomic(sub["pose"] / f"{i}.txt", _matrix_text(pose))
     for name, m in (("intrinsic_color", _homogeneous(color)), ("extrinsic_color", np.eye(4)),
                     ("intrinsic_depth", _homogeneous(depth)), ("extrinsic_depth", np.eye(4))):
-        np.savetxt(folder / "intrinsic" / f"{name}.txt", m, fmt="%f")
+        write_text_atomic(sub["intrinsic"] / f"{name}.txt", _matrix_text(m))
+
+
+def _matrix_text(m: np.ndarray) -> str:
+    """A matrix as ``np.savetxt(fmt="%f")`` writes it, as SensReader's export does."""
+    return "".join(" ".join(f"{x:f}" for x in row) + "\n" for row in np.asarray(m))
 
 
 def write_scannet(out: str | Path, rooms: int = 2, rescans: int = 1, frames: int = 12, seed: int = 0,
@@ -142,8 +147,7 @@ def write_scannet(out: str | Path, rooms: int = 2, rescans: int = 1, frames: int
         invalid_pose: write one all ``-inf`` pose per scan, as some real ScanNet scans have.
         export: also write SensReader's ``color/ depth/ pose/ intrinsic/`` export next to the ``.sens``.
     """
-    out = Path(out)
-    (out / "scans").mkdir(parents=True, exist_ok=True)
+    out = output_folder(out)
     rng = np.random.default_rng(seed)
     written, splits = [], {"train": [], "val": []}
     held_out = held_out_rooms(rooms, validation)
@@ -152,15 +156,15 @@ def write_scannet(out: str | Path, rooms: int = 2, rescans: int = 1, frames: int
         versions = [room] + [make_rescan(room, rng)[0] for _ in range(rescans)]
         for k, version in enumerate(versions):
             scan_id = f"scene{r:04d}_{k:02d}"
-            _write_scan(out / "scans" / scan_id, scan_id, version, random_frame(rng), frames, rng, detail,
+            _write_scan(output_folder(out, out / "scans" / scan_id), scan_id, version, random_frame(rng), frames, rng, detail,
                         invalid_pose, export, on_frame)
             written.append(scan_id)
             splits["val" if r in held_out else "train"].append(scan_id)
     for name, ids in splits.items():
-        (out / f"scannetv2_{name}.txt").write_text("".join(f"{s}\n" for s in ids))
+        write_text_atomic(out / f"scannetv2_{name}.txt", "".join(f"{s}\n" for s in ids))
     rows = ["\t".join(TSV_COLUMNS)]
     for k, c in enumerate(CLASSES.values(), 1):
         rows.append("\t".join(str(x) for x in [k, c.label, c.label, 100, c.nyu40, c.eigen13, c.label, c.label,
                                                  c.label, "", "", "", "", "", "", c.label, c.nyu40]))
-    (out / LABEL_MAP_FILE).write_text("\n".join(rows) + "\n")
+    write_text_atomic(out / LABEL_MAP_FILE, "\n".join(rows) + "\n")
     return written

@@ -14,13 +14,13 @@ from pathlib import Path
 
 import numpy as np
 
+from sgprep.io.files import write_text_atomic
 from sgprep.io.ply import write_ply
 
 
 def write_sgfusion(folder: Path, scan_id: str, points: np.ndarray, segment: np.ndarray, labels: dict[int, str],
                    edges: list[tuple[int, int, str]], full_prop: bool = False) -> None:
     """Write the two files into ``folder`` (created); ``points`` (N, 3) metres, ``segment`` (N,) ids."""
-    folder.mkdir(parents=True, exist_ok=True)
     n = len(points)
     f32 = lambda a: np.asarray(a, np.float32)  # noqa: E731
     zeros, ones = np.zeros(n, np.float32), np.ones(n, np.float32)
@@ -39,4 +39,4 @@ def write_sgfusion(folder: Path, scan_id: str, points: np.ndarray, segment: np.n
     else:
         nodes = {str(k): v for k, v in sorted(labels.items())}
         edge_out = grouped
-    (folder / "predictions.json").write_text(json.dumps({scan_id: {"nodes": nodes, "edges": edge_out, "kfs": {}}}))
+    write_text_atomic(folder / "predictions.json", json.dumps({scan_id: {"nodes": nodes, "edges": edge_out, "kfs": {}}}))

@@ -23,7 +23,8 @@ from typing import Iterator
 from sgprep import __version__
 from sgprep.config import Config
 from sgprep.datasets.splits import SPLITS
-from sgprep.errors import DataError, OutputError
+from sgprep.errors import DataError
+from sgprep.io.files import inside, own_folder  # noqa: F401 - the output folder's rule, used from here
 from sgprep.store.shards import sha256, write_json_atomic
 
 MANIFEST = "manifest.json"
@@ -189,22 +190,6 @@ def read_manifest(path: Path) -> dict:
         raise DataError(path, f"is corrupt ({err})", "nothing was removed; move it aside and rerun: the stages then "
                         "recompute every scan") from None
     return data
-
-
-def inside(out: Path, folder: Path) -> bool:
-    """Whether ``folder`` resolves (symbolic links followed) to ``out`` or a folder inside it: the
-    only folders sgprep writes files into or removes files from."""
-    return Path(folder).resolve().is_relative_to(Path(out).resolve())
-
-
-def own_folder(out: Path, folder: Path) -> Path:
-    """``folder`` when it lies inside ``out`` (:func:`inside`); an OutputError (run-level) when a
-    symbolic link takes it out of ``--out``: sgprep never writes into, or removes from, a folder
-    elsewhere because of what ``--out`` contains."""
-    if not inside(out, folder):
-        raise OutputError(folder, "is a symbolic link out of --out",
-                          "make it a plain folder (to keep the outputs on another disk, link --out itself)")
-    return folder
 
 
 def check_paths(data: dict, out: Path) -> None:

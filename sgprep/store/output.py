@@ -12,18 +12,15 @@ from pathlib import Path
 from typing import Iterator
 
 from sgprep.errors import DataError
-from sgprep.store.shards import create_new, fresh_temp
+from sgprep.io.files import create_new, fresh_temp, output_folder
 
 LOCK_FILE = ".sgprep.lock"
 
 
 def prepare(out: Path) -> Path:
     """Create ``out`` (and its parents) and check that files can be written in it."""
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise DataError(out, "is a file, not a folder", "pass --out a folder (it is created if missing)")
+    out = output_folder(out)  # a file or a dangling link there is refused, naming it
     try:
-        out.mkdir(parents=True, exist_ok=True)
         probe = fresh_temp(out / ".sgprep-write-test")
         create_new(probe).close()
         probe.unlink()
