@@ -149,6 +149,17 @@ def flag_name(key: str) -> str:
     return "--" + key.rpartition(".")[2].replace("_", "-")
 
 
+def from_flags(model: type[BaseModel], **values) -> BaseModel:
+    """``model(**values)`` from a command's own flags, its bounds declared once on its fields: a value
+    outside them is one line naming the flag (:func:`flag_name`), never an error deep in the run."""
+    try:
+        return model(**values)
+    except ValidationError as err:
+        first = err.errors()[0]
+        field = ".".join(str(x) for x in first["loc"])
+        raise DataError(flag_name(field), f"is {values.get(field)!r}: {first['msg'].lower()}", "see --help") from None
+
+
 #: bounds of a config document: a config is a few kB; aliases may not expand it past this many values
 MAX_CONFIG_BYTES = 1 << 20
 MAX_CONFIG_VALUES = 100_000

@@ -264,3 +264,22 @@ def list_rescan_twice(root: Path) -> None:
     shutil.copytree(root / ids[0], root / twin)
     edit_json(root / "objects.json", lambda d: d["scans"].append({**d["scans"][0], "scan": twin}))
     edit_json(root / "3RScan.json", lambda d: d.append({**d[0], "reference": twin, "type": "validation"}))
+
+
+def manifest_edit(out: Path, edit) -> None:
+    """Apply ``edit(manifest)`` to OUT/manifest.json."""
+    edit_json(out / "manifest.json", edit)
+
+
+def manifest_rows(out: Path, table: str, delta: int = 1) -> None:
+    """The first scan's ``table`` shard entry records ``delta`` rows more than its file holds."""
+    def edit(manifest: dict) -> None:
+        for section in manifest["datasets"].values():
+            for stage in section.values():
+                entries = [e for _, e in sorted(stage.get("scans", {}).items())] if isinstance(stage, dict) else []
+                if entries and table in entries[0]["shards"]:
+                    entries[0]["shards"][table]["rows"] += delta
+                    return
+        raise KeyError(table)
+
+    manifest_edit(out, edit)

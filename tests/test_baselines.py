@@ -220,7 +220,7 @@ def test_a_window_longer_than_the_scans_is_said_not_scored_silently(featured):
     assert (f"image-db: {queries} of {queries} held-out queries (val and test) have no frame of their own scan outside the ±10 exclusion "
             "window") in wide.output and "--exclude-window" in wide.output
     assert "exclusion window" not in zero.output
-    assert negative.exit_code == 2 and "error: --exclude-window: is -1, below 0" in negative.output, negative.output
+    assert negative.exit_code == 2 and "error: --exclude-window: is -1: input should be greater than or equal to 0" in negative.output, negative.output
 
 
 @pytest.mark.parametrize("split", ["val", "test"])

@@ -161,6 +161,10 @@ RSCAN = [
     Case("rescan-under-two-references", "3rscan", F.list_rescan_twice, project=1, failed=1, names="3RScan.json"),
     Case("objects-json-id-twice", "3rscan", lambda r: F.edit_json(r / "objects.json", lambda d: d["scans"][0][
         "objects"].append({**d["scans"][0]["objects"][0], "label": "other"})), project=1, failed=2, names="objects.json"),
+    # … whether or not the stage reads that entry (project reads only a rescan's reference's objects)
+    Case("objects-json-id-twice-in-a-rescan", "3rscan", lambda r: F.edit_json(r / "objects.json", lambda d: d["scans"][1][
+        "objects"].append({**d["scans"][1]["objects"][0], "label": "other"})), project=1, graphs=2, failed=1,
+        names="objects.json"),
     Case("zip-member-twice", "3rscan", lambda r: F.add_zip_member(F.rscan_file(r, "sequence.zip"),
          "frame-000002.pose.txt", b"1 0 0 5\n0 1 0 0\n0 0 1 0\n0 0 0 1"), project=1, failed=1, names="sequence.zip"),
     # a value outside its documented shape or set is a fault of its file, never reinterpreted
@@ -177,6 +181,13 @@ RSCAN = [
     # run-level faults: one line naming the flag or path, exit 2
     Case("resolution-zero", "3rscan", lambda r: None, check=None, project=2, names="--resolution",
          args=("--resolution", "0x0")),
+    # a bound is declared once, on the config field (sgprep/config.py): beyond it, one line naming the flag
+    Case("resolution-beyond-the-bound", "3rscan", lambda r: None, check=None, project=2, names="--resolution",
+         args=("--resolution", "100000x100000")),
+    Case("resolution-within-the-bound", "3rscan", lambda r: None, check=None, args=("--resolution", "480x270")),
+    Case("set-crop-size-beyond-the-bound", "3rscan", lambda r: None, check=None, project=2,
+         names="--set features.crop_size", args=("--set", "features.crop_size=20000")),
+    Case("set-crop-size-at-the-bound", "3rscan", lambda r: None, check=None, args=("--set", "features.crop_size=518")),
     Case("jobs-zero", "3rscan", lambda r: None, check=None, project=2, names="--jobs", args=("--jobs", "0")),
     Case("jobs-negative", "3rscan", lambda r: None, check=None, project=2, names="--jobs", args=("--jobs", "-3")),
     # a config document is bounded: a few hundred bytes of nested aliases would expand to 9^9 values
@@ -300,6 +311,17 @@ OUT = [
          names="report", out_fault=lambda o, r: F.linked_folder(o, "report")),
     Case("report-unwritten-name-symlink", "3rscan", NO_FAULT, check=None, project=None, setup=("project",), report=0,
          out_fault=lambda o, r: F.symlink_out(o, "report/notes.txt")),
+    # a manifest section or entry of another type than its layout's is a corrupt manifest (run-level)
+    Case("manifest-stage-a-list", "3rscan", NO_FAULT, check=None, project=2, graphs=2, setup=("project",),
+         out_fault=lambda o, r: F.manifest_edit(o, lambda m: m["datasets"]["3rscan"].__setitem__("project", [])),
+         names="manifest.json", report=2, pack=2),
+    Case("manifest-scan-report-a-list", "3rscan", NO_FAULT, check=None, project=2, setup=("project",),
+         out_fault=lambda o, r: F.manifest_edit(o, lambda m: next(iter(m["datasets"]["3rscan"]["project"]["scans"]
+                                                                    .values())).__setitem__("report", [])),
+         names="manifest.json", report=2, pack=2),
+    Case("manifest-splits-a-list", "3rscan", NO_FAULT, check=None, project=2, setup=("project",),
+         out_fault=lambda o, r: F.manifest_edit(o, lambda m: m["datasets"]["3rscan"].__setitem__("splits", [])),
+         names="manifest.json", report=2, pack=2),
     Case("table-folder-unwritable", "3rscan", NO_FAULT, check=None, project=2, names="patches", unprivileged=True,
          out_fault=lambda o, r: (o / "3rscan" / "patches").mkdir(parents=True, mode=0o500)),
 ]
@@ -309,7 +331,11 @@ def _shard_cases(tables: tuple[str, ...]) -> list[Case]:
     """Every kind of damage to a listed shard, for a table of each stage."""
     return [Case(f"shard-{table}-{kind}", "3rscan", NO_FAULT, check=None, graphs=0, setup=("project", "graphs"),
                  out_fault=lambda o, r, table=table, fault=fault: fault(F.shard(o, table)), names=f"{table}/part-",
-                 report=1, pack=1) for table in tables for kind, fault in F.FILE_FAULTS.items()]
+                 report=1, pack=1) for table in tables for kind, fault in F.FILE_FAULTS.items()] + [
+        # the manifest's row count is checked against the shard's Parquet footer, like its size and sha256
+        Case(f"shard-{table}-rows-differ", "3rscan", NO_FAULT, check=None, graphs=0, setup=("project", "graphs"),
+             out_fault=lambda o, r, table=table: F.manifest_rows(o, table), names=f"{table}/part-", report=1, pack=1)
+        for table in tables]
 
 
 def _jpeg(width: int, height: int) -> bytes:
@@ -506,6 +532,71 @@ def test_bad_input(case: Case, samples: Path, tmp_path: Path):
             rows = pq.read_table(out / case.dataset / "correspondences").to_pylist()
             assert {r["object_id"]: r["change"] for r in rows}.items() >= case.change.items()
     assert _tree(tmp_path, out) == before, "files written or changed outside --out"
+
+
+# -- `sgprep sample`: its --out is an output folder like any other (docs/reliability.md) ----------
+# The rule: every file is written by the one safe writer (io.files.replacing) and every folder made by
+# io.files.output_folder: a symbolic link at a file it writes, a file or a dangling link where a folder
+# is due, a folder linked out of --out: one line naming it, exit 2, no byte outside --out; a bad
+# flag value: one line naming the flag. The controls (exit 0): a link at a name sample does not
+# write, a scan folder linked to a folder inside --out, validation rooms within the rooms.
+def _link_to_victim(name: str) -> Callable[[Path], None]:
+    return lambda out: F.symlink_out(out, name)
+
+
+def _linked_inside(out: Path) -> None:
+    (out / "elsewhere").mkdir(parents=True)
+    (out / "scans").mkdir()
+    (out / "scans" / "scene0000_00").symlink_to(out / "elsewhere", target_is_directory=True)
+
+
+SAMPLE_CASES = {  # case → (dataset, fault of the fresh --out, extra args, exit code, what the error names)
+    "fresh": ("3rscan", lambda out: None, (), 0, ""),
+    "3rscan-json-symlink": ("3rscan", _link_to_victim("3RScan.json"), (), 2, "3RScan.json: is a symbolic link"),
+    "objects-json-symlink": ("3rscan", _link_to_victim("objects.json"), (), 2, "objects.json: is a symbolic link"),
+    "sens-symlink": ("scannet", _link_to_victim("scans/scene0000_00/scene0000_00.sens"), (), 2,
+                     "scene0000_00.sens: is a symbolic link"),
+    "scan-folder-linked-out": ("scannet", lambda out: F.linked_folder(out, "scans/scene0000_00"), (), 2,
+                               "scene0000_00: is a symbolic link out of --out"),
+    "scan-folder-linked-inside": ("scannet", _linked_inside, (), 0, ""),
+    "unwritten-name-symlink": ("3rscan", _link_to_victim("notes.txt"), (), 0, ""),
+    "out-is-a-file": ("3rscan", lambda out: out.write_text("not a folder"), (), 2, "out: is a file"),
+    "out-dangling-link": ("3rscan", lambda out: out.symlink_to(out.parent / "nowhere"), (), 2,
+                          "out: is a symbolic link to nothing"),
+    "validation-beyond-rooms": ("3rscan", lambda out: None, ("--validation", "5"), 2, "--validation"),
+    "validation-within-rooms": ("3rscan", lambda out: None, ("--validation", "1"), 0, ""),
+}
+
+
+@pytest.mark.parametrize("case", sorted(SAMPLE_CASES))
+def test_bad_sample_runs(case: str, tmp_path: Path):
+    dataset, fault, args, expected, names = SAMPLE_CASES[case]
+    out = tmp_path / "out"
+    fault(out)
+    before = _tree(tmp_path, out)
+    result = _sgprep("sample", "--dataset", dataset, "--out", out, "--rooms", "1", "--rescans", "0", "--frames", "2",
+                     "--detail", "1", *args, cwd=tmp_path)
+    _no_traceback(result)
+    assert result.returncode == expected, result.stderr[-3000:]
+    if expected:
+        lines = [line for line in result.stderr.splitlines() if line.strip()]
+        assert len(lines) == 1 and lines[0].startswith("error:") and names in lines[0], lines
+    assert _tree(tmp_path, out) == before, "files written or changed outside --out"
+
+
+# -- `sgprep report` of a dataset whose every scan failed: the report says so (exit 0) -------------
+def test_report_of_a_dataset_whose_every_scan_failed(samples: Path, tmp_path: Path):
+    root = Path(shutil.copytree(samples / "3rscan", tmp_path / "root"))
+    for scan in range(len(F.rscan_ids(root))):
+        F.missing(F.rscan_file(root, "labels.instances.annotated.v2.ply", scan))
+    out = tmp_path / "out"
+    assert _sgprep("project", "--dataset", "3rscan", "--root", root, "--out", out, cwd=tmp_path).returncode == 1
+    result = _sgprep("report", out, cwd=tmp_path)
+    _no_traceback(result)
+    assert result.returncode == 0, result.stderr[-3000:]
+    page = (out / "report" / "index.html").read_text()
+    assert "every one of its 2 scan(s) failed" in page
+    assert page.count("labels.instances.annotated.v2.ply") >= 2  # each scan's error in its row
 
 
 # -- bad embedding files for `sgprep evaluate` -----------------------------------------------
@@ -706,6 +797,28 @@ def _drop(table: str, split: str) -> Callable[[Path], Path]:
     return fault
 
 
+def _emptied(table: str, split: str) -> Callable[[Path], None]:
+    """A fault: the first ``split`` scan's ``table`` shard holds no row (its manifest entry updated
+    to match: a consistent OUT where that scan has no features)."""
+    def fault(out: Path) -> None:
+        from sgprep.store.shards import sha256
+
+        path = _first_shard(out, table, split)
+        t = pq.read_table(path)
+        pq.write_table(t.slice(0, 0), path)
+        entry = {"rows": 0, "bytes": path.stat().st_size, "sha256": sha256(path)}
+        F.manifest_edit(out, lambda m: next(e["shards"][table] for sec in m["datasets"]["3rscan"].values()
+                                            if isinstance(sec, dict) for e in sec.get("scans", {}).values()
+                                            if table in e.get("shards", {}) and out / e["shards"][table]["path"]
+                                            == path).update(entry))
+
+    return fault
+
+
+def _folder_at(name: str) -> Callable[[Path], None]:
+    return lambda out: (out.parent / name).mkdir()
+
+
 BASELINE_CASES = {  # case → (OUT, fault of a copy of it (returns the file to name), args, text, modules not installed)
     "no-out": ("none", None, ("image-db",), "manifest.json: is missing", ()),
     "no-features": ("projected", None, ("image-db",), "patch_tokens: is missing or empty", ()),
@@ -721,6 +834,15 @@ BASELINE_CASES = {  # case → (OUT, fault of a copy of it (returns the file to 
     "empty-training-split": ("held-out-only", None, ("image-db",), "vocabulary split 'train': has no scan with "
                              "patch_tokens", ()),
     "k-beyond-the-training-tokens": ("featured", None, ("image-db", "--k", "100000"), "training tokens", ()),
+    # bounds declared once, on BaselineSettings' fields: one line naming the flag
+    "k-zero": ("featured", None, ("image-db", "--k", "0"), "--k: is 0", ()),
+    "k-negative": ("featured", None, ("image-db", "--k", "-3"), "--k: is -3", ()),
+    # a folder where the report file is due: refused before the work (nothing kept in OUT)
+    "report-a-folder": ("featured", _folder_at("report-dir"), ("image-db", "--report", "report-dir"),
+                        "report-dir: is a folder", ()),
+    # a map missing a held-out scan: refused as `sgprep evaluate` refuses it, unless --partial
+    "object-embeddings-of-a-test-scan-empty": ("featured", _emptied("object_embeddings", "test"),
+                                               ("object-retrieval",), "covers part of the held-out data", ()),
     "unknown-method": ("featured", None, ("nearest-neighbour",), "is not a method", ()),
     "unknown-temporal": ("featured", None, ("image-db", "--temporal", "later"), "--temporal", ()),
     "faiss-missing": ("featured", None, ("image-db",), "faiss: is not installed. pip install 'sgprep[baselines]'",
@@ -745,3 +867,21 @@ def test_bad_baseline_runs(case: str, baseline_outs: dict[str, Path], tmp_path: 
     assert len(lines) == 1 and lines[0].startswith("error:") and text in lines[0], lines
     assert named is None or str(named) in lines[0], lines
     assert not (out / "3rscan" / "evaluation").exists()  # nothing kept of a failed run
+
+
+@pytest.mark.parametrize("fault", ["none", "object-embeddings-of-a-test-scan-empty"])
+def test_baseline_partial_scores_what_is_there(fault: str, baseline_outs: dict[str, Path], tmp_path: Path):
+    """--partial (as `sgprep evaluate --partial`): the map missing a test scan is scored and warned
+    about with its coverage; the control, every held-out scan there, runs without a warning either way."""
+    out = tmp_path / "out"
+    shutil.copytree(baseline_outs["featured"], out)
+    if fault != "none":
+        _emptied("object_embeddings", "test")(out)
+    for args in ((), ("--partial",)) if fault == "none" else (("--partial",),):
+        result = _sgprep("baseline", "object-retrieval", "image-db", "--dataset", "3rscan", "--out", out, *args,
+                         cwd=tmp_path)
+        _no_traceback(result)
+        assert result.returncode == 0, result.stderr[-3000:]
+        warned = [line for line in result.stderr.splitlines() if line.startswith("warning: partial evaluation")]
+        assert len(warned) == (fault != "none"), result.stderr
+        assert fault == "none" or "scans have object_embeddings" in warned[0], warned

@@ -26,7 +26,7 @@ from sgprep.config import load_config
 from sgprep.graphs.build import run as build_graphs
 from sgprep.graphs.io import load_graph
 from sgprep.products.project import run as project
-from sgprep.store.layout import pack, read_scan
+from sgprep.store.layout import pack, read_scan, table_dataset
 from sgprep.train.index import ShardIndex, load_graphs
 
 
@@ -84,6 +84,10 @@ def test_reruns_keep_packed_scans_and_a_changed_scan_gets_its_own_shard(packed):
     assert (out / "3rscan" / "patches" / f"part-{scan}.parquet").is_file()
     assert read_scan(out, "3rscan", "patches", scan).to_pylist() == before[("patches", scan)]
     assert _rows(out, ("patches",)) == {k: v for k, v in before.items() if k[0] == "patches"}
+    # its old rows are still in a packed file: the folder holds them twice, the manifest once
+    rows = len(before[("patches", scan)])
+    assert _scan_counts(out)["patches"][scan] == 2 * rows
+    assert _manifest_counts(out)["patches"][scan] == rows
 
 
 def test_packing_again_drops_the_row_groups_of_recomputed_scans(packed):
@@ -154,14 +158,22 @@ def _listed(out: Path) -> set[Path]:
             if isinstance(stage, dict) for e in stage.get("scans", {}).values() for s in e["shards"].values()}
 
 
+def _manifest_counts(out: Path) -> dict[str, Counter]:
+    """Table → rows per scan, as the manifest's reader (:func:`sgprep.store.layout.table_dataset`) reads it."""
+    return {folder.name: Counter(table_dataset(out, "3rscan", folder.name).to_table(columns=["scan_id"]).column(0)
+                                 .to_pylist()) for folder in sorted((out / "3rscan").iterdir()) if folder.is_dir()}
+
+
 def _assert_readable(out: Path, counts: dict[str, Counter]) -> None:
     """No reader meets a half-written file; a reader of a table folder sees every scan once, except
-    while the files the manifest lists are being swapped (new files renamed in, old ones not yet gone);
-    sgprep's readers, which go through the manifest, always do."""
+    while the files the manifest lists are being swapped (new files renamed in, old ones not yet gone,
+    which no order of renames can avoid); the readers that go through the manifest (sgprep's, and
+    table_dataset, the README's) always do."""
     visible = {p for p in (out / "3rscan").glob("*/*.parquet")}
     now = _scan_counts(out)
     if visible == _listed(out):
         assert now == counts
+    assert _manifest_counts(out) == counts
     for table, scans in counts.items():
         for scan, rows in scans.items():
             assert read_scan(out, "3rscan", table, scan).num_rows == rows

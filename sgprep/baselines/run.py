@@ -7,10 +7,11 @@ under ``methods``.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
 
 from sgprep.baselines.vlad import fit_vocabulary, vlad
 from sgprep.errors import DataError
@@ -18,7 +19,7 @@ from sgprep.store.shards import write_json_atomic
 from sgprep.train.benchmark import HEADLINE, Options, protocol_of
 from sgprep.train.candidates import stable_seed
 from sgprep.train.index import ShardIndex
-from sgprep.train.inputs import HELD_OUT, queries_of
+from sgprep.train.inputs import HELD_OUT, coverage_of, queries_of
 from sgprep.train.retrieval import Query, Score, retrieval
 
 METHODS = ("image-db", "object-retrieval")
@@ -27,32 +28,38 @@ METHODS = ("image-db", "object-retrieval")
 REPORT = Path("evaluation") / "methods.json"
 
 
-@dataclass(frozen=True)
-class BaselineSettings:
+class BaselineSettings(BaseModel):
     """``k``: VLAD clusters (AnyLoc: 8, 16 or 32); ``exclude_window``: in the static setting a query
-    never matches a frame of its own scan within ±window frame indices (itself included at 0);
-    ``vocabulary_split``: the split whose tokens fit the vocabulary (only ``train``: the held-out
-    scenes are what is evaluated); ``max_tokens``: tokens drawn (seeded) to fit it; ``seed`` and
-    ``temporal``: the candidate draws' seed and the temporal pairing, as ``sgprep evaluate --seed
-    --temporal``."""
+    never matches a frame of its own scan within ±window frame indices (itself included at 0; -1
+    would let a query match itself); ``vocabulary_split``: the split whose tokens fit the vocabulary
+    (only ``train``: the held-out scenes are what is evaluated); ``max_tokens``: tokens drawn
+    (seeded) to fit it; ``seed`` and ``temporal``: the candidate draws' seed and the temporal
+    pairing, as ``sgprep evaluate --seed --temporal``; ``partial``: score the held-out scans that
+    have features when some lack them (warned, with the coverage), as ``sgprep evaluate --partial``,
+    instead of refusing. Bounds are declared here once (``sgprep.config.from_flags`` names the flag)."""
 
-    k: int = 32
-    exclude_window: int = 10
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    k: int = Field(32, ge=1)
+    exclude_window: int = Field(10, ge=0)
     vocabulary_split: str = "train"
-    max_tokens: int = 100_000
+    max_tokens: int = Field(100_000, ge=1)
     seed: int = 0
     temporal: str = "reference"
+    partial: bool = False
 
 
 @dataclass
 class Features:
     """Per scan (frame_idx (F,), tokens (F, P, D) float32) of ``patch_tokens``, the queries, per
-    held-out scan its (M, D) object embeddings (:func:`load_objects`), the index."""
+    held-out scan its (M, D) object embeddings (:func:`load_objects`), the index, and per held-out
+    split the frames with tokens ``{"frames": [with tokens, projected]}``."""
 
     index: ShardIndex
     tokens: dict[str, tuple[np.ndarray, np.ndarray]]
     queries: list[Query]
     objects: dict[str, np.ndarray]
+    coverage: dict = field(default_factory=dict)
 
 
 #: What makes two feature shards comparable: the same network, layer, facet, width and weights
@@ -115,8 +122,8 @@ def load_features(out: str | Path, dataset: str) -> Features:
     tokens = {s: load_tokens(index, s) for s in scans}
     flat = {(s, int(f)): t.reshape(-1) for s, (fi, ts) in tokens.items() if s in held for f, t in zip(fi, ts)}
     width = next(iter(tokens.values()))[1].shape[2]
-    queries = queries_of(index, flat, width, str(folder), splits=HELD_OUT)[0]
-    return Features(index, tokens, queries, load_objects(index, sorted(held)))
+    queries, coverage = queries_of(index, flat, width, str(folder), splits=HELD_OUT)
+    return Features(index, tokens, queries, load_objects(index, sorted(held)), coverage)
 
 
 def vocabulary(features: Features, s: BaselineSettings) -> np.ndarray:
@@ -218,13 +225,26 @@ def run(out: str | Path, dataset: str, methods: tuple[str, ...] = METHODS, s: Ba
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
         raise DataError("baseline", f"{unknown} is not a method", f"choose from {list(METHODS)}")
-    if s.exclude_window < 0:  # -1 would let a query match itself: static R@1 = 1.0 by construction
-        raise DataError("--exclude-window", f"is {s.exclude_window}, below 0: a query would match itself",
-                        "give 0 (the query itself excluded) or more")
     features = load_features(out, dataset)
+    warnings = held_out_coverage(features, methods, s.partial)
     build = {"image-db": image_db, "object-retrieval": object_retrieval}
-    return {"methods": {m: build[m](features, s) for m in methods}, "settings": s.__dict__.copy(),
-            "dataset": dataset}
+    return {"methods": {m: build[m](features, s) for m in methods}, "settings": s.model_dump(),
+            "dataset": dataset, "warnings": warnings}
+
+
+def held_out_coverage(features: Features, methods: tuple[str, ...], partial: bool) -> list[str]:
+    """evaluate's coverage rule (:func:`sgprep.train.inputs.coverage_of`) on each method's map: the
+    val/test scans with ``object_embeddings`` (object-retrieval) or ``patch_tokens`` (image-db), and
+    the frames with ``patch_tokens``. A short split is refused, or with ``partial`` warned about."""
+    folder = features.index.out / features.index.dataset
+    warnings = []
+    for method in methods:
+        table = "object_embeddings" if method == "object-retrieval" else "patch_tokens"
+        maps = features.objects if method == "object-retrieval" else features.tokens
+        coverage = {split: dict(row) for split, row in features.coverage.items()}
+        warnings += coverage_of(features.index, maps, coverage, (str(folder / "patch_tokens"), str(folder / table)),
+                                partial, maps=table)
+    return warnings
 
 
 def save_report(out: str | Path, dataset: str, report: dict) -> Path:

@@ -11,7 +11,7 @@ from rich.table import Table
 
 from sgprep.cli.common import (ConfigOpt, DatasetOpt, ForceOpt, OutOpt, RootOpt, SetOpt, run_config,
                                data_errors, progress_bar, run_with_progress, app, console, say)
-from sgprep.config import DATASETS, load_config, parse_sets
+from sgprep.config import DATASETS, from_flags, load_config, parse_sets
 from sgprep.errors import DataError
 
 
@@ -151,17 +151,20 @@ def evaluate(dataset: str = DatasetOpt, out: Optional[Path] = OutOpt,
     R@1/3/5 among 10, 50 and all scenes of the query's split, per split (test shown, val in the
     report), pessimistic ties, with chance, the semantic oracle and a tie-rule control."""
     from sgprep.train.benchmark import Options, evaluate_embeddings
+    from sgprep.store.shards import refuse_link
     from sgprep.train.inputs import read_node_embeddings, read_patch_embeddings
 
     _check_temporal(temporal)
     cfg = load_config(dataset, config, parse_sets(sets), out=str(out) if out else None)
+    if report:
+        refuse_link(report)  # before the work, not after it
     options = Options(seed, temporal, map_images, partial, (str(patches), str(nodes)))
     result = evaluate_embeddings(cfg.out, dataset, read_patch_embeddings(patches), read_node_embeddings(nodes), options)
     _retrieval_table(result, f"room retrieval ({dataset})")
     if with_baselines:
         from sgprep.baselines.run import BaselineSettings, run
 
-        baselines = run(cfg.out, dataset, s=BaselineSettings(seed=seed, temporal=temporal))
+        baselines = run(cfg.out, dataset, s=BaselineSettings(seed=seed, temporal=temporal, partial=partial))
         result = baselines | {"methods": {"model": result, **baselines["methods"]}}
         _methods_table(result, f"methods ({dataset})")
         _keep_methods(cfg.out, dataset, result)
@@ -218,18 +221,25 @@ def baseline(methods: list[str] = typer.Argument(..., help="image-db and/or obje
                                                   "splits are refused: leakage)"),
              seed: int = typer.Option(0, help="seed of the candidate draws, as `sgprep evaluate --seed`"),
              temporal: str = typer.Option("reference", help="temporal target, as `sgprep evaluate --temporal`"),
+             partial: bool = typer.Option(False, help="score the held-out scans that have features when some lack "
+                                          "them (warns with the coverage), as `sgprep evaluate --partial`"),
              report: Optional[Path] = typer.Option(None, help="also write the JSON report here"),
              sets: Optional[list[str]] = SetOpt, config: Optional[Path] = ConfigOpt) -> None:
     """The paper's Table 1 baselines from sgprep's frozen features, on evaluate's protocol
     (docs/baselines.md): image-db (AnyLoc-style VLAD image database) and object-retrieval
     (OpenMask3D-style nearest object per patch). Run `sgprep features` first."""
     from sgprep.baselines.run import BaselineSettings, run
+    from sgprep.store.shards import refuse_link
 
     _check_temporal(temporal)
     cfg = load_config(dataset, config, parse_sets(sets), out=str(out) if out else None)
-    settings = BaselineSettings(k=k, exclude_window=exclude_window, vocabulary_split=vocabulary_split, seed=seed,
-                                temporal=temporal)
+    settings = from_flags(BaselineSettings, k=k, exclude_window=exclude_window, vocabulary_split=vocabulary_split,
+                          seed=seed, temporal=temporal, partial=partial)
+    if report:
+        refuse_link(report)  # before the work, not after it
     result = run(cfg.out, dataset, tuple(methods), settings)
+    for warning in result["warnings"]:
+        say(warning, "warning:", "yellow")
     _methods_table(result, f"baselines ({dataset})")
     _keep_methods(cfg.out, dataset, result)
     _write_report(result, report)

@@ -374,6 +374,22 @@ class RScanScan:
         self._scene, self._rescan = dataset.scan_entry(scan_id)
         if self._rescan is not None:
             self._validate_rescan()
+        self._objects_listed_once()
+
+    def _objects_listed_once(self) -> None:
+        """An object id twice in the scan's ``objects.json`` entry is ambiguous (which entry is meant
+        is unknowable): the scan fails wherever it is opened (check, project, graphs), whether or not
+        that stage reads its objects (project reads only a rescan's reference's)."""
+        ids = []
+        for o in self.dataset.object_entries(self.scan_id) or []:
+            try:
+                ids.append(int(o["id"]))
+            except (KeyError, ValueError, TypeError):
+                continue  # malformed: objects() names it
+        twice = sorted(i for i, n in Counter(ids).items() if n > 1)
+        if twice:
+            raise DataError(self.dataset.root / OBJECTS_FILE, f"scan {self.scan_id} lists object id {twice[0]} twice",
+                            "list each object once")
 
     def _validate_rescan(self) -> None:
         """The rescan's 3RScan.json entry: rigid transforms, integer instance ids (a rescan whose
@@ -529,9 +545,7 @@ class RScanScan:
             except (KeyError, ValueError, TypeError, AttributeError) as err:
                 raise DataError(path, f"scan {self.scan_id}: object {o.get('id')!r} is malformed ({err!r})",
                                 _REDOWNLOAD) from None
-            if rec.id in out:
-                raise DataError(path, f"scan {self.scan_id} lists object id {rec.id} twice", "list each object once")
-            out[rec.id] = rec
+            out[rec.id] = rec  # each id once: checked when the scan was opened
         return out
 
     def relationships(self) -> list[Relationship]:

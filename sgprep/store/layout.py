@@ -6,7 +6,8 @@
   row group per scan, in scan order; the manifest entry of each scan names its file and ``row_group``. Fewer files (a full 3RScan has ~9k shards) open faster on shared file
   systems and upload to the Hugging Face Hub as they are.
 
-Readers go through :func:`read_scan` / :func:`scan_rows`, which take a scan's own shard when there is
+A whole table is read with :func:`table_dataset` (a ``pyarrow.dataset`` of the rows the manifest
+lists). Readers of a scan go through :func:`read_scan` / :func:`scan_rows`, which take a scan's own shard when there is
 one (a stage rerun after packing writes one) and its packed row group otherwise. Reruns keep packed
 scans (their entries still verify: size and sha256 of the packed file); a scan recomputed later gets
 its own shard again, and the next ``sgprep pack`` rewrites its split without the old row group.
@@ -68,6 +69,29 @@ def read_folder_scan(folder: str | Path, scan_id: str, columns=None) -> pa.Table
     if not (folder.parent.parent / MANIFEST).is_file():
         return None
     return read_scan(folder.parent.parent, folder.parent.name, folder.name, scan_id, columns)
+
+
+def table_dataset(out: str | Path, dataset: str, table: str):
+    """A ``pyarrow.dataset.Dataset`` of exactly the rows ``OUT/manifest.json`` lists for ``table``:
+    each scan's own shard or its packed row group, once, in scan-id order. The one folder reader
+    consistent at every moment: ``pyarrow.dataset("OUT/<dataset>/<table>")`` reads every file in
+    the folder, so it sees a scan twice where a packed file and the scan's own shard are both there
+    (while a pack swaps the files, after an interrupted pack, and after a stage recomputed a packed
+    scan, until the next pack); the manifest, switched atomically, lists each scan once."""
+    import pyarrow.dataset as pds
+    from pyarrow.fs import LocalFileSystem
+
+    out, fs = Path(out).resolve(), LocalFileSystem()
+    data = read_manifest(out / MANIFEST)
+    fmt = pds.ParquetFileFormat()
+    fragments = [fmt.make_fragment(str(out / shard["path"]), fs, row_groups=None if shard.get("row_group") is None
+                                   else [shard["row_group"]])
+                 for d, scan_id, t, shard in sorted(shard_entries(data), key=lambda e: e[1])
+                 if d == dataset and t == table]
+    if not fragments:
+        raise FileNotFoundError(out / dataset / table)
+    schema = fragments[0].physical_schema.remove_metadata()
+    return pds.FileSystemDataset(fragments, schema, fmt, fs)
 
 
 def scan_rows(out: str | Path, dataset: str, table: str, scan_id: str) -> int:

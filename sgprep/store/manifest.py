@@ -72,8 +72,9 @@ def shard_entries(data: dict) -> Iterator[tuple[str, str, str, dict]]:
 
 
 def shard_problem(out: Path, shard: dict) -> str | None:
-    """Why a listed shard is not as the manifest records it (missing, another size, another sha256),
-    in words naming its path under ``out``; None when it is intact."""
+    """Why a listed shard is not as the manifest records it (missing, another size, another sha256,
+    another row count in its Parquet footer), in words naming its path under ``out``; None when it
+    is intact."""
     path = Path(out) / shard["path"]
     try:
         stat = path.stat()
@@ -83,6 +84,11 @@ def shard_problem(out: Path, shard: dict) -> str | None:
         return f"{shard['path']} has {stat.st_size} bytes, the manifest records {shard['bytes']}"
     if _sha256(path, stat.st_size, stat.st_mtime_ns) != shard["sha256"]:
         return f"{shard['path']} does not match the sha256 the manifest records"
+    rows = _rows(path, stat.st_size, stat.st_mtime_ns, shard.get("row_group"))
+    if rows != shard.get("rows"):  # the footer's count: readers size their work by the manifest's
+        return f"{shard['path']} holds {rows} rows" + ("" if shard.get("row_group") is None else
+                                                       f" in row group {shard['row_group']}") + \
+            f", the manifest records {shard.get('rows')}"
     return None
 
 
@@ -90,6 +96,19 @@ def shard_problem(out: Path, shard: dict) -> str | None:
 def _sha256(path: Path, size: int, mtime: int) -> str:
     """sha256 of a shard, once per file version (a packed file holds many scans)."""
     return sha256(path)
+
+
+@lru_cache(maxsize=1 << 16)
+def _rows(path: Path, size: int, mtime: int, group: int | None) -> int | None:
+    """Rows of a shard (or of its row ``group``) from its Parquet footer, once per file version;
+    None when the footer cannot be read or has no such group."""
+    import pyarrow.parquet as pq
+
+    try:
+        meta = pq.ParquetFile(path).metadata
+        return meta.num_rows if group is None else meta.row_group(group).num_rows
+    except (OSError, ValueError, IndexError, TypeError):
+        return None
 
 
 def damaged_scans(out: Path) -> dict[tuple[str, str], str]:
@@ -181,6 +200,7 @@ def read_manifest(path: Path) -> dict:
         data = json.loads(path.read_text())
         if not isinstance(data.get("datasets"), dict):
             raise ValueError("no 'datasets' object")
+        check_shape(data)
     except (ValueError, AttributeError, UnicodeDecodeError) as err:
         raise DataError(path, f"is corrupt ({err})", "move it aside and rerun: the stages then recompute every scan "
                         "(pass --force to overwrite the shards in place)") from None
@@ -190,6 +210,34 @@ def read_manifest(path: Path) -> dict:
         raise DataError(path, f"is corrupt ({err})", "nothing was removed; move it aside and rerun: the stages then "
                         "recompute every scan") from None
     return data
+
+
+def check_shape(data: dict) -> None:
+    """Raise ValueError naming the first section or entry of the manifest ``data`` that is not of
+    the type the layout (module docstring) gives it: every key of a dataset's section but
+    ``splits`` (lists of scan ids) is a stage's object. Every reader then indexes them as such."""
+    def expect(value, kind, where: str) -> None:
+        if not isinstance(value, kind):
+            raise ValueError(f"{where} is {type(value).__name__}, not {'an object' if kind is dict else 'a list'}")
+
+    for dataset, section in data["datasets"].items():
+        expect(section, dict, f"datasets.{dataset}")
+        for stage, body in section.items():
+            where = f"datasets.{dataset}.{stage}"
+            if stage == "splits":
+                expect(body, dict, where)
+                for split, ids in body.items():
+                    expect(ids, list, f"{where}.{split}")
+                continue
+            expect(body, dict, where)
+            for key in ("config", "totals", "scans"):
+                expect(body.get(key, {}), dict, f"{where}.{key}")
+            for scan_id, entry in body.get("scans", {}).items():
+                expect(entry, dict, f"{where}.scans.{scan_id}")
+                for key in ("shards", "report"):
+                    expect(entry.get(key, {}), dict, f"{where}.scans.{scan_id}.{key}")
+                for table, shard in entry.get("shards", {}).items():
+                    expect(shard, dict, f"{where}.scans.{scan_id}.shards.{table}")
 
 
 def check_paths(data: dict, out: Path) -> None:

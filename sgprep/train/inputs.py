@@ -148,9 +148,11 @@ def _query(key: tuple[str, int], flat: np.ndarray, labels: np.ndarray, width: in
     return Query(scan_id, frame, patches, labels)
 
 
-def coverage_of(index: ShardIndex, nodes: dict, coverage: dict, sources: tuple[str, str], partial: bool) -> list[str]:
+def coverage_of(index: ShardIndex, nodes: dict, coverage: dict, sources: tuple[str, str], partial: bool,
+                maps: str = "node embeddings") -> list[str]:
     """Complete each split's coverage with ``scans`` [with node embeddings, projected]; missing
-    rows are an error, or with ``partial`` one warning per short split (returned)."""
+    rows are an error, or with ``partial`` one warning per short split (returned). ``nodes``: the
+    scans of the map (their keys), which ``maps`` names (a baseline's map: its feature table)."""
     warnings = []
     for split, row in coverage.items():
         scans = index.split_scans(split)
@@ -159,7 +161,7 @@ def coverage_of(index: ShardIndex, nodes: dict, coverage: dict, sources: tuple[s
         (embedded, projected) = row["frames"]
         if not missing and embedded == projected:
             continue
-        problem = (f"{split}: {row['scans'][0]} of {len(scans)} scans have node embeddings, {embedded} of "
+        problem = (f"{split}: {row['scans'][0]} of {len(scans)} scans have {maps}, {embedded} of "
                    f"{projected} frames patch embeddings" + (f" (no nodes for {_listed(missing)})" if missing else ""))
         if not partial:
             source = sources[1] if missing else sources[0]

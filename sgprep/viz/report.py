@@ -97,6 +97,9 @@ def write_report(out: str | Path, threshold: float = 0.5,
         bad = {s: why for (d, s), why in damaged.items() if d == dataset}  # reported, the rest goes on
         if bad:  # the statistics read every shard of the dataset
             stats.append(f"<p>{_e(dataset)} statistics left out: {len(bad)} scan(s) with a damaged shard</p>")
+        elif not any(e["shards"] for e in section["project"]["scans"].values()):  # nothing to draw them from
+            stats.append(f"<p>{_e(dataset)} statistics left out: every one of its {len(section['project']['scans'])} "
+                         "scan(s) failed (their errors are in the table)</p>")
         else:
             save_picture(stats_plot(out, dataset), folder / dataset / "stats.png")
             stats.append(f"<a href='{dataset}/stats.png'><img src='{dataset}/stats.png' height='{THUMB_H}' "
