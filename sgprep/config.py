@@ -262,6 +262,7 @@ def load_config(dataset: str, path: str | Path | None = None, sets: dict | None 
         return Config.model_validate(data)
     except ValidationError as err:
         first = err.errors()[0]
+        first["msg"] = first["msg"].removeprefix("Value error, ")  # a validator's own words
         field = ".".join(str(x) for x in first["loc"])
         key = next((k for k in sorted(origin, key=len, reverse=True) if (field + ".").startswith(k + ".")), None)
         where = origin.get(key, bundled)

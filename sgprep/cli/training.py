@@ -165,6 +165,8 @@ def evaluate(dataset: str = DatasetOpt, out: Optional[Path] = OutOpt,
         from sgprep.baselines.run import BaselineSettings, run
 
         baselines = run(cfg.out, dataset, s=BaselineSettings(seed=seed, temporal=temporal, partial=partial))
+        for warning in baselines["warnings"]:
+            say(warning, "warning:", "yellow")
         result = baselines | {"methods": {"model": result, **baselines["methods"]}}
         _methods_table(result, f"methods ({dataset})")
         _keep_methods(cfg.out, dataset, result)
