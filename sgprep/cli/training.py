@@ -150,8 +150,8 @@ def evaluate(dataset: str = DatasetOpt, out: Optional[Path] = OutOpt,
     """Room retrieval on any model's embeddings, as SceneGraphLoc defines it: static and temporal
     R@1/3/5 among 10, 50 and all scenes of the query's split, per split (test shown, val in the
     report), pessimistic ties, with chance, the semantic oracle and a tie-rule control."""
-    from sgprep.train.benchmark import Options, evaluate_embeddings
     from sgprep.store.shards import refuse_link
+    from sgprep.train.benchmark import Options, evaluate_embeddings
     from sgprep.train.inputs import read_node_embeddings, read_patch_embeddings
 
     _check_temporal(temporal)

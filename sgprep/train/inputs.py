@@ -162,7 +162,7 @@ def coverage_of(index: ShardIndex, nodes: dict, coverage: dict, sources: tuple[s
         if not missing and embedded == projected:
             continue
         problem = (f"{split}: {row['scans'][0]} of {len(scans)} scans have {maps}, {embedded} of "
-                   f"{projected} frames patch embeddings" + (f" (no nodes for {_listed(missing)})" if missing else ""))
+                   f"{projected} frames patch embeddings" + (f" (no {maps} for {_listed(missing)})" if missing else ""))
         if not partial:
             source = sources[1] if missing else sources[0]
             raise DataError(source, f"covers part of the held-out data: {problem}",
