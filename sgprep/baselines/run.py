@@ -219,9 +219,11 @@ def _report(result: dict, protocol, omitted: str | None, storage_mb: float, embe
     return report | ({"static_omitted": omitted} if omitted else {})
 
 
-def run(out: str | Path, dataset: str, methods: tuple[str, ...] = METHODS, s: BaselineSettings = BaselineSettings()
+def run(out: str | Path, dataset: str, methods: tuple[str, ...] = METHODS, s: BaselineSettings | None = None
         ) -> dict:
-    """The report of the chosen methods: ``{"methods": {name: evaluate's layout}, "settings": …}``."""
+    """The report of the chosen methods: ``{"methods": {name: evaluate's layout}, "settings": …,
+    "warnings": [coverage warnings of --partial]}`` (``s``: the defaults when None)."""
+    s = s or BaselineSettings()
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
         raise DataError("baseline", f"{unknown} is not a method", f"choose from {list(METHODS)}")

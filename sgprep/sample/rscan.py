@@ -97,7 +97,8 @@ def _write_scan(folder: Path, scan_id: str, room: Room, to_scan: np.ndarray, fra
             mesh.rgb[mesh.instance == oid][0]
     uv = np.stack([(tile_of % tiles + 0.5) / tiles, 1 - (tile_of // tiles + 0.5) / tiles], 1)
     write_obj(folder / layout.OBJ_FILE, points, mesh.faces, uv, layout.MTL_FILE)
-    write_text_atomic(folder / layout.MTL_FILE, f"newmtl material_0\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nmap_Kd {layout.TEXTURE_FILE}\n")
+    write_text_atomic(folder / layout.MTL_FILE,
+                      f"newmtl material_0\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nmap_Kd {layout.TEXTURE_FILE}\n")
     write_bytes_atomic(folder / layout.TEXTURE_FILE, encode_png(atlas))
     write_json(folder / layout.SEGS_FILE, {"params": SEGS_PARAMS,
                                         "sceneId": scan_id, "segIndices": mesh.segment.tolist()})
@@ -167,7 +168,8 @@ def write_rscan(out: str | Path, rooms: int = 2, rescans: int = 2, frames: int =
             to_ref = random_frame(rng)
             versions.append((_scan_id(rng), later, to_ref, changes))
         for scan_id, version, to_ref, changes in versions:
-            objs, rel = _write_scan(output_folder(out, out / scan_id), scan_id, version, invert_rigid(to_ref), frames, rng, detail, on_frame)
+            objs, rel = _write_scan(output_folder(out, out / scan_id), scan_id, version, invert_rigid(to_ref), frames,
+                                    rng, detail, on_frame)
             objects.append({"scan": scan_id, "objects": objs})
             rels.append({"scan": scan_id, "relationships": rel, "objects": {o["id"]: o["label"] for o in objs}})
             written.append(scan_id)

@@ -22,8 +22,9 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from sgprep.io.files import inside
 from sgprep.store.card import write_card
-from sgprep.store.manifest import MANIFEST, inside, read_manifest, scan_splits, shard_entries, shard_problem
+from sgprep.store.manifest import MANIFEST, read_manifest, scan_splits, shard_entries, shard_problem
 from sgprep.store.shards import create_new, fresh_temp, sha256, write_json_atomic
 
 

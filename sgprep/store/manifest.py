@@ -24,7 +24,7 @@ from sgprep import __version__
 from sgprep.config import Config
 from sgprep.datasets.splits import SPLITS
 from sgprep.errors import DataError
-from sgprep.io.files import inside, own_folder  # noqa: F401 - the output folder's rule, used from here
+from sgprep.io.files import own_folder  # noqa: F401 - the output folder's rule, used from here
 from sgprep.store.shards import sha256, write_json_atomic
 
 MANIFEST = "manifest.json"
@@ -218,7 +218,8 @@ def check_shape(data: dict) -> None:
     ``splits`` (lists of scan ids) is a stage's object. Every reader then indexes them as such."""
     def expect(value, kind, where: str) -> None:
         if not isinstance(value, kind):
-            raise ValueError(f"{where} is {type(value).__name__}, not {'an object' if kind is dict else 'a list'}")
+            raise ValueError(  # noqa: TRY004 - a corrupt manifest, as read_manifest reports every one
+                f"{where} is {type(value).__name__}, not {'an object' if kind is dict else 'a list'}")
 
     for dataset, section in data["datasets"].items():
         expect(section, dict, f"datasets.{dataset}")

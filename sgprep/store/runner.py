@@ -17,8 +17,7 @@ from pathlib import Path
 from typing import Callable, Iterator
 
 from sgprep.errors import DataError, OutputError, output_fault
-from sgprep.io.files import os_problem
-from sgprep.store.manifest import inside
+from sgprep.io.files import inside, os_problem
 
 #: errnos that end the run wherever they are met (docs/reliability.md, run-level): a full or read-only
 #: disk, and the machine's own limits (open files, memory), which every later scan would meet alike
