@@ -133,7 +133,7 @@ def replacing(path: Path) -> Iterator[BinaryIO]:
     needed); nothing changes on an error. A symbolic link or a folder at ``path`` is refused
     (:func:`refuse_link`)."""
     path = refuse_link(path)
-    _make(path.parent)
+    _make(path.parent, _OWN_FOLDER)
     tmp = fresh_temp(path)
     try:
         with create_new(tmp) as fh:
@@ -181,15 +181,18 @@ def output_folder(top: str | Path, folder: str | Path | None = None) -> Path:
     takes it out of ``top`` (:func:`own_folder`)."""
     top = Path(top)
     folder = top if folder is None else Path(folder)
-    _make(folder)
+    _make(folder, "pass --out a folder (it is created if missing)" if folder == top else _OWN_FOLDER)
     return own_folder(top, folder)
 
 
-def _make(folder: Path) -> None:
+_OWN_FOLDER = "remove it: sgprep makes this folder itself"
+
+
+def _make(folder: Path, fix: str) -> None:
+    """``folder`` and its parents created; a file or a dangling link in the way is an OutputError."""
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except (FileExistsError, NotADirectoryError) as err:
         where = Path(err.filename or folder)
         what = "a symbolic link to nothing" if where.is_symlink() else "a file"
-        raise OutputError(where, f"is {what}, where sgprep makes a folder",
-                          "remove it, or pass another folder") from None
+        raise OutputError(where, f"is {what}, not a folder", fix) from None
