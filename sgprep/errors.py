@@ -58,6 +58,15 @@ class MissingFileError(DataError):
 #: optional packages → the extra of pyproject.toml that installs them
 EXTRAS = {"torch": "train", "dask": "dask", "distributed": "dask", "ray": "ray", "matplotlib": "viz",
           "trimesh": "viz", "transformers": "features", "safetensors": "features", "faiss": "baselines"}
+#: PyTorch's own CPU-only install line (pytorch.org, "Start Locally"), given before an extra that
+#: pulls torch: a plain pip install takes the CUDA build and its packages, GBs a CPU machine never uses
+TORCH_CPU = "pip install torch --index-url https://download.pytorch.org/whl/cpu"
+
+
+def install_hint(extra: str) -> str:
+    """How to install ``extra``; for one that needs torch, the CPU-only torch line first."""
+    torch = f"{TORCH_CPU} (CPU only), then " if extra in ("train", "features") else ""
+    return f"{torch}pip install 'sgprep[{extra}]'"
 
 
 def missing_extra(err: BaseException) -> DataError | None:
@@ -66,7 +75,7 @@ def missing_extra(err: BaseException) -> DataError | None:
     while err is not None:
         name = (getattr(err, "name", None) or "").partition(".")[0] if isinstance(err, ImportError) else ""
         if name in EXTRAS:
-            return DataError(name, "is not installed", f"pip install 'sgprep[{EXTRAS[name]}]'")
+            return DataError(name, "is not installed", install_hint(EXTRAS[name]))
         err = err.__cause__ or err.__context__
     return None
 

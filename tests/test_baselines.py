@@ -217,8 +217,9 @@ def test_a_window_longer_than_the_scans_is_said_not_scored_silently(featured):
     wide, zero, negative = run(), run("--exclude-window", "0"), run("--exclude-window", "-1")
     queries = len(load_features(featured, "3rscan").queries)
     assert wide.exit_code == zero.exit_code == 0, wide.output + zero.output
+    said = " ".join(wide.output.split())  # the notes are wrapped at 100 columns
     assert (f"image-db: {queries} of {queries} held-out queries (val and test) have no frame of their own scan outside the ±10 exclusion "
-            "window") in wide.output and "--exclude-window" in wide.output
+            "window") in said and "--exclude-window" in said
     assert "exclusion window" not in zero.output
     assert negative.exit_code == 2 and "error: --exclude-window: is -1, below 0" in negative.output, negative.output
 

@@ -41,7 +41,8 @@ def _one_line(result: subprocess.CompletedProcess, text: str) -> None:
 
 HINTS = [
     ("torch", ("train-minimal", "--epochs", "1"),
-     "error: torch: is not installed. pip install 'sgprep[train]' (a CPU build of torch is enough)"),
+     "error: torch: is not installed. pip install torch --index-url https://download.pytorch.org/whl/cpu (CPU "
+     "only), then pip install 'sgprep[train]'"),
     ("dask", ("project", "-d", "3rscan", "--executor", "dask"),
      "error: --executor dask: needs dask.distributed. pip install 'sgprep[dask]'"),
     ("ray", ("project", "-d", "3rscan", "--executor", "ray"),

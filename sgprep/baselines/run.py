@@ -14,8 +14,8 @@ import numpy as np
 
 from sgprep.baselines.vlad import fit_vocabulary, vlad
 from sgprep.errors import DataError
-from sgprep.store.shards import write_json_atomic
-from sgprep.train.benchmark import HEADLINE, Options, protocol_of
+from sgprep.store.shards import write_text_atomic
+from sgprep.train.benchmark import HEADLINE, Options, protocol_of, report_json
 from sgprep.train.candidates import stable_seed
 from sgprep.train.index import ShardIndex
 from sgprep.train.inputs import HELD_OUT, queries_of
@@ -228,9 +228,9 @@ def run(out: str | Path, dataset: str, methods: tuple[str, ...] = METHODS, s: Ba
 
 
 def save_report(out: str | Path, dataset: str, report: dict) -> Path:
-    """Write ``report`` to ``OUT/<dataset>/`` :data:`REPORT` atomically (it replaces the last one);
-    returns the path."""
+    """Write ``report`` to ``OUT/<dataset>/`` :data:`REPORT` atomically (it replaces the last one),
+    its floats rounded (:func:`sgprep.train.benchmark.report_json`); returns the path."""
     path = Path(out) / dataset / REPORT
     path.parent.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(path, report)
+    write_text_atomic(path, report_json(report, sort_keys=True))
     return path

@@ -27,6 +27,8 @@ app = typer.Typer(help="Ground truth for cross-modal localization on 3D scene gr
 # no markup: a message is printed as it is (install hints keep their [extra], ids their brackets);
 # soft wrap: a line longer than the terminal is never broken, so a path stays one piece to copy
 console = Console(stderr=True, markup=False, highlight=False, soft_wrap=True)
+#: results (tables a script reads, `| tee` keeps) go to stdout; progress, notes and warnings to stderr
+results = Console(markup=False, highlight=False, soft_wrap=True)
 
 
 def say(message: str, tag: str = "", style: str = "") -> None:

@@ -10,15 +10,18 @@ from rich.console import Console
 from rich.table import Table
 
 from sgprep.cli.common import (ConfigOpt, DatasetOpt, ForceOpt, OutOpt, RootOpt, SetOpt, run_config,
-                               data_errors, progress_bar, run_with_progress, app, console, say)
+                               data_errors, progress_bar, run_with_progress, app, console, results, say)
 from sgprep.config import DATASETS, load_config, parse_sets
-from sgprep.errors import DataError
+from sgprep.errors import DataError, install_hint
 
 
 @app.command("train-minimal")
 @data_errors
 def train_minimal(dataset: str = typer.Option("3rscan", "--dataset", "-d", help=f"one of {', '.join(DATASETS)}"),
-                  root: Optional[Path] = RootOpt, out: Optional[Path] = OutOpt,
+                  root: Optional[Path] = typer.Option(None, "--root", "-r", help="dataset root; without it (and "
+                                                      "without --config or --set root=…) train-minimal generates, "
+                                                      "once, a synthetic 12-room set to train on"),
+                  out: Optional[Path] = OutOpt,
                   epochs: int = typer.Option(40, help="training epochs"),
                   modalities: str = typer.Option("PIASR", help="node modalities: any of P, I, A, S, R"),
                   seed: int = typer.Option(0, help="random seed (same seed, torch build and CPU → same "
@@ -28,21 +31,64 @@ def train_minimal(dataset: str = typer.Option("3rscan", "--dataset", "-d", help=
                   report: Optional[Path] = typer.Option(None, help="JSON report path (default OUT/<dataset>/train/report.json)"),
                   features: str = typer.Option("builtin", help="patch and view features: 'builtin' descriptors, or "
                                                "'dinov2' (runs `sgprep features`; docs/features.md)"),
-                  weights: Optional[Path] = typer.Option(None, help="DINOv2 checkpoint for --features dinov2"),
+                  weights: Optional[Path] = typer.Option(None, help="DINOv2 checkpoint for --features dinov2; the "
+                                                         "backbone is the one the file holds"),
+                  with_baselines: bool = typer.Option(False, help="also rank image-db and object-retrieval on the same "
+                                                      "candidates (needs `sgprep features` in OUT) and print the "
+                                                      "paper's table with the model's row (docs/baselines.md)"),
                   force: bool = ForceOpt, sets: Optional[list[str]] = SetOpt, config: Optional[Path] = ConfigOpt) -> None:
     """Train a small SceneGraphLoc-style model on the shards and report room retrieval. Runs the
     project, graphs and feature stages first; they keep what is complete and made from the same
-    inputs under the same settings, and refuse outputs of other settings unless --force."""
+    inputs under the same settings, and refuse outputs of other settings unless --force. Writes the
+    val and test embeddings into OUT for `sgprep evaluate`, the report and checkpoint (docs/data.md)."""
     try:
         import torch  # noqa: F401
     except ImportError:
-        raise DataError("torch", "is not installed", "pip install 'sgprep[train]' (a CPU build of torch is enough)") \
-            from None
+        raise DataError("torch", "is not installed", install_hint("train")) from None
+    from sgprep.train import export
+    from sgprep.train.settings import MODALITIES, TrainSettings
+
+    _check_choices(features, frame, loss, modalities)
+    if root is None and config is None and "root" not in parse_sets(sets):
+        root, out = _training_set(dataset), out or Path(load_config(dataset).out) / "synthetic"
+    overrides = {"features.weights": str(weights) if weights else None}
+    if weights and "features.backbone" not in parse_sets(sets):
+        overrides["features.backbone"] = _backbone_of(weights)
+    cfg = run_config(dataset, config, sets, root=str(root) if root else None, out=str(out) if out else None,
+                     **overrides)
+    tables = _stages(cfg, features, force)
+    report_path = report or cfg.out / dataset / "train" / "report.json"
+    settings = TrainSettings(epochs=epochs, modalities=modalities, seed=seed, frame=frame, loss=loss, **tables)
+    with _epochs(epochs) as on_epoch:
+        result, _ = export.run(cfg, settings, report_path, force, on_epoch, lambda n: say(n, "note:", "yellow"))
+    _retrieval_table(result, f"room retrieval ({dataset}, modalities {modalities})")
+    console.print(f"report {report_path}, checkpoint {report_path.with_suffix('.pt')} (docs/data.md § report.pt); "
+                  f"embeddings for `sgprep evaluate` in {cfg.out / dataset}/{{{export.PATCH_TABLE},{export.NODE_TABLE}}}")
+    if with_baselines:
+        _with_baselines(cfg, result, f"train-minimal {'+'.join(m for m in MODALITIES if m in modalities)}", seed)
+
+
+def _stages(cfg, features: str, force: bool) -> dict:
+    """Run (or keep) the project, graphs and feature stages; returns the tables to train on
+    (:class:`sgprep.train.settings.TrainSettings` fields: the built-in descriptors' by default)."""
     from sgprep.graphs import build as graphs_stage
     from sgprep.products import project as project_stage
     from sgprep.train import features as features_stage
-    from sgprep.train.settings import MODALITIES, TrainSettings
-    from sgprep.train.trainer import train
+
+    run_with_progress("projecting", project_stage.run, frames=True, cfg=cfg, force=force)
+    run_with_progress("scene graphs", graphs_stage.run, cfg=cfg, force=force)
+    if features == "builtin":
+        run_with_progress("features", features_stage.run, cfg=cfg, force=force)
+        return {}
+    from sgprep.features import extract as dinov2_stage
+
+    run_with_progress("features (DINOv2)", dinov2_stage.run, cfg=cfg, force=force)
+    return {"patch_table": "patch_tokens", "view_table": "object_embeddings"}
+
+
+def _check_choices(features: str, frame: str, loss: str, modalities: str) -> None:
+    """One line naming the flag whose value train-minimal does not know."""
+    from sgprep.train.settings import MODALITIES
 
     if features not in ("builtin", "dinov2"):
         raise DataError("--features", f"'{features}' is not 'builtin' or 'dinov2'", "see --help")
@@ -51,26 +97,57 @@ def train_minimal(dataset: str = typer.Option("3rscan", "--dataset", "-d", help=
     if loss not in ("paper", "v1"):
         raise DataError("--loss", f"'{loss}' is not 'paper' or 'v1'", "see --help")
     if not modalities or set(modalities) - set(MODALITIES):
-        raise DataError("--modalities", f"'{modalities}' is not a combination of {''.join(MODALITIES)}", "e.g. PASR")
-    if root is None and config is None and "root" not in parse_sets(sets):
-        root, out = _training_set(dataset), out or Path(load_config(dataset).out) / "synthetic"
-    cfg = run_config(dataset, config, sets, root=str(root) if root else None, out=str(out) if out else None,
-                  **{"features.weights": str(weights) if weights else None})
-    run_with_progress("projecting", project_stage.run, frames=True, cfg=cfg, force=force)
-    run_with_progress("scene graphs", graphs_stage.run, cfg=cfg, force=force)
-    tables = {}
-    if features == "dinov2":
-        from sgprep.features import extract as dinov2_stage
+        raise DataError("--modalities", f"'{modalities}' is not a combination of {''.join(MODALITIES)}", "e.g. PIASR")
 
-        run_with_progress("features (DINOv2)", dinov2_stage.run, cfg=cfg, force=force)
-        tables = {"patch_table": "patch_tokens", "view_table": "object_embeddings"}
-    else:
-        run_with_progress("features", features_stage.run, cfg=cfg, force=force)
-    report_path = report or cfg.out / dataset / "train" / "report.json"
-    result = train(cfg.out, dataset, TrainSettings(epochs=epochs, modalities=modalities, seed=seed, frame=frame,
-                                                         loss=loss, **tables), report_path)
-    _retrieval_table(result, f"room retrieval ({dataset}, modalities {modalities})")
-    console.print(f"report {report_path}, checkpoint {report_path.with_suffix('.pt')}")
+
+def _backbone_of(weights: Path) -> str:
+    """The DINOv2 backbone a checkpoint holds, from its token width (each backbone has its own), said on stderr."""
+    from sgprep.features.backbone import BACKBONES, read_checkpoint, to_transformers
+
+    state = to_transformers(read_checkpoint(weights), False)
+    cls = state.get("embeddings.cls_token")
+    width = None if cls is None else int(cls.shape[-1])
+    name = next((n for n, b in BACKBONES.items() if b[0] == width), None)
+    if name is None:
+        raise DataError(weights, f"holds no DINOv2 backbone sgprep knows ({width}-dim tokens)",
+                        f"pass weights of one of {', '.join(BACKBONES)} (docs/features.md)")
+    say(f"{weights} holds DINOv2 {name} weights ({width}-dim tokens): backbone {name}", "note:", "yellow")
+    return name
+
+
+def _epochs(total: int):
+    """A context giving ``on_epoch(epoch, loss, held-out R@1)``: a bar on a terminal, a line per epoch off one."""
+    import sys
+    from contextlib import contextmanager
+
+    def line(epoch: int, loss: float, r1: float | None) -> str:
+        return f"epoch {epoch + 1}/{total}: loss {loss:.4f}" + ("" if r1 is None else f", val R@1 {r1:.3f}")
+
+    @contextmanager
+    def shown():
+        if not sys.stderr.isatty():
+            yield lambda *a: console.print(line(*a))
+            return
+        with progress_bar() as bar:
+            task = bar.add_task("training", total=total)
+            yield lambda *a: bar.update(task, advance=1, description=f"training, {line(*a)}")
+
+    return shown()
+
+
+def _with_baselines(cfg, model: dict, name: str, seed: int) -> None:
+    """The paper's table: the model's row beside image-db, object-retrieval and chance, when OUT has
+    the frozen features; a note saying how to get them when it has not."""
+    from sgprep.baselines.run import BaselineSettings, run
+
+    if not (cfg.out / cfg.dataset / "patch_tokens").is_dir():
+        say(f"no baselines: {cfg.out / cfg.dataset} has no patch_tokens; run `sgprep features` (or pass --features "
+            "dinov2 --weights W) for the paper's table", "warning:", "yellow")
+        return
+    baselines = run(cfg.out, cfg.dataset, s=BaselineSettings(seed=seed))
+    result = baselines | {"methods": {name: model, **baselines["methods"]}}
+    _methods_table(result, f"methods ({cfg.dataset})")
+    _keep_methods(cfg.out, cfg.dataset, result)
 
 
 def _training_set(dataset: str) -> Path:
@@ -114,13 +191,33 @@ def _retrieval_table(report: dict, title: str) -> None:
                 if method == "model":
                     table.add_row("chance", scenario, scenes, str(r["queries"]),
                                   *(f"{r[f'chance_R@{k}']:.3f}" for k in (1, 3, 5)))
-    console.print(table)
+    _print_table(table)
     if "static_omitted" in report:
-        console.print(f"no static rows: {report['static_omitted']}", highlight=False)
+        _print_note(f"no static rows: {report['static_omitted']}")
     times = ", ".join(f"{name} {ms:.2f} ms" for name, ms in report["retrieval_ms_per_query"].items())
-    console.print(f"{report['storage_mb_per_scene']:.4f} MB per scene; retrieval per query ({times}, BLAS on "
-                  f"{report['retrieval_threads']} thread); {report['unlabelled']} frames without a labelled patch "
-                  "not scored", highlight=False)
+    _print_note(f"{report['storage_mb_per_scene']:.4f} MB per scene; retrieval per query ({times}, BLAS on "
+                f"{report['retrieval_threads']} thread); {report['unlabelled']} frames without a labelled patch "
+                "not scored")
+
+
+def _print_table(table: Table) -> None:
+    """A results table on stdout, as wide as it needs (a console never prints wider than itself, and
+    off a terminal rich assumes 80 columns): a cell is never cut or folded."""
+    from rich.measure import Measurement
+
+    width = Measurement.get(results, results.options.update_width(10_000), table).maximum
+    Console(markup=False, highlight=False, width=width).print(table)
+
+
+#: Columns of what the model commands print on stdout: every table and line fits
+WIDTH = 100
+
+
+def _print_note(text: str) -> None:
+    """A line that belongs to a results table, on stdout, wrapped at :data:`WIDTH` columns."""
+    import textwrap
+
+    results.print(textwrap.fill(text, WIDTH, subsequent_indent="  ", break_on_hyphens=False))
 
 
 def _check_temporal(temporal: str) -> None:
@@ -169,24 +266,28 @@ def evaluate(dataset: str = DatasetOpt, out: Optional[Path] = OutOpt,
 
 
 def _methods_table(report: dict, title: str) -> None:
-    """The paper's Table 1 on the headline split (test), one row per method of ``report["methods"]``
-    (:func:`sgprep.baselines.table.methods_table`); the other splits are in the JSON report."""
-    from rich.measure import Measurement
+    """The paper's Table 1 on the headline split (test), on stdout: one table per candidate count
+    (each fits 100 columns), one row per method of ``report["methods"]``
+    (:func:`sgprep.baselines.table.methods_table`); the other splits are in the JSON report. Its
+    notes (what is sgprep's own, what is left out) follow on stdout: they are part of the table."""
+    from sgprep.baselines.table import SIZES, methods_table
 
-    from sgprep.baselines.table import methods_table
-
-    header, rows, notes = methods_table(report)
-    table = Table(title=f"{title}, test split: R@1/R@3/R@5 in % among N scenes, ms per query, MB per scene")
-    for col in header:
-        table.add_column(col, no_wrap=True)
-    for row in rows:
-        table.add_row(*row)
-    # as wide as it needs (a console never prints wider than itself): a cell is never cut, a wide
-    # table runs past a narrow terminal
-    width = Measurement.get(console, console.options.update_width(10_000), table).maximum
-    Console(stderr=True, markup=False, highlight=False, width=max(console.width, width)).print(table)
+    empty = []
+    for size in SIZES:
+        header, rows, notes = methods_table(report, (size,))
+        if all(cell == "—" for row in rows[:-1] for cell in row[1:3]):
+            empty.append(size.removeprefix("N"))  # no method has a row at this N (too few scenes)
+            continue
+        table = Table(title=f"{title}, test split, N = {header[1].split()[0]}: R@1/R@3/R@5 in %")
+        for col in header:
+            table.add_column(col, no_wrap=True)
+        for row in rows:
+            table.add_row(*row)
+        _print_table(table)
+    if empty:
+        _print_note(f"no rows at N = {', '.join(empty)}: the test split has fewer scenes")
     for note in notes:
-        say(note, "note:", "yellow")
+        _print_note(f"note: {note}")
 
 
 def _keep_methods(out: Path, dataset: str, result: dict) -> None:
@@ -197,13 +298,12 @@ def _keep_methods(out: Path, dataset: str, result: dict) -> None:
 
 
 def _write_report(result: dict, report: Path | None) -> None:
-    """The JSON report at ``--report``, when given."""
-    import json
-
+    """The JSON report at ``--report``, when given, its floats rounded (:data:`sgprep.train.benchmark.DECIMALS`)."""
     from sgprep.store.shards import write_text_atomic
+    from sgprep.train.benchmark import report_json
 
     if report:
-        write_text_atomic(report, json.dumps(result, indent=1) + "\n")
+        write_text_atomic(report, report_json(result))
         console.print(f"report {report}")
 
 

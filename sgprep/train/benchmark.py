@@ -89,9 +89,40 @@ def evaluate_embeddings(out: str | Path, dataset: str, patches: Patches, nodes: 
               "scenarios": list(protocol.scenarios), "protocol": {"seed": options.seed, "temporal": options.temporal,
                                                                   "map_images": options.map_images},
               "coverage": coverage, "warnings": warnings, "unlabelled": result["unlabelled"],
-              "storage_mb_per_scene": float(np.mean([e.nbytes for e in embeddings.values()]) / 1e6),
+              "storage_mb_per_scene": storage_mb(index, embeddings),
               "retrieval_ms_per_query": result["ms_per_query"], "retrieval_threads": result["threads"]}
     return report | ({"static_omitted": omitted} if omitted else {})
+
+
+def storage_mb(index: ShardIndex, embeddings: dict[str, np.ndarray]) -> float:
+    """MB of node embeddings per scene, as the table's split stores them: the mean over the
+    :data:`HEADLINE` split's scans (the scenes the table ranks), whatever other scans the nodes
+    hold (train-minimal embeds the train split's too); over every scan given when none is of it."""
+    scans = [s for s in index.split_scans(HEADLINE) if s in embeddings] or list(embeddings)
+    return float(np.mean([embeddings[s].nbytes for s in scans]) / 1e6) if scans else 0.0
+
+
+#: Decimals of the floats in a JSON report (recalls, chance levels, MB, ms, losses): 1e-6 is far
+#: below any difference a table shows, and 0.19999999999999996 reads as 0.2
+DECIMALS = 6
+
+
+def rounded(report):
+    """``report`` with every float rounded to :data:`DECIMALS` decimals, for writing as JSON."""
+    if isinstance(report, float):
+        return round(report, DECIMALS)
+    if isinstance(report, dict):
+        return {k: rounded(v) for k, v in report.items()}
+    if isinstance(report, (list, tuple)):
+        return [rounded(v) for v in report]
+    return report
+
+
+def report_json(report: dict, sort_keys: bool = False) -> str:
+    """The JSON text of a report (:func:`rounded`), as every command writes it."""
+    import json
+
+    return json.dumps(rounded(report), indent=1, sort_keys=sort_keys) + "\n"
 
 
 def protocol_of(index: ShardIndex, options: Options) -> tuple[Protocol, str | None]:

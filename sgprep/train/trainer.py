@@ -13,23 +13,57 @@ each image's N candidate graphs (:mod:`.loss`).
 from __future__ import annotations
 
 import itertools
-import json
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import torch
 
 from sgprep.store.shards import refuse_link, replacing, write_text_atomic
+from sgprep.train.benchmark import Options, protocol_of, report_json
 from sgprep.train.data import FrameDataset
 from sgprep.train.index import ShardIndex, load_graphs
 from sgprep.train.evaluate import embed, evaluate, held_out_features
+from sgprep.train.inputs import queries_of
+from sgprep.train.retrieval import retrieval
 from sgprep.train.loss import batch_loss
 from sgprep.train.model import build_models
 from sgprep.train.settings import MODALITIES, TrainSettings
 
 
-def train(out: Path, dataset: str, s: TrainSettings, report_path: Path | None = None) -> dict:
+#: The held-out score shown per epoch: R@1 of the val split (test stays unseen until the end) in
+#: its first scenario, among 10 scenes (all of them when fewer)
+EPOCH_SCORE = ("val", "N10")
+
+
+@dataclass
+class Trained:
+    """A finished run: its report (:func:`train`'s), the encoders, and their embeddings of the
+    held-out frames and of every scene graph (:func:`sgprep.train.evaluate.embed`)."""
+
+    report: dict
+    patch_enc: torch.nn.Module
+    node_enc: torch.nn.Module
+    patches: dict
+    nodes: dict
+
+
+def train(out: Path, dataset: str, s: TrainSettings, report_path: Path | None = None,
+          on_epoch: Callable[[int, float, float | None], None] | None = None) -> dict:
     """Train on the ``train`` split, evaluate room retrieval on the rest; returns the report (and
-    writes it, with a checkpoint beside it, to ``report_path``).
+    writes it, with a checkpoint beside it, to ``report_path``: docs/data.md § report.pt).
+    ``on_epoch(epoch, loss, held-out R@1 or None)`` is called after each epoch (:data:`EPOCH_SCORE`)."""
+    for path in (report_path, report_path.with_suffix(".pt")) if report_path else ():
+        refuse_link(path)  # before the training, not after it
+    run = fit(out, dataset, s, on_epoch)
+    if report_path is not None:
+        save(run, report_path)
+    return run.report
+
+
+def fit(out: Path, dataset: str, s: TrainSettings,
+        on_epoch: Callable[[int, float, float | None], None] | None = None) -> Trained:
+    """The training run of :func:`train`, nothing written.
 
     torch runs on one thread here, whatever the machine: a multi-threaded sum adds in an order that
     depends on the thread count, and the trained model with it (issue 23: one seed gave R@1 0.600 on 2
@@ -38,17 +72,22 @@ def train(out: Path, dataset: str, s: TrainSettings, report_path: Path | None = 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        return _train(out, dataset, s, report_path)
+        return _fit(Path(out), dataset, s, on_epoch or (lambda *_: None))
     finally:
         torch.set_num_threads(threads)
 
 
-def _train(out: Path, dataset: str, s: TrainSettings, report_path: Path | None) -> dict:
-    for path in (report_path, report_path.with_suffix(".pt")) if report_path else ():
-        refuse_link(path)  # before the training, not after it
+def save(run: Trained, report_path: Path) -> None:
+    """The report as JSON at ``report_path`` and the checkpoint beside it (``.pt``), both atomically."""
+    write_text_atomic(report_path, report_json(run.report))
+    with replacing(report_path.with_suffix(".pt")) as fh:
+        torch.save({"patch": run.patch_enc.state_dict(), "node": run.node_enc.state_dict(),
+                    "settings": run.report["settings"]}, fh)
+
+
+def _fit(out: Path, dataset: str, s: TrainSettings, on_epoch) -> Trained:
     torch.manual_seed(s.seed)
     torch.use_deterministic_algorithms(True)
-    out = Path(out)
     index = ShardIndex(out, dataset)
     train_set = FrameDataset(out, dataset, "train", out / dataset / s.patch_table, s.candidates, s.seed, shuffle=True)
     views = out / dataset / s.view_table if "I" in s.modalities else None
@@ -60,7 +99,8 @@ def _train(out: Path, dataset: str, s: TrainSettings, report_path: Path | None) 
     tensors = {k: {m: torch.from_numpy(g[m]) for m in mods} for k, g in graphs.items()}
     features = held_out_features(out, dataset, index, s)
     untrained = embed(features, graphs, patch_enc, node_enc)  # the model at 0 epochs: a reference row
-    history = []
+    score = EpochScore(index, features, graphs, s)
+    history, held_out = [], []
     for epoch in range(s.epochs):
         train_set.set_epoch(epoch)
         total, items = 0.0, iter(train_set)
@@ -73,13 +113,37 @@ def _train(out: Path, dataset: str, s: TrainSettings, report_path: Path | None) 
             opt.step()
             total += float(loss.detach())
         history.append(round(total, 6))
+        held_out.append(score(patch_enc, node_enc))
+        on_epoch(epoch, history[-1], held_out[-1])
     trained = embed(features, graphs, patch_enc, node_enc)
-    report = {"settings": s.__dict__, "loss": history, **evaluate(out, dataset, features, graphs, trained, untrained, s)}
-    if report_path is not None:
-        write_text_atomic(report_path, json.dumps(report, indent=1) + "\n")
-        with replacing(report_path.with_suffix(".pt")) as fh:
-            torch.save({"patch": patch_enc.state_dict(), "node": node_enc.state_dict(), "settings": s.__dict__}, fh)
-    return report
+    report = {"settings": s.__dict__, "loss": history, "epoch_R@1": held_out,
+              "epoch_R@1_of": score.what, **evaluate(out, dataset, features, graphs, trained, untrained, s)}
+    return Trained(report, patch_enc, node_enc, *trained)
+
+
+class EpochScore:
+    """Held-out R@1 of the encoders as they are, on :data:`EPOCH_SCORE` (None when that split has no
+    query with a scene of another room to tell it from): the same protocol as the final report,
+    on fewer rows. No gradient, no random draw: the training is the same with it as without."""
+
+    def __init__(self, index: ShardIndex, features: dict, graphs: dict, s: TrainSettings):
+        split, self.size = EPOCH_SCORE
+        scans = set(index.split_scans(split))
+        self.features = {k: f for k, f in features.items() if k[0] in scans}
+        self.graphs = {k: g for k, g in graphs.items() if k in scans}
+        self.index, self.protocol = index, protocol_of(index, Options(s.seed, map_images="I" in s.modalities))[0]
+        self.what = f"{split} {self.protocol.scenarios[0]} {self.size}, else among all"
+
+    def __call__(self, patch_enc, node_enc) -> float | None:
+        if not self.features or not self.graphs:
+            return None
+        patches, nodes = embed(self.features, self.graphs, patch_enc, node_enc)
+        width = next(iter(nodes.values()))[1].shape[1]
+        queries = queries_of(self.index, patches, width, "train-minimal", splits=(EPOCH_SCORE[0],))[0]
+        rows = retrieval(queries, {k: e for k, (_, e) in nodes.items()}, self.protocol)["splits"]
+        rows = rows.get(EPOCH_SCORE[0], {}).get(self.protocol.scenarios[0], {})
+        row = rows.get(self.size) or rows.get("all")
+        return None if row is None else round(row["R@1"], 6)
 
 
 def _batch_loss(items: list[dict], graphs: dict, tensors: dict, patch_enc, node_enc, s: TrainSettings):
