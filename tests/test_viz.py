@@ -236,6 +236,27 @@ def test_changes_draw_rigid_moves_as_arrows_and_a_legend(shards):
     assert plans.changes_picture(out, "3rscan", scan.reference()) is None
 
 
+def test_changes_draw_a_removed_object_too_small_for_a_node(shards, tmp_path):
+    """Graphs rebuilt with min_points one above the smallest removed object's vertex count: it has no
+    node, and is still drawn in the removed red on the reference's panel (control: it has no node)."""
+    out, data, scan = shards
+    rows = pq.read_table(out / "3rscan" / "correspondences" / f"part-{scan.scan_id}.parquet").to_pylist()
+    ref = scan.reference()
+    vertices = {r["reference_object_id"]: int((ref.mesh().instance == r["reference_object_id"]).sum())
+                for r in rows if r["change"] == "removed"}
+    assert vertices, "the generated rescan removes an object"
+    small = min(vertices, key=vertices.get)
+    copy = Path(shutil.copytree(out, tmp_path / "out"))
+    cfg = load_config("3rscan", root=str(data.root), out=str(copy),
+                      **{"graphs.min_points": vertices[small] + 1})
+    build_graphs(cfg, force=True)
+    assert small not in plans.plan_nodes(copy, "3rscan", ref, None)  # the control: no node to draw
+    image = plans.changes_picture(copy, "3rscan", scan)
+    plan = image[-30 - 640:-30]
+    removed = (plan[:, :plan.shape[1] // 2] == CHANGE_COLORS["removed"]).all(-1)
+    assert removed.sum() > 50  # a filled node disc (radius 6) at least
+
+
 def viz(*args):
     return CliRunner().invoke(app, ["viz", *map(str, args)])
 

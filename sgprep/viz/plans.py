@@ -113,13 +113,34 @@ def draw_panel(out: Path, dataset: str, scan: Scan, nodes: dict, change: dict | 
     return img, layout
 
 
+def unnoded(scan: Scan, ids, frame: np.ndarray | None) -> dict[int, dict]:
+    """:func:`plan_nodes`' entries for objects ``ids`` that have no node (under ``graphs.min_points``
+    vertices): each at the centroid of its mesh vertices in ``frame``; ids without a vertex are left out."""
+    ids = sorted(set(map(int, ids)))
+    if not ids:
+        return {}
+    mesh, objects = scan.mesh(), scan.objects()
+    found = {}
+    for oid in ids:
+        points = mesh.points[mesh.instance == oid]
+        if len(points):
+            xyz = points.mean(0)[None]
+            found[oid] = {"xy": (transform_points(frame, xyz) if frame is not None else xyz)[0, :2],
+                          "label": objects[oid].label if oid in objects else "object"}
+    return found
+
+
 def floor_plan(out: Path, dataset: str, panels: list[tuple[Scan, np.ndarray | None, dict | None, str]],
-               size: int = 640, arrows: list[tuple[np.ndarray, np.ndarray]] = ()) -> np.ndarray:
+               size: int = 640, arrows: list[tuple[np.ndarray, np.ndarray]] = (),
+               extra: tuple[dict, ...] = ()) -> np.ndarray:
     """Top-down plans side by side: per panel (scan, its transform into the common frame or None,
     object id → change class to colour by or None to colour by instance, panel title), nodes with
     class names, edges with predicates; ``arrows`` (from, to) xy in the common frame go on the last
-    panel. One scale for all panels, +y up."""
+    panel; ``extra``, per panel, objects without a node to draw too (:func:`unnoded`). One scale for
+    all panels, +y up."""
     placed = [plan_nodes(out, dataset, scan, frame) for scan, frame, _, _ in panels]
+    for nodes, more in zip(placed, extra):
+        nodes.update({k: v for k, v in more.items() if k not in nodes})
     pix = plan_scale(placed, size)
     images = [draw_panel(out, dataset, scan, nodes, change, pix, size)[0]
               for (scan, _, change, _), nodes in zip(panels, placed)]
@@ -167,10 +188,15 @@ def changes_picture(out: Path, dataset: str, scan: Scan) -> np.ndarray | None:
     there = {r["reference_object_id"]: r["change"] for r in rows if r["in_reference"] and r["reference_object_id"]}
     now = plan_nodes(out, dataset, scan, scan.to_reference)
     before = plan_nodes(out, dataset, ref, None)
+    # a changed object too small for a node (a removed cup) is drawn all the same, at its mesh centroid
+    extra = (unnoded(ref, [o for o, c in there.items() if c != "unchanged" and o not in before], None),
+             unnoded(scan, [o for o, c in here.items() if c != "unchanged" and o not in now], scan.to_reference))
+    before, now = {**extra[0], **before}, {**extra[1], **now}
     arrows = [(before[r["reference_object_id"]]["xy"], now[r["object_id"]]["xy"]) for r in rows
               if r["change"] == "rigid" and r["object_id"] in now and r["reference_object_id"] in before]
     plan = floor_plan(out, dataset, [(ref, None, there, f"reference {ref.scan_id}"),
-                                     (scan, scan.to_reference, here, f"rescan {scan.scan_id}")], arrows=arrows)
+                                     (scan, scan.to_reference, here, f"rescan {scan.scan_id}")], arrows=arrows,
+                      extra=extra)
     return text.titled(np.concatenate([plan, change_legend(plan.shape[1])], 0),
                        f"{caption(scan)}: changes against its reference, in the reference's frame")
 
