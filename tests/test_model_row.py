@@ -117,6 +117,23 @@ def test_a_rerun_keeps_the_trained_model_and_other_settings_retrain(sequence, tm
     assert len(json.loads((out / "3rscan" / "train" / "report.json").read_text())["loss"]) == 1
 
 
+def test_the_report_shows_training_features_and_the_methods_table(sequence):
+    pytest.importorskip("matplotlib")
+    from sgprep.viz.report import write_report
+
+    out, _, _, report = sequence
+    index = write_report(out).read_text()
+    page = (out / "report" / "3rscan" / "training.html").read_text()
+    assert (out / "report" / "3rscan" / "training.png").stat().st_size > 1000 and "training.png" in page
+    manifest = json.loads((out / "manifest.json").read_text())["datasets"]["3rscan"]
+    assert manifest["train"]["checkpoint"]["sha256"] in page and "modalities" in page and "PIASR" in page
+    meta = json.loads(pq.read_schema(next((out / "3rscan" / "patch_tokens").glob("*.parquet"))).metadata[b"sgprep"])
+    assert meta["weights_sha256"] in index and "vits14" in index and "value" in index  # the features summary
+    assert "3rscan/training.html" in index and MODEL in index  # the link, and the methods table's model row
+    assert "class='warn'" in index or "never visible" not in index  # warnings amber, not the failures' red
+    assert "<span class='bad'>objects never visible" not in index
+
+
 def test_help_says_what_happens_without_root():
     result = CliRunner().invoke(app, ["train-minimal", "--help"], env={"COLUMNS": "200"})
     assert "synthetic 12-room set" in result.output and "sample_data" not in result.output

@@ -344,6 +344,17 @@ def test_the_report_reports_progress_and_pages_read_as_sentences(shards, report)
     assert len(re.findall(r"<a href='(frame|object|graph|changes|pose-qa)[^']*'>", page)) >= 5  # full ones on click
 
 
+def test_warnings_are_amber_and_failures_red(shards, report):
+    """A healthy scan's warnings ("objects never visible") get their own colour, not the failures' red."""
+    index = report[0].read_text()
+    warned = re.findall(r"<span class='(\w+)'>(?:frames skipped|objects never visible)", index)
+    assert warned and set(warned) == {"warn"}, warned
+    assert ".warn{" in index and ".bad{" in index
+    from sgprep.viz.report import _failed_row
+
+    assert "<span class='bad'>failed: boom" in _failed_row("3rscan", "train", "s", {"error": "boom"})  # the control
+
+
 def test_the_report_opens_in_a_real_browser(shards, report, tmp_path):
     browser = _chromium()
     if browser is None:

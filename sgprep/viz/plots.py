@@ -82,3 +82,18 @@ def pose_qa_picture(out: Path, dataset: str, scan, resolution, tolerance: float,
     return text.titled(stack([depth_picture(scan, worst["frame_idx"], resolution, tolerance), plot]),
                        f"{caption(scan)}, pose QA: worst frame {worst['frame_idx']} (agreement "
                        f"{worst['depth_agreement']:.2f}) above every frame's agreement")
+
+
+def training_plot(report: dict) -> np.ndarray:
+    """``train-minimal``'s run (its report): the loss per epoch, and the held-out R@1 per epoch
+    (``epoch_R@1``, :data:`sgprep.train.trainer.EPOCH_SCORE`) with its chance level where known."""
+    plt, fig, axes = _figure(1, 2, (11, 3.6))
+    epochs = np.arange(1, len(report["loss"]) + 1)
+    axes[0, 0].plot(epochs, report["loss"], "o-", color="#3070b0", markersize=3)
+    axes[0, 0].set(title="training loss (summed over the epoch's batches)", xlabel="epoch", ylabel="loss")
+    scores = [np.nan if r is None else r for r in report.get("epoch_R@1", [])]
+    if scores:
+        axes[0, 1].plot(epochs[:len(scores)], scores, "o-", color="#c05020", markersize=3)
+    axes[0, 1].set(title=f"held-out R@1 ({report.get('epoch_R@1_of', 'val')})", xlabel="epoch", ylabel="R@1",
+                   ylim=(0, 1))
+    return _pixels(plt, fig)

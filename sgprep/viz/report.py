@@ -2,10 +2,14 @@
 server, no CDN, a few lines of inline JS):
 
 * ``index.html`` — one table row per scan of every dataset: split, room, reference or rescan, frames
-  projected and skipped, objects, failures and warnings (red), pose-QA outliers and a thumbnail;
+  projected and skipped, objects, failures (red) and warnings (amber), pose-QA outliers and a thumbnail;
   click a header to sort, type in the box (or open ``index.html#q=TEXT``) to filter rows. Below it,
   per dataset whose ``OUT/<dataset>/evaluation/methods.json`` exists (the last ``sgprep baseline`` or
-  ``sgprep evaluate --with-baselines``, docs/baselines.md), the paper's Table 1 of its methods.
+  ``sgprep evaluate --with-baselines``, docs/baselines.md), the paper's Table 1 of its methods;
+  what ``sgprep features`` computed (backbone, block, facet, dtype, frames and objects, the weights'
+  sha256) and, after ``sgprep train-minimal``, a link to
+* ``<dataset>/training.html`` — loss and held-out R@1 per epoch as a plot, the settings, the
+  checkpoint and the test rows.
 * ``<dataset>/<scan>/index.html`` — a page per projected scan: navigation (index, previous, next,
   its reference and rescans), its manifest report in sentences, a strip of frames with their patch
   labels, the most-seen non-structural objects, and its pictures as thumbnails that open the full
@@ -23,6 +27,7 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+import pyarrow.parquet as pq
 
 from sgprep.baselines.run import REPORT
 from sgprep.baselines.table import methods_table
@@ -33,7 +38,7 @@ from sgprep.store.shards import write_text_atomic
 from sgprep.viz import text
 from sgprep.viz.pictures import fit_height, frame_picture, object_sheet, patch_tint, save_picture, seen_objects
 from sgprep.viz.plans import changes_picture, graph_picture
-from sgprep.viz.plots import pose_qa_picture, stats_plot
+from sgprep.viz.plots import pose_qa_picture, stats_plot, training_plot
 
 STRIP = 8  # frames in a scan page's strip
 SHEETS = 3  # object sheets on a scan page
@@ -41,6 +46,7 @@ THUMB_H = 200  # pixels, a picture's thumbnail
 STYLE = ("body{font:14px system-ui,sans-serif;margin:24px;color:#222}img{border:1px solid #ccc}"
          "td,th{padding:3px 10px;text-align:left;vertical-align:middle}th{cursor:pointer;background:#eee}"
          "tr:nth-child(even){background:#f7f7f7}.bad{background:#c00;color:#fff;padding:2px 6px}"
+         ".warn{background:#f0b400;color:#000;padding:2px 6px}"
          "nav{margin-bottom:12px}nav a{margin-right:14px}figure{display:inline-block;margin:6px}"
          "figcaption{font-size:12px;color:#555;max-width:420px}.strip img{margin-right:4px}")
 CHECK = ("<script>window.addEventListener('load',()=>{const i=[...document.images];const b=i.filter(x=>!x.complete"
@@ -69,9 +75,11 @@ def _e(value) -> str:
     return html.escape(str(value), quote=True)
 
 
-def _cell(value, sort=None, bad: bool = False) -> str:
+def _cell(value, sort=None, bad: bool = False, warn: bool = False) -> str:
+    """A table cell; ``bad`` (a failure) in red, ``warn`` (a warning on a healthy scan) in amber."""
     key = "" if sort is None else f" data-v='{_e(sort)}'"
-    return f"<td{key}>" + (f"<span class='bad'>{_e(value)}</span>" if bad and value else _e(value)) + "</td>"
+    kind = "bad" if bad else "warn" if warn else ""
+    return f"<td{key}>" + (f"<span class='{kind}'>{_e(value)}</span>" if kind and value else _e(value)) + "</td>"
 
 
 def write_report(out: str | Path, threshold: float = 0.5,
@@ -117,7 +125,8 @@ def write_report(out: str | Path, threshold: float = 0.5,
             if on_progress:
                 on_progress(done, total)
     index = folder / "index.html"
-    body = _index_body(out, rows, stats, _methods(out, list(sections), on_note))
+    models = "".join(_training(out, folder, d, s) + _features_summary(out, d, s) for d, s in sections.items())
+    body = _index_body(out, rows, stats, models + _methods(out, list(sections), on_note))
     write_text_atomic(index, _page("sgprep report", body))
     return index
 
@@ -153,6 +162,54 @@ def _methods(out: Path, datasets: list[str], on_note: Callable[[str], None] | No
                      f"(docs/baselines.md).</p><table class='methods'><thead><tr>{head}</tr></thead><tbody>{body}"
                      "</tbody></table>" + "".join(f"<p>{_e(n)}</p>" for n in notes))
     return "".join(parts)
+
+
+def _training(out: Path, folder: Path, dataset: str, section: dict) -> str:
+    """The training page ``report/<dataset>/training.html`` of the last ``train-minimal`` (the
+    manifest's ``train`` stage): loss and held-out R@1 per epoch as a plot, the settings, the
+    checkpoint, the test rows; returns its link for the index (nothing before a training)."""
+    train = section.get("train", {})
+    path = Path(train.get("report", {}).get("path", out / dataset / "train" / "report.json"))
+    if not path.is_file():
+        return ""
+    report = json.loads(path.read_text())
+    save_picture(training_plot(report), folder / dataset / "training.png")
+    settings = "".join(f"<tr><td>{_e(k)}</td><td>{_e(v)}</td></tr>" for k, v in report["settings"].items())
+    ckpt = train.get("checkpoint", {"path": str(path.with_suffix(".pt")), "sha256": "not recorded"})
+    rows = [(sc, n, r) for sc, by_n in report["retrieval"].get(report["headline"], {}).items() for n, r in by_n.items()]
+    results = "".join(f"<tr><td>{_e(sc)}</td><td>{_e(n)}</td><td>{r['queries']}</td>" + "".join(
+        f"<td>{r[f'R@{k}']:.3f}</td><td>{r[f'chance_R@{k}']:.3f}</td>" for k in (1, 3, 5)) + "</tr>" for sc, n, r in rows)
+    body = (f"<p>The last <code>sgprep train-minimal</code> into {_e(out.resolve())}: report {_e(path)}.</p>"
+            f"<img src='training.png' alt='loss and held-out R@1 per epoch'><h2>settings</h2><table>{settings}</table>"
+            f"<h2>checkpoint</h2><p>{_e(ckpt['path'])} (sha256 {_e(ckpt['sha256'])}; docs/data.md, report.pt)</p>"
+            f"<h2>test split</h2><table><tr><th>scenario</th><th>N</th><th>queries</th><th>R@1</th><th>chance</th>"
+            f"<th>R@3</th><th>chance</th><th>R@5</th><th>chance</th></tr>{results}</table>")
+    write_text_atomic(folder / dataset / "training.html",
+                      _page(f"{dataset}: training", body, "<nav><a href='../index.html'>all scans</a></nav>"))
+    return (f"<h2>{_e(dataset)}: training</h2><p><a href='{dataset}/training.html'>the training page</a>: "
+            f"{len(report['loss'])} epochs, modalities {_e(report['settings']['modalities'])}, final loss "
+            f"{report['loss'][-1] if report['loss'] else '—'}.</p>")
+
+
+def _features_summary(out: Path, dataset: str, section: dict) -> str:
+    """What ``sgprep features`` wrote (the manifest's ``dinov2`` stage): backbone, block, facet,
+    dtype, frames and objects covered, the weights' sha256 (from a shard's metadata)."""
+    stage = section.get("dinov2")
+    if not stage or not stage.get("scans"):
+        return ""
+    f, totals = stage["config"]["features"], stage.get("totals", {})
+    done = [(s, e) for s, e in sorted(stage["scans"].items()) if e["shards"]]
+    meta = {}
+    if done:
+        shard = out / done[0][1]["shards"]["patch_tokens"]["path"]
+        meta = json.loads((pq.read_schema(shard).metadata or {}).get(b"sgprep", b"{}"))
+    facts = [("backbone", stage.get("backbone", f.get("backbone"))), ("block", stage.get("block", f.get("block"))),
+             ("facet", f.get("facet")), ("dtype", f.get("dtype")), ("scans", f"{len(done)} of {len(stage['scans'])}"),
+             ("frames with patch tokens", totals.get("frames", 0)),
+             ("objects with embeddings", totals.get("objects", 0)), ("weights", stage.get("weights")),
+             ("weights sha256", meta.get("weights_sha256", "not recorded"))]
+    rows = "".join(f"<tr><td>{_e(k)}</td><td>{_e(v)}</td></tr>" for k, v in facts)
+    return f"<h2>{_e(dataset)}: features (<code>sgprep features</code>, docs/features.md)</h2><table>{rows}</table>"
 
 
 def _failed_row(dataset: str, split: str, scan_id: str, report: dict) -> str:
@@ -192,8 +249,8 @@ def _scan_page(out: Path, folder: Path, dataset: str, scan, entry: dict, cfg: di
     warnings = ([f"frames skipped: {skipped}"] if skipped else []) + ([f"objects never visible: {never}"] if never else [])
     link = f"{dataset}/{scan.scan_id}/index.html"
     cells = [_cell(dataset), _cell(split), _cell(scan.room_id), f"<td><a href='{link}'>{_e(scan.scan_id)}</a></td>",
-             _cell(role), _cell(report.get("projected", 0)), _cell(skipped, bad=skipped > 0),
-             _cell(len(scan.objects())), _cell("; ".join(warnings), bad=True), _cell(len(low), bad=bool(low)),
+             _cell(role), _cell(report.get("projected", 0)), _cell(skipped, warn=skipped > 0),
+             _cell(len(scan.objects())), _cell("; ".join(warnings), warn=True), _cell(len(low), warn=bool(low)),
              f"<td><a href='{link}'><img src='{dataset}/{scan.scan_id}/strip-0.jpg' height='48' alt='frame'></a></td>"]
     return f"<tr>{''.join(cells)}</tr>"
 
