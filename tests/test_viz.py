@@ -236,6 +236,27 @@ def test_changes_draw_rigid_moves_as_arrows_and_a_legend(shards):
     assert plans.changes_picture(out, "3rscan", scan.reference()) is None
 
 
+def test_changes_draw_a_removed_object_too_small_for_a_node(shards, tmp_path):
+    """Graphs rebuilt with min_points one above the smallest removed object's vertex count: it has no
+    node, and is still drawn in the removed red on the reference's panel (control: it has no node)."""
+    out, data, scan = shards
+    rows = pq.read_table(out / "3rscan" / "correspondences" / f"part-{scan.scan_id}.parquet").to_pylist()
+    ref = scan.reference()
+    vertices = {r["reference_object_id"]: int((ref.mesh().instance == r["reference_object_id"]).sum())
+                for r in rows if r["change"] == "removed"}
+    assert vertices, "the generated rescan removes an object"
+    small = min(vertices, key=vertices.get)
+    copy = Path(shutil.copytree(out, tmp_path / "out"))
+    cfg = load_config("3rscan", root=str(data.root), out=str(copy),
+                      **{"graphs.min_points": vertices[small] + 1})
+    build_graphs(cfg, force=True)
+    assert small not in plans.plan_nodes(copy, "3rscan", ref, None)  # the control: no node to draw
+    image = plans.changes_picture(copy, "3rscan", scan)
+    plan = image[-30 - 640:-30]
+    removed = (plan[:, :plan.shape[1] // 2] == CHANGE_COLORS["removed"]).all(-1)
+    assert removed.sum() > 50  # a filled node disc (radius 6) at least
+
+
 def viz(*args):
     return CliRunner().invoke(app, ["viz", *map(str, args)])
 
@@ -321,6 +342,17 @@ def test_the_report_reports_progress_and_pages_read_as_sentences(shards, report)
     assert images and all(i.startswith(("thumb-", "strip-")) for i in images)  # light: thumbnails only
     assert all((index.parent / "3rscan" / scan.scan_id / i).stat().st_size < 60_000 for i in images)
     assert len(re.findall(r"<a href='(frame|object|graph|changes|pose-qa)[^']*'>", page)) >= 5  # full ones on click
+
+
+def test_warnings_are_amber_and_failures_red(shards, report):
+    """A healthy scan's warnings ("objects never visible") get their own colour, not the failures' red."""
+    index = report[0].read_text()
+    warned = re.findall(r"<span class='(\w+)'>(?:frames skipped|objects never visible)", index)
+    assert warned and set(warned) == {"warn"}, warned
+    assert ".warn{" in index and ".bad{" in index
+    from sgprep.viz.report import _failed_row
+
+    assert "<span class='bad'>failed: boom" in _failed_row("3rscan", "train", "s", {"error": "boom"})  # the control
 
 
 def test_the_report_opens_in_a_real_browser(shards, report, tmp_path):
