@@ -30,7 +30,7 @@ from sgprep.datasets import open_dataset  # noqa: E402
 from sgprep.graphs.build import run as build_graphs  # noqa: E402
 from sgprep.graphs.relations import STRUCTURE  # noqa: E402
 from sgprep.products.project import run as project  # noqa: E402
-from sgprep.viz import pictures, plans, plots, text  # noqa: E402
+from sgprep.viz import pictures, plans, text  # noqa: E402
 from sgprep.viz.colors import CHANGE_COLORS, PALETTE, object_color  # noqa: E402
 from sgprep.viz.report import _page, write_report  # noqa: E402
 

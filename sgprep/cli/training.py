@@ -9,7 +9,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from sgprep.cli.common import (ConfigOpt, DatasetOpt, ForceOpt, OutOpt, RootOpt, SetOpt, run_config,
+from sgprep.cli.common import (ConfigOpt, DatasetOpt, ForceOpt, OutOpt, SetOpt, run_config,
                                data_errors, progress_bar, run_with_progress, app, console, results, say)
 from sgprep.config import DATASETS, from_flags, load_config, parse_sets
 from sgprep.errors import DataError, install_hint
