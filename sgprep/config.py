@@ -16,8 +16,8 @@ from pydantic import BaseModel, ConfigDict, Field, NonNegativeInt, PositiveInt, 
 
 from sgprep.errors import DataError
 
-Dataset = Literal["3rscan", "scannet"]
-DATASETS: tuple[str, ...] = ("3rscan", "scannet")
+Dataset = Literal["3rscan", "scannet", "scannetpp"]
+DATASETS: tuple[str, ...] = ("3rscan", "scannet", "scannetpp")
 
 
 class _Strict(BaseModel):

@@ -57,7 +57,8 @@ class MissingFileError(DataError):
 
 #: optional packages → the extra of pyproject.toml that installs them
 EXTRAS = {"torch": "train", "dask": "dask", "distributed": "dask", "ray": "ray", "matplotlib": "viz",
-          "trimesh": "viz", "transformers": "features", "safetensors": "features", "faiss": "baselines"}
+          "trimesh": "viz", "transformers": "features", "safetensors": "features", "faiss": "baselines",
+          "av": "scannetpp", "lz4": "scannetpp"}
 
 
 def missing_extra(err: BaseException) -> DataError | None:

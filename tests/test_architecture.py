@@ -22,7 +22,7 @@ LAYERS = ("errors", "config", "io", "geometry", "datasets", "sample", "store", "
 #: The synthetic input generator is a tool of the CLI and the tests, never a dependency of a stage.
 ONLY_FOR_CLI = {"sample"}
 #: Dataset-specific modules: only the dataset layer (and the sample writers of those layouts) import them.
-READER_MODULES = ("sgprep.datasets.rscan", "sgprep.datasets.scannet")
+READER_MODULES = ("sgprep.datasets.rscan", "sgprep.datasets.scannet", "sgprep.datasets.scannetpp")
 MAY_KNOW_DATASETS = ("datasets", "config", "sample")
 MAX_FUNCTION_LINES = 60
 DATASET_NAMES = set(DATASETS)

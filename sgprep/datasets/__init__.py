@@ -11,10 +11,11 @@ from sgprep.config import Config
 from sgprep.datasets.base import Dataset, Scan
 from sgprep.datasets.rscan import RScan
 from sgprep.datasets.scannet import ScanNet
+from sgprep.datasets.scannetpp import ScanNetPP
 from sgprep.errors import DataError
 
 #: Dataset name → reader class.
-READERS: dict[str, type] = {cls.name: cls for cls in (RScan, ScanNet)}
+READERS: dict[str, type] = {cls.name: cls for cls in (RScan, ScanNet, ScanNetPP)}
 
 
 def lookup(table: dict, name: str):
@@ -25,7 +26,7 @@ def lookup(table: dict, name: str):
 
 
 def reader(name: str) -> type:
-    """The reader class of dataset ``name`` (``3rscan`` or ``scannet``): its layout facts
+    """The reader class of dataset ``name`` (``3rscan``, ``scannet`` or ``scannetpp``): its layout facts
     (``sideways``, ``has_reference``) without opening a root."""
     return lookup(READERS, name)
 
@@ -61,4 +62,4 @@ def select_scans(cfg: Config) -> tuple[dict[str, list[str]], list[str]]:
     return splits, [s for s in every if s in wanted]
 
 
-__all__ = ["READERS", "Dataset", "RScan", "Scan", "ScanNet", "lookup", "open_dataset", "reader", "select_scans"]
+__all__ = ["READERS", "Dataset", "RScan", "Scan", "ScanNet", "ScanNetPP", "lookup", "open_dataset", "reader", "select_scans"]

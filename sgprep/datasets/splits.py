@@ -3,7 +3,8 @@
 Schemes:
 
 * ``official`` — 3RScan: ``3RScan.json`` ``type`` (train / validation / test); ScanNet:
-  ``scannetv2_{train,val,test}.txt`` at the root.
+  ``scannetv2_{train,val,test}.txt`` at the root; ScanNet++: ``splits/nvs_sem_{train,val}.txt``
+  and ``splits/sem_test.txt``.
 * ``resplit`` (default) — SceneGraphLoc's evaluation split: training stays official; the official
   validation rooms are divided into val and test in the paper's proportions (3RScan: 17 val / 30
   test rooms of 47; ScanNet: 100 val / 212 test scans of 312, by room). The paper's own lists are
@@ -23,7 +24,7 @@ from pathlib import Path
 from sgprep.errors import DataError
 
 SPLITS = ("train", "val", "test")
-RESPLIT_VAL_SHARE = {"3rscan": 17 / 47, "scannet": 100 / 312}
+RESPLIT_VAL_SHARE = {"3rscan": 17 / 47, "scannet": 100 / 312, "scannetpp": 1 / 2}
 
 
 def _ordered(rooms: list[str]) -> list[str]:
@@ -75,6 +76,24 @@ def scannet_splits(dataset, scheme: str = "resplit") -> dict[str, list[str]]:
     for s in official["val"]:
         val_rooms.setdefault(s[:9], []).append(s)
     val, test = _cut(val_rooms, RESPLIT_VAL_SHARE["scannet"], by_scans=True)
+    return {"train": official["train"], "val": val, "test": test}
+
+
+def scannetpp_splits(dataset, scheme: str = "resplit") -> dict[str, list[str]]:
+    """Splits of a :class:`~sgprep.datasets.scannetpp.ScanNetPP`: ``official`` is ``splits/nvs_sem_train``,
+    ``nvs_sem_val`` and ``sem_test`` (whose scenes carry no labels); scenes in none of them go to train.
+    ``resplit`` keeps train and halves the official val scenes into val and test (the paper has no
+    ScanNet++ split, so no proportion to copy)."""
+    every = dataset.scan_ids()
+    if scheme not in ("official", "resplit"):
+        return _from_folder(Path(scheme), {s: [s] for s in every})
+    lists = {name: set(dataset.split(name) or []) for name in ("nvs_sem_val", "sem_test")}
+    official = {"train": sorted(s for s in every if not (s in lists["nvs_sem_val"] or s in lists["sem_test"])),
+                "val": sorted(s for s in every if s in lists["nvs_sem_val"]),
+                "test": sorted(s for s in every if s in lists["sem_test"])}
+    if scheme == "official":
+        return official
+    val, test = _cut({s: [s] for s in official["val"]}, RESPLIT_VAL_SHARE["scannetpp"], by_scans=True)
     return {"train": official["train"], "val": val, "test": test}
 
 

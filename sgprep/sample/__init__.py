@@ -1,4 +1,4 @@
-"""Synthetic 3RScan(+3DSSG) and ScanNet datasets in the exact on-disk layouts, rendered from their meshes.
+"""Synthetic 3RScan(+3DSSG), ScanNet and ScanNet++ datasets in the exact on-disk layouts, rendered from their meshes.
 
 Real scans cannot be redistributed, so sgprep tests everything on data it generates itself:
 rooms of box-built furniture with plausible labels, attributes and relationships, rescans with
@@ -14,6 +14,7 @@ from sgprep.config import SampleConfig
 from sgprep.datasets import lookup
 from sgprep.sample.rscan import write_rscan
 from sgprep.sample.scannet import write_scannet
+from sgprep.sample.scannetpp import write_scannetpp
 
 #: Dataset name → writer of a sample from its ``sample`` config section.
 WRITERS: dict[str, Callable] = {
@@ -22,6 +23,8 @@ WRITERS: dict[str, Callable] = {
     "scannet": lambda out, c, on_frame: write_scannet(out, c.rooms, c.rescans, c.frames, c.seed, c.detail,
                                                       c.invalid_pose, c.export, on_frame=on_frame,
                                                       validation=c.validation),
+    "scannetpp": lambda out, c, on_frame: write_scannetpp(out, c.rooms, c.frames, c.seed, c.detail, on_frame=on_frame,
+                                                          validation=c.validation, rescans=c.rescans),
 }
 
 
@@ -30,4 +33,4 @@ def write_sample(dataset: str, out: str | Path, cfg: SampleConfig, on_frame: Cal
     return lookup(WRITERS, dataset)(out, cfg, on_frame)
 
 
-__all__ = ["WRITERS", "write_rscan", "write_sample", "write_scannet"]
+__all__ = ["WRITERS", "write_rscan", "write_sample", "write_scannet", "write_scannetpp"]
