@@ -1,6 +1,6 @@
 """``sgprep check``: validate a dataset before any long job, reporting every problem with its file.
 
-One checker per dataset (:mod:`.rscan`, :mod:`.scannet`); :func:`check_dataset` picks it by name.
+One checker per dataset (:mod:`.rscan`, :mod:`.scannet`, :mod:`.scannetpp`); :func:`check_dataset` picks it by name.
 The CLI exits non-zero unless the report is clean.
 """
 
@@ -13,8 +13,9 @@ from sgprep.datasets import lookup
 from sgprep.datasets.check.report import Finding, Report
 from sgprep.datasets.check.rscan import check_rscan
 from sgprep.datasets.check.scannet import check_scannet
+from sgprep.datasets.check.scannetpp import check_scannetpp
 
-CHECKERS = {"3rscan": check_rscan, "scannet": check_scannet}
+CHECKERS = {"3rscan": check_rscan, "scannet": check_scannet, "scannetpp": check_scannetpp}
 
 
 def check_dataset(name: str, root: str | Path, on_scan: Callable[[str], None] | None = None, quick: bool = False,
@@ -24,4 +25,4 @@ def check_dataset(name: str, root: str | Path, on_scan: Callable[[str], None] | 
     return lookup(CHECKERS, name)(root, on_scan, quick, on_frame)
 
 
-__all__ = ["CHECKERS", "Finding", "Report", "check_dataset", "check_rscan", "check_scannet"]
+__all__ = ["CHECKERS", "Finding", "Report", "check_dataset", "check_rscan", "check_scannet", "check_scannetpp"]

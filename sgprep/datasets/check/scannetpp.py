@@ -1,0 +1,85 @@
+"""``sgprep check`` for ScanNet++: class lists and benchmark map, every scene's files, the iPhone
+stream (colour, both ``depth.bin`` encodings, JSON and COLMAP poses, joined by name) and the
+annotation invariants."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable
+
+from sgprep.datasets.check.report import Collector, Report, check_frames
+from sgprep.datasets.scannetpp import (ANNOTATION_FILE, MESH_FILE, POSES_FILE, SEGMENTS_FILE, ScanNetPP,
+                                       ScanNetPPScan)
+from sgprep.errors import DataError
+
+_REDOWNLOAD = "re-download the scene with the ScanNet++ download script"
+
+
+def check_scannetpp(root: str | Path, on_scan: Callable[[str], None] | None = None, quick: bool = False,
+                    on_frame: Callable[[], None] | None = None) -> Report:
+    """Check a ScanNet++ root: metadata, every scene's files and frames (``quick``: the first and last
+    of each scene) and its annotation."""
+    report = Report("scannetpp", str(root))
+    c = Collector(report)
+    try:
+        ds = ScanNetPP(root)
+    except DataError as err:
+        c.add("missing-file", err.path, err.problem, err.fix)
+        return report
+    c.run("labels", ds.validate)
+    if report.findings:  # no scene can be labelled without the class lists
+        return report
+    for entry in ds.ignored():
+        c.add("misnamed", entry, "is not a scene folder (10 hex digits): no stage reads it", "rename or remove it")
+    for scan_id in ds.scan_ids():
+        report.scans += 1
+        scan = c.run("scan-folder", lambda: ds.scan(scan_id))
+        if scan is not None:
+            _check_scene(scan, c, quick, on_frame)
+        if on_scan:
+            on_scan(scan_id)
+    if not report.scans:
+        c.add("missing-file", ds.root / "data", "holds no scene folders", "download the scenes")
+    return report
+
+
+def _check_scene(scan: ScanNetPPScan, c: Collector, quick: bool, on_frame) -> None:
+    required = [scan.scans / MESH_FILE, scan.scans / SEGMENTS_FILE, scan.scans / ANNOTATION_FILE,
+                scan.iphone / POSES_FILE, scan.iphone / "depth.bin"]
+    for path in required:
+        if not path.is_file():
+            c.add("missing-file", path, "is missing", _REDOWNLOAD)
+    if not (scan.iphone / "rgb").is_dir() and not (scan.iphone / "rgb.mkv").is_file():
+        c.add("missing-file", scan.iphone / "rgb.mkv", "is missing and no frames are extracted into rgb/",
+              "download rgb.mkv, or extract its frames with the toolbox")
+    elif (scan.iphone / POSES_FILE).is_file():
+        c.run("frames", lambda: _check_stream(scan, c, quick, on_frame))
+    if all(p.is_file() for p in required[:3]):
+        c.run("mesh", lambda: _check_annotation(scan, c))
+
+
+def _check_stream(scan: ScanNetPPScan, c: Collector, quick: bool, on_frame) -> None:
+    stray = scan.stray_images()
+    if stray:
+        c.warn("frame-count", scan.iphone / "colmap" / "images.txt", f"registers {len(stray)} image(s) that "
+               f"{POSES_FILE} does not list (e.g. {stray[0]}): not frames of this capture, no stage reads them",
+               "use colmap/ and the JSON of the same download")
+    if not scan.frame_indices():
+        c.add("frames", scan.iphone / POSES_FILE, "lists no frame that the pose source holds", _REDOWNLOAD)
+        return
+    c.report.frames += check_frames(scan, c, quick, on_frame)
+
+
+def _check_annotation(scan: ScanNetPPScan, c: Collector) -> None:
+    path = scan.scans / ANNOTATION_FILE
+    for g in scan.seg_groups():
+        if g.get("id", g["objectId"]) != g["objectId"]:
+            c.add("annotation", path, f"segGroup id {g['id']} has objectId {g['objectId']}", "they must agree")
+    objects = c.run("annotation", scan.objects)
+    if c.run("labels", scan.mesh) is None or objects is None:
+        return
+    boxes = c.run("annotation", scan.object_boxes)
+    if boxes is not None and set(objects) - set(boxes):
+        lacking = sorted(set(objects) - set(boxes))
+        c.warn("annotation", path, f"segGroup(s) {lacking[:8]} have no obb: graphs fit their boxes from the points",
+               "nothing to do (the toolbox's semantics_2d.py would fail on them)")
