@@ -264,3 +264,85 @@ def list_rescan_twice(root: Path) -> None:
     shutil.copytree(root / ids[0], root / twin)
     edit_json(root / "objects.json", lambda d: d["scans"].append({**d["scans"][0], "scan": twin}))
     edit_json(root / "3RScan.json", lambda d: d.append({**d[0], "reference": twin, "type": "validation"}))
+
+
+# -- ScanNet++ ---------------------------------------------------------------------------------
+def spp_scene(root: Path, extracted: bool) -> Path:
+    """The sample's scene with extracted frames and a DEFLATE depth.bin (``extracted``), or the one with
+    rgb.mkv and LZ4 depth records."""
+    return next(p for p in sorted((root / "data").iterdir()) if (p / "iphone" / "rgb").is_dir() == extracted)
+
+
+def cut_depth_bin(path: Path, frame: int) -> None:
+    """Truncate a depth.bin halfway into frame ``frame``: the frames before it stay whole."""
+    import zlib
+
+    from sgprep.io.iphone import DEPTH_HEIGHT, DEPTH_WIDTH, DepthBin
+
+    data, depth = path.read_bytes(), DepthBin(path)
+    if depth.encoding == 2:
+        offset, size = depth.records[frame]
+        path.write_bytes(data[: offset + size // 2])
+        return
+    target, lo, hi = int((frame + 0.5) * 4 * DEPTH_WIDTH * DEPTH_HEIGHT), 0, len(data)
+    while lo < hi:  # the shortest prefix that inflates past half of the frame
+        mid = (lo + hi) // 2
+        if len(zlib.decompressobj(wbits=-15).decompress(data[:mid])) >= target:
+            hi = mid
+        else:
+            lo = mid + 1
+    path.write_bytes(data[:lo])
+
+
+def reencode_depth_bin(path: Path) -> None:
+    """Rewrite a depth.bin holding the same frames in its other encoding."""
+    from sgprep.io.iphone import DepthBin, write_depth_bin
+
+    depth = DepthBin(path)
+    frames = [depth.frame(i) for i in range(depth.count())]
+    write_depth_bin(path, frames, 3 - depth.encoding)
+
+
+def spp_json_poses(scene: Path, frame: int | None = None, scale: float = 1.0) -> None:
+    """Drop the scene's colmap/ (the JSON becomes the pose source), and scale frame ``frame``'s
+    ``aligned_pose`` rotation by ``scale`` (1.0: still rigid)."""
+    shutil.rmtree(scene / "iphone" / "colmap")
+    if frame is not None:
+        def edit(d):
+            pose = np.array(d[f"frame_{frame:06d}"]["aligned_pose"])
+            pose[:3, :3] *= scale
+            d[f"frame_{frame:06d}"]["aligned_pose"] = pose.tolist()
+        edit_json(scene / "iphone" / "pose_intrinsic_imu.json", edit)
+
+
+def spp_group_segment(scene: Path, beyond: int) -> None:
+    """Add segment ``V + beyond`` (V = the mesh's vertex count) to the first segGroup."""
+    from sgprep.io.ply import read_header
+
+    vertices = read_header(scene / "scans" / "mesh_aligned_0.05.ply")[1]
+    edit_json(scene / "scans" / "segments_anno.json", lambda d: d["segGroups"][0]["segments"].append(vertices + beyond))
+
+
+def extract_video(scene: Path) -> None:
+    """Replace rgb.mkv by its frames extracted into rgb/frame_%06d.jpg, as the toolbox's ffmpeg call does."""
+    from sgprep.io.images import encode_jpeg
+    from sgprep.io.iphone import Video
+
+    video = Video(scene / "iphone" / "rgb.mkv")
+    (scene / "iphone" / "rgb").mkdir()
+    for i in range(video.count()):
+        (scene / "iphone" / "rgb" / f"frame_{i:06d}.jpg").write_bytes(encode_jpeg(video.frame(i)))
+    video.close()
+    (scene / "iphone" / "rgb.mkv").unlink()
+
+
+def colmap_image(scene: Path, frame: int) -> None:
+    """Register frame ``frame`` in colmap/images.txt, posed as the JSON's ``aligned_pose`` says."""
+    from sgprep.io.colmap import matrix_quaternion
+
+    listing = json.loads((scene / "iphone" / "pose_intrinsic_imu.json").read_text())
+    entry = listing.get(f"frame_{frame:06d}", next(iter(listing.values())))
+    w2c = np.linalg.inv(np.array(entry["aligned_pose"]))
+    values = " ".join(f"{v:.9f}" for v in (*matrix_quaternion(w2c[:3, :3]), *w2c[:3, 3]))
+    with open(scene / "iphone" / "colmap" / "images.txt", "a") as fh:
+        fh.write(f"900 {values} 1 frame_{frame:06d}.jpg\n\n")

@@ -16,6 +16,7 @@ file unreadable; an id out of range; a matrix holding NaN …), applied across b
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import shutil
@@ -33,10 +34,11 @@ from forkserver import ForkServer
 from sgprep.datasets.frames import (INVALID_POSE, MISSING_COLOUR, MISSING_POSE, NO_DEPTH_QA, UNREADABLE_COLOUR,
                                     UNREADABLE_POSE)
 from sgprep.datasets.scannet import EXPORT_DIRS
-from sgprep.sample import write_rscan, write_scannet
+from sgprep.sample import write_rscan, write_scannet, write_scannetpp
 
 SAMPLES = {"3rscan": dict(rooms=1, rescans=1, frames=6, seed=3, detail=2.0),
-           "scannet": dict(rooms=1, rescans=1, frames=6, seed=3, detail=2.0)}
+           "scannet": dict(rooms=1, rescans=1, frames=6, seed=3, detail=2.0),
+           "scannetpp": dict(rooms=2, frames=4, seed=3, detail=2.0)}
 
 
 @dataclass
@@ -400,7 +402,35 @@ def _file_cases(dataset: str, files: dict) -> list[Case]:
     return cases
 
 
-CASES = (RSCAN + SCANNET + _file_cases("3rscan", RSCAN_FILES) + _file_cases("scannet", SCANNET_FILES) + OUT
+# ScanNet++ (2 scenes, 3 COLMAP frames each, all projected): one kind of fault per case, each with a
+# control that makes the same kind of edit to the same file and must stay clean
+SPP = ("--set", "project.frame_step=1")
+SCANNETPP = [
+    Case("spp-depth-bin-truncated-deflate", "scannetpp", lambda r: F.cut_depth_bin(
+        F.spp_scene(r, True) / "iphone" / "depth.bin", 2), skipped={NO_DEPTH_QA: 2}, names="depth.bin", args=SPP),
+    Case("spp-depth-bin-truncated-lz4", "scannetpp", lambda r: F.cut_depth_bin(
+        F.spp_scene(r, False) / "iphone" / "depth.bin", 2), skipped={NO_DEPTH_QA: 2}, names="depth.bin", args=SPP),
+    Case("spp-depth-bin-reencoded-control", "scannetpp", lambda r: F.reencode_depth_bin(
+        F.spp_scene(r, True) / "iphone" / "depth.bin"), check=0, args=SPP),
+    Case("spp-pose-not-rigid", "scannetpp", lambda r: F.spp_json_poses(F.spp_scene(r, True), 2, 1.5), check=0,
+         skipped={INVALID_POSE: 1}, names="pose_intrinsic_imu.json", args=SPP),
+    Case("spp-pose-rigid-control", "scannetpp", lambda r: F.spp_json_poses(F.spp_scene(r, True), 2, 1.0), check=0,
+         args=SPP),
+    Case("spp-seggroup-vertex-beyond-mesh", "scannetpp", lambda r: F.spp_group_segment(F.spp_scene(r, True), 5),
+         project=1, graphs=1, failed=1, names="segments_anno.json", args=SPP),
+    Case("spp-seggroup-last-vertex-control", "scannetpp", lambda r: F.spp_group_segment(F.spp_scene(r, True), -1),
+         check=0, graphs=0, args=SPP),
+    Case("spp-video-missing", "scannetpp", lambda r: F.missing(F.spp_scene(r, False) / "iphone" / "rgb.mkv"),
+         project=1, graphs=0, failed=1, names="rgb.mkv", args=SPP),
+    Case("spp-video-extracted-control", "scannetpp", lambda r: F.extract_video(F.spp_scene(r, False)), check=0,
+         args=SPP),
+    Case("spp-colmap-image-not-in-json", "scannetpp", lambda r: F.colmap_image(F.spp_scene(r, True), 99), check=0,
+         names="images.txt", args=SPP),
+    Case("spp-colmap-image-in-json-control", "scannetpp", lambda r: F.colmap_image(F.spp_scene(r, True), 1), check=0,
+         args=SPP),
+]
+
+CASES = (RSCAN + SCANNET + SCANNETPP + _file_cases("3rscan", RSCAN_FILES) + _file_cases("scannet", SCANNET_FILES) + OUT
          + _shard_cases(("patches", "nodes")))
 
 
@@ -415,6 +445,8 @@ def samples(tmp_path_factory) -> Path:
         n for n in names if Path(folder).parent.name == "scans" and n in EXPORT_DIRS])
     for sens in (base / "scannet-export").rglob("*.sens"):
         sens.unlink()
+    if all(importlib.util.find_spec(m) for m in ("av", "lz4")):  # the `scannetpp` extra
+        write_scannetpp(base / "scannetpp", **SAMPLES["scannetpp"])
     return base
 
 
@@ -449,6 +481,8 @@ def _no_traceback(result: subprocess.CompletedProcess) -> None:
 
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
 def test_bad_input(case: Case, samples: Path, tmp_path: Path):
+    if not (samples / case.dataset).is_dir():
+        pytest.skip(f"the {case.dataset} sample needs the `scannetpp` extra (PyAV, lz4)")
     work = tmp_path / "a" / "b" / "c" / "d"  # deep: an id climbing out of --root or --out stays under tmp_path
     root = Path(shutil.copytree(samples / (case.dataset + ("-export" if case.layout else "")), work / "root"))
     case.corrupt(root)
