@@ -12,12 +12,12 @@ workers_warn_s: 60        # dask: say so after this long without any worker
 workers_fail_s: 600       # dask: end the run after this long without any worker
 verify_inputs: false   # resume by content hashes of the inputs, not sizes and mtimes (slower)
 sample:
-  rooms: 3
+  rooms: 6
   rescans: 0              # the release has no rescans: must be 0
-  frames: 20              # frames the JSON lists (the video holds one more); frame_step 10 keeps 0 and 10
+  frames: 11              # frames the JSON lists (the video holds one more); frame_step 10 keeps 0 and 10
   seed: 0
   detail: 2.5
-  validation: 2           # the last 2 scenes in nvs_sem_val: resplit makes one val, one test
+  validation: 4           # the last 4 scenes in nvs_sem_val: resplit makes 2 val, 2 test (a row needs 2 scenes)
   invalid_pose: false     # ScanNet only
   export: false           # ScanNet only
 project:

@@ -117,6 +117,8 @@ def _retrieval_table(report: dict, title: str) -> None:
     console.print(table)
     if "static_omitted" in report:
         console.print(f"no static rows: {report['static_omitted']}", highlight=False)
+    if "temporal_omitted" in report:
+        console.print(f"no temporal rows: {report['temporal_omitted']}", highlight=False)
     times = ", ".join(f"{name} {ms:.2f} ms" for name, ms in report["retrieval_ms_per_query"].items())
     console.print(f"{report['storage_mb_per_scene']:.4f} MB per scene; retrieval per query ({times}, BLAS on "
                   f"{report['retrieval_threads']} thread); {report['unlabelled']} frames without a labelled patch "

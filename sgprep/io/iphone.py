@@ -36,7 +36,7 @@ _PIXELS = DEPTH_WIDTH * DEPTH_HEIGHT
 _RECORD = struct.Struct("<I")
 _MAX_RECORD = 4 * _PIXELS + (1 << 16)  # a deflated float32 frame never grows past this
 _REDOWNLOAD = "re-download the scene's iphone/ folder"
-_KEEP = 8  # recently decoded frames kept, so that a few threads asking slightly out of order never restart
+KEEP = 8  # recently decoded frames kept, so that a few threads asking slightly out of order never restart
 
 
 def absent(path: Path, problem: str, fix: str = _REDOWNLOAD) -> MissingFileError:
@@ -85,7 +85,7 @@ class DepthBin:
     def __init__(self, path: str | Path):
         self.path = Path(path)
         self._lock = threading.Lock()
-        self._cache: OrderedDict[int, np.ndarray] = OrderedDict()
+        self.cache: OrderedDict[int, np.ndarray] = OrderedDict()
         self._stream = None  # encoding 1: (decompressor, next frame index, unconsumed bytes, file)
         try:
             with open(self.path, "rb") as fh:
@@ -132,15 +132,15 @@ class DepthBin:
         """(192, 256) uint16 depth of frame ``index`` in millimetres (0 = none); DataError when the file
         ends before it or its record does not decode."""
         with self._lock:
-            if index in self._cache:
-                return self._cache[index]
+            if index in self.cache:
+                return self.cache[index]
             image = self._record(index) if self.records is not None else self._streamed(index)
             return image
 
     def _keep(self, index: int, image: np.ndarray) -> None:
-        self._cache[index] = image
-        while len(self._cache) > _KEEP:
-            self._cache.popitem(last=False)
+        self.cache[index] = image
+        while len(self.cache) > KEEP:
+            self.cache.popitem(last=False)
 
     def _record(self, index: int) -> np.ndarray:
         if index >= len(self.records):
@@ -178,7 +178,7 @@ class DepthBin:
             raw, state[2] = state[2][:need], state[2][need:]
             self._keep(state[1], _to_mm(raw))
             state[1] += 1
-        return self._cache[index]
+        return self.cache[index]
 
     def _short(self, index: int, state) -> np.ndarray:
         ended = state[0].eof and not state[2]
@@ -225,7 +225,7 @@ class Video:
     def __init__(self, path: str | Path):
         self.path = Path(path)
         self._lock = threading.Lock()
-        self._cache: OrderedDict[int, np.ndarray] = OrderedDict()
+        self.cache: OrderedDict[int, np.ndarray] = OrderedDict()
         self._decoder = None  # (container, frame iterator, next index)
         self._count = None
         self._size = None
@@ -267,8 +267,8 @@ class Video:
         import av
 
         with self._lock:
-            if index in self._cache:
-                return self._cache[index]
+            if index in self.cache:
+                return self.cache[index]
             if self._decoder is None or self._decoder[2] > index:
                 self.close()
                 container = self._open()
@@ -277,9 +277,9 @@ class Video:
             try:
                 while state[2] <= index:
                     image = next(state[1]).to_ndarray(format="rgb24")
-                    self._cache[state[2]] = image
-                    while len(self._cache) > _KEEP:
-                        self._cache.popitem(last=False)
+                    self.cache[state[2]] = image
+                    while len(self.cache) > KEEP:
+                        self.cache.popitem(last=False)
                     state[2] += 1
             except StopIteration:
                 self.close()
@@ -287,7 +287,7 @@ class Video:
             except av.error.FFmpegError as err:
                 self.close()
                 raise DataError(self.path, f"frame {index} does not decode ({err})", _REDOWNLOAD) from None
-            return self._cache[index]
+            return self.cache[index]
 
     def close(self) -> None:
         if self._decoder is not None:

@@ -23,6 +23,8 @@ HEADLINE = "test"
 NO_STATIC = {"map_images": "the maps use images of the query scans (the I modality): a static target would hold "
                            "its own query frames, so, as in the paper, static rows are not reported",
              "no_references": "the dataset has no reference scans (ScanNet): as in the paper, temporal only"}
+#: why temporal rows are absent: every room has one scan (ScanNet++ has no rescans)
+NO_TEMPORAL = "no room has a second scan (ScanNet++ has no rescans): there are no temporal pairs"
 
 
 @dataclass(frozen=True)
@@ -61,7 +63,7 @@ def evaluate_embeddings(out: str | Path, dataset: str, patches: Patches, nodes: 
         ``retrieval.<split>.<static|temporal>.<N10|N50|all>`` (R@1/3/5, chance_R@k, queries,
         candidates_min/max), ``headline`` (the split of the paper's tables: test),
         ``reference.<semantic_oracle|tie_rule_control|baseline>`` in the same layout, ``scenarios``,
-        ``static_omitted`` (why, when), ``protocol``, ``coverage``, ``warnings``, ``unlabelled``,
+        ``static_omitted`` and ``temporal_omitted`` (why, when), ``protocol``, ``coverage``, ``warnings``, ``unlabelled``,
         ``storage_mb_per_scene``, ``retrieval_ms_per_query`` (per candidate count) and
         ``retrieval_threads``.
     """
@@ -91,15 +93,17 @@ def evaluate_embeddings(out: str | Path, dataset: str, patches: Patches, nodes: 
               "coverage": coverage, "warnings": warnings, "unlabelled": result["unlabelled"],
               "storage_mb_per_scene": float(np.mean([e.nbytes for e in embeddings.values()]) / 1e6),
               "retrieval_ms_per_query": result["ms_per_query"], "retrieval_threads": result["threads"]}
-    return report | ({"static_omitted": omitted} if omitted else {})
+    return report | ({"static_omitted": omitted} if omitted else {}) | \
+        ({} if "temporal" in protocol.scenarios else {"temporal_omitted": NO_TEMPORAL})
 
 
 def protocol_of(index: ShardIndex, options: Options) -> tuple[Protocol, str | None]:
     """The protocol on OUT's splits and rooms, and why static rows are left out (None: they are not)."""
     split_of = {s: split for split in ("train", *HELD_OUT) for s in index.splits[split]}
     references = frozenset(s for s in index.scans if index.room_of.get(s) == s)  # 3RScan: a room is its reference
-    omitted = None if index.has_reference and not options.map_images else \
-        NO_STATIC["no_references" if not index.has_reference else "map_images"]
-    scenarios = ("temporal",) if omitted else ("static", "temporal")
+    # a static target is a reference scan: none in ScanNet (rooms of rescans), every scene in ScanNet++ (one scan a room)
+    omitted = NO_STATIC["no_references"] if not references else NO_STATIC["map_images"] if options.map_images else None
+    rescanned = len(set(index.room_of.values())) < len(index.room_of)  # temporal pairs need a room's second scan
+    scenarios = (() if omitted else ("static",)) + (("temporal",) if rescanned else ())
     return Protocol(split_of, index.room_of, references, options.seed, temporal=options.temporal,
                     scenarios=scenarios), omitted
