@@ -65,7 +65,12 @@ def assert_regenerates(fresh: Path, bundled: Path, dataset: str) -> None:
             assert (depth != 0).mean() <= FRAME_TOLERANCE and np.abs(depth).max() <= 1, (scan_id, f.index)
 
 
-@pytest.mark.parametrize("dataset", DATASETS)
+#: the datasets sample_data/ bundles; ScanNet++'s sample (1920×1440 frames, tens of MB) is generated into
+#: the user cache on first use instead (tests/test_scannetpp.py)
+BUNDLED = tuple(d for d in DATASETS if d != "scannetpp")
+
+
+@pytest.mark.parametrize("dataset", BUNDLED)
 def test_bundled_sample_regenerates_identically(tmp_path, dataset):
     """``sgprep sample --dataset D --out sample_data/D`` (README) reproduces sample_data/D: byte for byte
     on one machine (above), and across CPUs up to Embree's last bits in the frames (:func:`assert_regenerates`)."""

@@ -174,10 +174,24 @@ def test_quaternions_round_trip():
         assert np.allclose(matrix_quaternion(quaternion_matrix(q)), q, atol=1e-9)
 
 
-def _cli(*args) -> str:
-    result = CliRunner().invoke(app, [str(a) for a in args])
+def _cli(*args, env: dict | None = None) -> str:
+    result = CliRunner().invoke(app, [str(a) for a in args], env=env)
     assert result.exit_code == 0, result.output
     return result.output
+
+
+def test_the_default_root_is_generated_into_the_user_cache(tmp_path, monkeypatch):
+    """Not bundled (its frames are tens of MB): a command without --root generates the sample of
+    configs/scannetpp.yaml once into the cache, here with fewer scenes and frames."""
+    monkeypatch.chdir(tmp_path)
+    small = ["--set", "sample.rooms=1", "--set", "sample.frames=1", "--set", "sample.validation=0"]
+    env = {"SGPREP_CACHE": str(tmp_path / "cache")}
+    first = _cli("check", "--dataset", "scannetpp", *small, env=env)
+    assert "generating the bundled sample" in first and "clean" in first
+    generated = [p for p in (tmp_path / "cache").rglob("segments_anno.json")]
+    assert len(generated) == 1
+    again = _cli("check", "--dataset", "scannetpp", *small, env=env)
+    assert "generating" not in again and "clean" in again
 
 
 def test_the_whole_journey(root, tmp_path):
