@@ -1,4 +1,4 @@
-"""Projection speed, measured side by side in one run on one generated scan (3RScan or ScanNet).
+"""Projection speed, measured side by side in one run on one generated scan (3RScan, ScanNet or ScanNet++).
 
 Prints raw engine throughput (zbuffer, embree), sgprep's end-to-end ``project`` throughput, and a
 re-implementation of SceneGraphLoc's original pipeline on the same scan (Open3D raycast per frame,
@@ -6,6 +6,7 @@ id maps written as JPEG images plus a pickle, per-patch ``np.unique`` loops, pic
 
     python benchmarks/project.py [--dataset 3rscan|scannet] [--frames 100] [--detail 17]   # ~175k triangles
     python benchmarks/project.py --frames 500 --detail 30 --skip-original   # ~500k triangles: memory
+    python benchmarks/project.py --compare --frames 20   # end-to-end Mpix/s of each dataset, side by side
 
 It also runs ``sgprep project`` once more in a subprocess and prints that process's peak RSS
 (target: ≤ 1.5 GB for 500k triangles and 500 frames; frames are streamed, so it must not grow
@@ -13,7 +14,8 @@ with the frame count).
 
 Needs open3d for the original pipeline (``pip install open3d``; on Debian also ``libusb-1.0-0``);
 without it that row is skipped. Mpix/s = projected pixels per second (frames × width × height at
-the resolution ``project`` labels at: 960×540 for 3RScan, 448×336 for ScanNet).
+the resolution ``project`` labels at: 960×540 for 3RScan, 448×336 for ScanNet and ScanNet++, whose
+1920×1440 iPhone frames are projected every frame here, not every ``frame_step``-th).
 """
 
 from __future__ import annotations
@@ -75,13 +77,51 @@ def original_pipeline(scan, frames, cam, grid: tuple[int, int], workdir: Path) -
     return time.perf_counter() - t0
 
 
+DATASETS = ("3rscan", "scannet", "scannetpp")
+
+
+def end_to_end(dataset: str, frames: int, detail: float, tmp: Path) -> tuple[int, str, float, float]:
+    """(triangles, resolution, Mpix, seconds) of ``sgprep project`` (warm, recomputing) on one generated scan."""
+    from sgprep.config import SampleConfig, load_config
+    from sgprep.datasets import open_dataset
+    from sgprep.products.project import run
+    from sgprep.sample import write_sample
+
+    cfg = load_config(dataset, root=str(tmp / dataset), out=str(tmp / f"out-{dataset}"), **{"project.frame_step": 1})
+    write_sample(dataset, tmp / dataset, SampleConfig(rooms=1, rescans=0, frames=frames, seed=11, detail=detail))
+    ds = open_dataset(dataset, tmp / dataset)
+    scan = ds.scan(ds.scan_ids()[0])
+    cam = scan.cameras()[0]
+    cam = cam if cfg.project.resolution is None else cam.scaled(*cfg.project.resolution)
+    mpix = len(scan.frame_indices()) * cam.width * cam.height / 1e6
+    run(cfg)  # warm-up: numba loads its cache once per process
+    t0 = time.perf_counter()
+    run(cfg, force=True)
+    return len(scan.mesh().faces), f"{cam.width}×{cam.height}", mpix, time.perf_counter() - t0
+
+
+def compare(frames: int, detail: float) -> None:
+    """Every dataset's end-to-end ``project`` throughput in one table."""
+    with tempfile.TemporaryDirectory() as tmp:
+        rows = []
+        for dataset in DATASETS:
+            print(f"generating and projecting a {dataset} scan ({frames} frames, detail {detail}) …", flush=True)
+            rows.append((dataset, *end_to_end(dataset, frames, detail, Path(tmp))))
+    print(f"\n{'dataset':<10} {'triangles':>10} {'labelled at':>12} {'Mpix':>7} {'s':>7} {'Mpix/s':>7}")
+    for dataset, faces, res, mpix, seconds in rows:
+        print(f"{dataset:<10} {faces:>10,} {res:>12} {mpix:7.1f} {seconds:7.2f} {mpix / seconds:7.1f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--dataset", choices=("3rscan", "scannet"), default="3rscan")
+    ap.add_argument("--dataset", choices=DATASETS, default="3rscan")
+    ap.add_argument("--compare", action="store_true", help="only end-to-end Mpix/s of every dataset, side by side")
     ap.add_argument("--frames", type=int, default=100)
     ap.add_argument("--detail", type=float, default=17.0)
     ap.add_argument("--skip-original", action="store_true", help="leave out the original pipeline's row")
     args = ap.parse_args()
+    if args.compare:
+        return compare(args.frames, args.detail)
 
     import numba
     from threadpoolctl import threadpool_limits
@@ -96,7 +136,7 @@ def main() -> None:
     cores = os.cpu_count() or 1
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        cfg = load_config(args.dataset, root=str(tmp / "data"), out=str(tmp / "out"))
+        cfg = load_config(args.dataset, root=str(tmp / "data"), out=str(tmp / "out"), **{"project.frame_step": 1})
         print(f"generating a {args.dataset} scan: {args.frames} frames, detail {args.detail} …", flush=True)
         write_sample(args.dataset, tmp / "data", SampleConfig(rooms=1, rescans=0, frames=args.frames, seed=11,
                                                               detail=args.detail))
