@@ -24,6 +24,7 @@ project:
   frame_step: 1
   patch_grid: [9, 16]       # rows, cols over the raw 960x540 image: 60x60 px patches
   patch_rule: sgprep
+  face_rule: majority      # or first: a triangle's first vertex, as SceneGraphLoc and the ScanNet++ toolbox
   patch_threshold: 0.2
   top_k: 10
   min_pixels: 1

@@ -26,6 +26,7 @@ project:
   frame_step: 10            # 60 fps: every 10th frame (6 per second) drops near-duplicates
   patch_grid: [24, 32]      # 60x60 px patches at the native 1920x1440, 14x14 at 448x336
   patch_rule: sgprep
+  face_rule: majority      # or first: a triangle's first vertex, as SceneGraphLoc and the ScanNet++ toolbox
   patch_threshold: 0.2
   top_k: 10
   min_pixels: 1

@@ -48,6 +48,9 @@ class ProjectConfig(_Strict):
     frame_step: int = Field(ge=1, description="project every n-th frame")
     patch_grid: tuple[PositiveInt, PositiveInt] = Field(description="(rows, cols) of the patch grid, in the stored orientation")
     patch_rule: Literal["sgprep", "vlsg"] = Field(description="patch label rule (docs/products.md)")
+    face_rule: Literal["majority", "first"] = Field(
+        "majority", description="a triangle's label: the majority of its vertices' ids, else its first vertex's "
+        "(sgprep), or always its first vertex's (SceneGraphLoc's and the ScanNet++ toolbox's)")
     patch_threshold: float = Field(ge=0, lt=1, description="winning share of the patch area needed (strict >)")
     top_k: int = Field(ge=1, description="frames kept per object, most visible pixels first")
     min_pixels: int = Field(ge=1, description="a frame counts as a view of an object from this many pixels")

@@ -237,3 +237,23 @@ def test_the_whole_journey(root, tmp_path):
     _cli("pack", out)
     _cli("report", out)
     assert (out / "report" / "index.html").is_file() or any(out.rglob("index.html"))
+
+
+def test_the_toolbox_face_rule_is_an_option(ds, monkeypatch):
+    from dataclasses import replace
+
+    from sgprep.config import load_config
+    from sgprep.products.frame import FrameProjector, face_labels
+
+    instance, faces = np.array([1, 2, 2]), np.array([[0, 1, 2]])
+    assert face_labels(instance, faces).tolist() == [2] and face_labels(instance, faces, "first").tolist() == [1]
+    scan = ds.scan(ds.scan_ids()[0])
+    mesh = scan.mesh()
+    # the sample's objects share no vertex; a real scan's boundary triangles straddle two: make some
+    seams = replace(mesh, instance=np.where(np.arange(len(mesh.instance)) % 7 == 0, 1, mesh.instance).astype(np.uint16))
+    monkeypatch.setattr(scan, "mesh", lambda: seams)
+    labelled = {}
+    for rule in ("majority", "first"):
+        projector = FrameProjector(scan, load_config("scannetpp", sets={"project.face_rule": rule}).project)
+        labelled[rule] = np.bincount(projector.ids[projector.labels], minlength=70)
+    assert not np.array_equal(labelled["majority"], labelled["first"])

@@ -22,13 +22,12 @@ from sgprep.products.patches import FrameStats, frame_stats
 MAX_ID = 65535  # ids are uint16 in the shards, as in the 3RScan PLY
 
 
-def face_labels(instance: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(F,) instance of each triangle: the majority of its three vertices, else its first vertex.
-
-    (SceneGraphLoc takes the first vertex always; the two differ only on triangles straddling objects.)
-    """
+def face_labels(instance: np.ndarray, faces: np.ndarray, rule: str = "majority") -> np.ndarray:
+    """(F,) instance of each triangle (``instance`` (V,), ``faces`` (F, 3)): the majority of its three
+    vertices, else its first vertex; with ``rule="first"`` its first vertex always, as SceneGraphLoc and
+    the ScanNet++ toolbox do (the two differ only on triangles straddling objects)."""
     a, b, c = instance[faces[:, 0]], instance[faces[:, 1]], instance[faces[:, 2]]
-    return np.where(b == c, b, a)
+    return a if rule == "first" else np.where(b == c, b, a)
 
 
 def colour_fault(frame: Frame, camera: Camera) -> str | None:
@@ -78,7 +77,8 @@ class FrameProjector:
             raise DataError(scan.folder, f"has instance ids above {MAX_ID}", "such ids do not fit the uint16 shards")
         # Triangles grouped by label (stable), so the visibility pass counts each object's pixels once.
         # Labels are compact: label k is instance id ids[k], and ids[0] = 0 (unannotated, or no surface).
-        ids, label = np.unique(np.append(0, face_labels(instance, mesh.faces)), return_inverse=True)
+        ids, label = np.unique(np.append(0, face_labels(instance, mesh.faces, p.face_rule)),
+                                return_inverse=True)
         self.ids, label = ids.astype(np.uint16), label[1:].astype(np.int32)
         order = np.argsort(label, kind="stable")
         self.points, self.faces, self.labels = mesh.points, np.ascontiguousarray(mesh.faces[order]), label[order]
