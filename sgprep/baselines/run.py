@@ -15,7 +15,7 @@ import numpy as np
 from sgprep.baselines.vlad import fit_vocabulary, vlad
 from sgprep.errors import DataError
 from sgprep.store.shards import write_json_atomic
-from sgprep.train.benchmark import HEADLINE, Options, protocol_of
+from sgprep.train.benchmark import HEADLINE, NO_TEMPORAL, Options, protocol_of
 from sgprep.train.candidates import stable_seed
 from sgprep.train.index import ShardIndex
 from sgprep.train.inputs import HELD_OUT, queries_of
@@ -209,7 +209,8 @@ def _report(result: dict, protocol, omitted: str | None, storage_mb: float, embe
               "unlabelled": result["unlabelled"], "storage_mb_per_scene": float(storage_mb),
               "retrieval_ms_per_query": result["ms_per_query"], "retrieval_threads": result["threads"],
               "embed_ms_per_query": embed_ms}
-    return report | ({"static_omitted": omitted} if omitted else {})
+    return report | ({"static_omitted": omitted} if omitted else {}) | \
+        ({} if "temporal" in protocol.scenarios else {"temporal_omitted": NO_TEMPORAL})
 
 
 def run(out: str | Path, dataset: str, methods: tuple[str, ...] = METHODS, s: BaselineSettings = BaselineSettings()
