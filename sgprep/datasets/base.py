@@ -108,6 +108,22 @@ class OrientedBox:
     lengths: np.ndarray
 
 
+def group_box(path: Path, group: dict, name) -> OrientedBox:
+    """The ``obb`` of segGroup ``group`` (named ``name`` in messages) of the annotation file ``path``:
+    ``centroid``, ``normalizedAxes`` (3×3, rows = the box axes) and ``axesLengths``; DataError when it
+    is malformed or holds NaN or inf."""
+    try:
+        obb = group["obb"]
+        box = OrientedBox(np.asarray(obb["centroid"], float).reshape(3),
+                          np.asarray(obb["normalizedAxes"], float).reshape(3, 3),
+                          np.asarray(obb["axesLengths"], float).reshape(3))
+    except (KeyError, TypeError, ValueError) as err:
+        raise DataError(path, f"segGroup {name!r} has a malformed obb ({err!r})", "re-download it") from None
+    if not all(np.isfinite(a).all() for a in (box.centroid, box.axes, box.lengths)):
+        raise DataError(path, f"segGroup {name!r} has an obb holding NaN or inf", "re-download it")
+    return box
+
+
 @dataclass(frozen=True)
 class Relationship:
     """One annotated relation: ``subject`` —predicate→ ``object`` (instance ids); the predicate id

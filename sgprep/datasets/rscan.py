@@ -21,7 +21,8 @@ from typing import Iterator
 
 import numpy as np
 
-from sgprep.datasets.base import ObjectChanges, OrientedBox, Relationship, RigidChange, checked_groups, safe_id
+from sgprep.datasets.base import (ObjectChanges, OrientedBox, Relationship, RigidChange, checked_groups, group_box,
+                                 safe_id)
 from sgprep.datasets.frames import Frame, read_pose
 from sgprep.datasets.splits import rscan_splits
 from sgprep.errors import DataError, MissingFileError
@@ -499,19 +500,8 @@ class RScanScan:
         path = self.path(SEMSEG_FILE)
         boxes = {}
         for group in self.seg_groups():
-            if "obb" not in group:
-                continue
-            try:
-                obb = group["obb"]
-                box = OrientedBox(np.asarray(obb["centroid"], float).reshape(3),
-                                  np.asarray(obb["normalizedAxes"], float).reshape(3, 3),
-                                  np.asarray(obb["axesLengths"], float).reshape(3))
-            except (KeyError, TypeError, ValueError) as err:
-                raise DataError(path, f"segGroup {group.get('id')!r} has a malformed obb ({err!r})", _REDOWNLOAD) \
-                    from None
-            if not all(np.isfinite(a).all() for a in (box.centroid, box.axes, box.lengths)):
-                raise DataError(path, f"segGroup {group.get('id')!r} has an obb holding NaN or inf", _REDOWNLOAD)
-            boxes[int(group["id"])] = box
+            if "obb" in group:
+                boxes[int(group["id"])] = group_box(path, group, group.get("id"))
         return boxes
 
     def objects(self) -> dict[int, ObjectRecord]:

@@ -32,7 +32,7 @@ from typing import Iterator
 
 import numpy as np
 
-from sgprep.datasets.base import PREDICATES, ObjectChanges, OrientedBox, checked_groups
+from sgprep.datasets.base import PREDICATES, ObjectChanges, OrientedBox, checked_groups, group_box
 from sgprep.datasets.frames import Frame, read_pose
 from sgprep.datasets.splits import scannetpp_splits
 from sgprep.errors import DataError, MissingFileError
@@ -290,18 +290,8 @@ class ScanNetPPScan:
         axes (the toolbox's ``R = normalizedAxes.reshape(3, 3).T`` holds them as columns)."""
         path, boxes = self.scans / ANNOTATION_FILE, {}
         for g in self.seg_groups():
-            if "obb" not in g:
-                continue
-            try:
-                obb = g["obb"]
-                box = OrientedBox(np.asarray(obb["centroid"], float).reshape(3),
-                                  np.asarray(obb["normalizedAxes"], float).reshape(3, 3),
-                                  np.asarray(obb["axesLengths"], float).reshape(3))
-            except (KeyError, TypeError, ValueError) as err:
-                raise DataError(path, f"segGroup {g['objectId']} has a malformed obb ({err!r})", _REDOWNLOAD) from None
-            if not all(np.isfinite(a).all() for a in (box.centroid, box.axes, box.lengths)):
-                raise DataError(path, f"segGroup {g['objectId']} has an obb holding NaN or inf", _REDOWNLOAD)
-            boxes[int(g["objectId"])] = box
+            if "obb" in g:
+                boxes[int(g["objectId"])] = group_box(path, g, g["objectId"])
         return boxes
 
     def masked_vertices(self, count: int) -> np.ndarray:
