@@ -57,7 +57,8 @@ class MissingFileError(DataError):
 
 #: optional packages → the extra of pyproject.toml that installs them
 EXTRAS = {"torch": "train", "dask": "dask", "distributed": "dask", "ray": "ray", "matplotlib": "viz",
-          "trimesh": "viz", "transformers": "features", "safetensors": "features", "faiss": "baselines"}
+          "trimesh": "viz", "transformers": "features", "safetensors": "features", "faiss": "baselines",
+          "av": "scannetpp", "lz4": "scannetpp"}
 #: PyTorch's own CPU-only install line (pytorch.org, "Start Locally"), given before an extra that
 #: pulls torch: a plain pip install takes the CUDA build and its packages, GBs a CPU machine never uses
 TORCH_CPU = "pip install torch --index-url https://download.pytorch.org/whl/cpu"

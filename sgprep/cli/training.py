@@ -194,6 +194,8 @@ def _retrieval_table(report: dict, title: str) -> None:
     _print_table(table)
     if "static_omitted" in report:
         _print_note(f"no static rows: {report['static_omitted']}")
+    if "temporal_omitted" in report:
+        _print_note(f"no temporal rows: {report['temporal_omitted']}")
     times = ", ".join(f"{name} {ms:.2f} ms" for name, ms in report["retrieval_ms_per_query"].items())
     _print_note(f"{report['storage_mb_per_scene']:.4f} MB per scene; retrieval per query ({times}, BLAS on "
                 f"{report['retrieval_threads']} thread); {report['unlabelled']} frames without a labelled patch "
