@@ -239,3 +239,33 @@ def test_weights_are_found_in_the_local_caches_only(tmp_path, monkeypatch):
     assert find_weights("vits14", None) == hub  # the torch-hub cache is looked in first
     with pytest.raises(DataError, match="dinov2_vitb14_pretrain.pth"):
         find_weights("vitb14", None)  # another backbone's file is not taken
+
+
+# -- float32 is pinned: every speed-up keeps today's numbers bit for bit -----------------------------
+#: sha256 of float32 outputs computed with the code before precision modes, uint8 transfers, bounded
+#: batches, deduplicated crops and the early stop existed (this machine's CPU torch; another CPU's
+#: BLAS may round otherwise, then recompute them at the commit that added this test)
+PINNED = {"value": "d4759450cecc3c8de904ac9c13ee89cb7406515ae0ce250228da5a43fc4720c5",
+          "token": "4add756d89765b52a81804dc9c84fa25ca1c9d430af206af4ef555e12b615f01",
+          "3rscan": "e85eb23e1b79257cf7fd518d2cef6874802429d35142980fc8a4dc873581d38b",
+          "scannet": "cabb1afbff60441b4ada6e4ca9b35fb28eeb5fd2887e749adb9fd5bf9c476070"}
+
+
+@pytest.mark.parametrize("facet", ["value", "token"])
+def test_float32_model_output_is_pinned(weights, facet):
+    x = np.random.default_rng(7).standard_normal((3, 3, 126, 224)).astype(np.float32)
+    out = Backbone(_spec(weights, facet=facet))(x)
+    assert hashlib.sha256(out.tobytes()).hexdigest() == PINNED[facet]
+    out[0, 0, 0] = np.nextafter(out[0, 0, 0], np.float32(2))  # control: one ulp is another hash
+    assert hashlib.sha256(out.tobytes()).hexdigest() != PINNED[facet]
+
+
+@pytest.mark.parametrize("dataset", ["3rscan", "scannet"])
+def test_float32_stage_output_is_pinned(projected, weights, tmp_path, dataset):
+    _run(projected[dataset], weights, tmp_path / "p", **{"features.dtype": "float32", "features.keep_levels": True})
+    h = hashlib.sha256()
+    for table, column in (("patch_tokens", "tokens"), ("object_embeddings", "embeddings"),
+                          ("object_embeddings", "levels")):
+        for path in sorted((tmp_path / "p" / dataset / table).glob("*.parquet")):
+            h.update(_values(path, column).tobytes())
+    assert h.hexdigest() == PINNED[dataset]
