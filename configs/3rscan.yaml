@@ -56,4 +56,4 @@ features:
   keep_levels: false
   dtype: float16
   device: auto
-  batch_size: 16
+  batch_size: null      # null: 16 on CPU, 64 on CUDA

@@ -91,9 +91,15 @@ class FeaturesConfig(_Strict):
     l2_norm: bool = Field(description="L2-normalise every token (before the level mean of objects)")
     crop_size: PositiveInt = Field(description="object crops are resized to crop_size × crop_size (bicubic)")
     keep_levels: bool = Field(description="object_embeddings also keep each crop level's CLS token")
-    dtype: Literal["float16", "float32"] = Field(description="storage type of the tokens (the model runs in float32)")
+    dtype: Literal["float16", "float32"] = Field(description="storage type of the tokens (whatever the precision)")
     device: Literal["auto", "cpu", "cuda"] = Field(description="auto: CUDA when available")
-    batch_size: PositiveInt = Field(description="images per forward pass")
+    batch_size: Optional[PositiveInt] = Field(description="images per forward pass; null: 16 on CPU, 64 on CUDA")
+    precision: Optional[Literal["auto", "float32", "tf32", "bfloat16", "float16"]] = Field(
+        None, description="compute precision: float32 (exact), tf32, bfloat16, float16, or auto (measured on the "
+        "weights and the first scan: the fastest mode whose worst token cosine vs float32 is at least min_cosine); "
+        "null: float32 on CPU, auto on CUDA")
+    min_cosine: float = Field(0.999, gt=0, le=1, description="auto precision: the worst token cosine vs float32 a "
+                              "faster mode must keep")
 
 
 class Config(_Strict):

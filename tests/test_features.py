@@ -20,7 +20,8 @@ from sgprep.config import load_config  # noqa: E402
 from sgprep.datasets import open_dataset  # noqa: E402
 from sgprep.errors import DataError  # noqa: E402
 from sgprep.features import extract  # noqa: E402
-from sgprep.features.backbone import Backbone, Spec, check_state, hf_config, to_transformers  # noqa: E402
+from sgprep.features.backbone import Backbone, Spec, hf_config  # noqa: E402
+from sgprep.features.checkpoint import check_state, to_transformers  # noqa: E402
 from sgprep.features.images import crop_inputs, frame_input, normalise, resize_bicubic, scale_box, \
     to_patch_order  # noqa: E402
 from sgprep.products import project  # noqa: E402
@@ -225,7 +226,7 @@ def test_scaled_boxes_cover_the_same_region():
 
 
 def test_weights_are_found_in_the_local_caches_only(tmp_path, monkeypatch):
-    from sgprep.features.backbone import find_weights
+    from sgprep.features.checkpoint import find_weights
 
     monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch"))
     monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "hf"))
@@ -269,3 +270,71 @@ def test_float32_stage_output_is_pinned(projected, weights, tmp_path, dataset):
         for path in sorted((tmp_path / "p" / dataset / table).glob("*.parquet")):
             h.update(_values(path, column).tobytes())
     assert h.hexdigest() == PINNED[dataset]
+
+
+# -- precision ------------------------------------------------------------------------------------
+def test_pixels_normalised_on_the_device_are_the_hosts_bit_for_bit(weights):
+    """Every uint8 value in every channel: the device's (x/255 − mean)/std is normalise()'s."""
+    cfg = load_config("3rscan").features
+    model = Backbone(_spec(weights))
+    pixels = np.stack(np.meshgrid(np.arange(256), np.arange(3), indexing="ij"), -1)[..., 0].astype(np.uint8)
+    pixels = np.repeat(pixels[:, :, None], 3, 2)  # (256, 3, 3): value v in every channel
+    with torch.inference_mode():
+        x = model._to_device(pixels[None]).permute(0, 3, 1, 2).float()
+        x = x / torch.tensor(255.0)
+        x = (x - torch.tensor(cfg.mean)[:, None, None]) / torch.tensor(cfg.std)[:, None, None]
+    host = normalise(pixels, cfg.mean, cfg.std)
+    assert np.array_equal(x[0].numpy(), host)
+    assert not np.array_equal(normalise(pixels, cfg.mean, (0.23, 0.224, 0.225)), host)  # control: another std
+
+
+@pytest.mark.parametrize("mode", ["bfloat16", "float16"])
+def test_half_precision_on_cpu_agrees_with_float32(weights, mode):
+    rng = np.random.default_rng(3)
+    pixels = rng.integers(0, 256, (4, 126, 224, 3), dtype=np.uint8)
+    cfg = load_config("3rscan").features
+    model = Backbone(_spec(weights))
+    ref = model.encode(pixels, cfg.mean, cfg.std).reshape(-1, 384)
+    model.precision = mode
+    low = model.encode(pixels, cfg.mean, cfg.std).reshape(-1, 384)
+    cos = (ref * low).sum(1)  # both L2-normalised
+    assert cos.mean() >= 0.9999 and not np.array_equal(ref, low)
+    assert np.array_equal((low @ ref.T).argmax(1), np.arange(len(ref)))  # each token's nearest is itself
+    shuffled = np.roll(low, 1, axis=0)  # control: tokens out of place are not their own nearest
+    assert not np.array_equal((shuffled @ ref.T).argmax(1), np.arange(len(ref)))
+
+
+def test_auto_chooses_the_fastest_mode_that_clears_the_threshold():
+    from sgprep.features.precision import Measured, choose
+
+    measured = [Measured("float32", 1.0, 1.0), Measured("tf32", 0.3, 0.9999),
+                Measured("bfloat16", 0.1, 0.79), Measured("float16", 0.2, 0.9995)]
+    assert choose(measured, 0.999)[0].mode == "float16"
+    assert choose(measured, 0.5)[0].mode == "bfloat16"
+    assert choose(measured, 0.99999)[0].mode == "float32"
+
+
+def test_auto_that_no_mode_satisfies_falls_back_to_float32_and_records_it(projected, weights, tmp_path):
+    import json
+
+    cfg = _run(projected["3rscan"], weights, tmp_path / "a",
+               **{"features.precision": "auto", "features.min_cosine": 1.0})
+    section = json.loads((tmp_path / "a" / "manifest.json").read_text())["datasets"]["3rscan"]["dinov2"]
+    assert section["precision"] == "float32"
+    measured = section["precision_auto"]["measured"]
+    assert set(measured) == {"float32", "bfloat16", "float16"} and measured["float32"]["worst_cosine"] == 1.0
+    assert measured["bfloat16"]["worst_cosine"] < 1.0  # the threshold, not chance, ruled bfloat16 out
+    meta = json.loads(pq.read_schema(next((tmp_path / "a" / "3rscan" / "patch_tokens").glob("*.parquet")))
+                      .metadata[b"sgprep"])
+    assert meta["precision"] == "float32"
+    # the same float32 numbers as a plain float32 run: the calibration leaves the model in float32
+    _run(projected["3rscan"], weights, tmp_path / "b")
+    assert _shards(tmp_path / "a", "3rscan") == _shards(tmp_path / "b", "3rscan")
+
+
+def test_precision_is_a_setting_resume_compares(projected, weights, tmp_path):
+    cfg = _run(projected["3rscan"], weights, tmp_path / "a", **{"features.precision": "bfloat16"})
+    meta = pq.read_schema(next((tmp_path / "a" / "3rscan" / "patch_tokens").glob("*.parquet"))).metadata[b"sgprep"]
+    assert b'"precision": "bfloat16"' in meta
+    with pytest.raises(DataError, match="other settings"):
+        extract.run(cfg.model_copy(update={"features": cfg.features.model_copy(update={"precision": "float32"})}))

@@ -1,12 +1,12 @@
-"""The frozen DINOv2 backbone: transformers' ``Dinov2Model`` built from the backbone name, its
-weights read from a local checkpoint (never downloaded), and one block's facet read by a hook.
+"""The frozen DINOv2 backbone: transformers' ``Dinov2Model`` built from the backbone name on the
+``meta`` device (no random init), the checkpoint's needed tensors assigned to it (never copied
+beside a second model), cut after the block read, one facet read by a hook that also ends the
+forward there, at one compute precision.
 
-Checkpoints accepted (docs/features.md): the official ``dinov2_vit?14_pretrain.pth`` as torch.hub
-caches it (names of ``facebookresearch/dinov2``: ``blocks.N.attn.qkv``, ``blocks.N.ls1.gamma``,
-``blocks.N.mlp.w12`` …), timm's ``vit_*_patch14_dinov2`` safetensors (the same names, SwiGLU as
-``mlp.fc1/fc2``), and Hugging Face's ``facebook/dinov2-*`` safetensors (old or current
-transformers names). Every one is mapped to the current transformers names here, then checked
-key by key and shape by shape, so a wrong file fails with one line before any frame is read.
+Precisions (docs/features.md): ``float32`` (TF32 off: the exact numbers), ``tf32`` (CUDA matmuls and
+convolutions in TF32; on CPU the same as float32), ``bfloat16`` and ``float16`` (autocast; allowed on
+CPU so tests cover them, where they are slower). ``auto`` is resolved by
+:mod:`sgprep.features.precision` before the run.
 
 torch and transformers are imported only when a model is built (``pip install 'sgprep[features]'``).
 """
@@ -15,25 +15,20 @@ from __future__ import annotations
 
 import math
 import os
-import re
-from dataclasses import dataclass
+from contextlib import contextmanager, nullcontext
+from dataclasses import dataclass, replace
 from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 
 from sgprep.errors import DataError
+from sgprep.features.checkpoint import BACKBONES, check_state, needed_weights
 
-#: name → (width, depth, heads, SwiGLU FFN, hub name, HF repo, timm name), as dinov2/hub/backbones.py.
-BACKBONES = {
-    "vits14": (384, 12, 6, False, "dinov2_vits14", "facebook/dinov2-small", "vit_small_patch14_dinov2.lvd142m"),
-    "vitb14": (768, 12, 12, False, "dinov2_vitb14", "facebook/dinov2-base", "vit_base_patch14_dinov2.lvd142m"),
-    "vitl14": (1024, 24, 16, False, "dinov2_vitl14", "facebook/dinov2-large", "vit_large_patch14_dinov2.lvd142m"),
-    "vitg14": (1536, 40, 24, True, "dinov2_vitg14", "facebook/dinov2-giant", "vit_giant_patch14_dinov2.lvd142m"),
-}
 PATCH = 14
 GRID = 37  # the checkpoints' position grid: trained at 518 px
 FACETS = ("value", "key", "query", "token")
+PRECISIONS = ("float32", "tf32", "bfloat16", "float16")
 
 
 def default_block(backbone: str, block: int | None) -> int:
@@ -57,152 +52,10 @@ def hf_config(backbone: str, blocks: int):
     return cfg
 
 
-# -- checkpoints ------------------------------------------------------------------------------------
-_OFFICIAL = [  # official / timm name → current transformers name (regex, replacement)
-    (r"^cls_token$", "embeddings.cls_token"), (r"^mask_token$", "embeddings.mask_token"),
-    (r"^pos_embed$", "embeddings.position_embeddings"),
-    (r"^patch_embed\.proj\.", "embeddings.patch_embeddings.projection."),
-    (r"^blocks\.(\d+)\.norm1\.", r"encoder.layer.\1.norm1."), (r"^blocks\.(\d+)\.norm2\.", r"encoder.layer.\1.norm2."),
-    (r"^blocks\.(\d+)\.attn\.proj\.", r"encoder.layer.\1.attention.o_proj."),
-    (r"^blocks\.(\d+)\.ls1\.gamma$", r"encoder.layer.\1.layer_scale1.lambda1"),
-    (r"^blocks\.(\d+)\.ls2\.gamma$", r"encoder.layer.\1.layer_scale2.lambda1"),
-    (r"^blocks\.(\d+)\.mlp\.w3\.", r"encoder.layer.\1.mlp.down_proj."),
-    (r"^norm\.", "layernorm."),
-]
-_HF_OLD = [  # transformers < 5 names (the facebook/dinov2-* files) → current names
-    (r"\.attention\.attention\.query\.", ".attention.q_proj."), (r"\.attention\.attention\.key\.", ".attention.k_proj."),
-    (r"\.attention\.attention\.value\.", ".attention.v_proj."), (r"\.attention\.output\.dense\.", ".attention.o_proj."),
-    (r"\.mlp\.weights_out\.", ".mlp.down_proj."),
-]
-
-
-def to_transformers(state: dict, swiglu: bool) -> dict:
-    """A DINOv2 state dict in official, timm or transformers names → current transformers names.
-
-    Official fused ``attn.qkv`` (3C, C) splits into q, k, v in that order (DINOv2's
-    ``qkv.reshape(B, N, 3, heads, C/heads)``); SwiGLU's packed ``w12`` / timm ``fc1`` splits into
-    gate (first half, through SiLU) and up (second half), as ``silu(x1) * x2``."""
-    state = {re.sub(r"^(backbone|dinov2|module)\.", "", k): v for k, v in state.items()}
-    if any("reg_token" in k or "register_tokens" in k for k in state):
-        raise ValueError("DINOv2 with registers (…14_reg) is not supported")
-    official = any(k.startswith("blocks.") for k in state)
-    out = {}
-    for key, value in state.items():
-        if key.startswith("head.") or key in ("fc_norm.weight", "fc_norm.bias"):
-            continue  # classifier heads are not part of the backbone
-        qkv = re.match(r"^blocks\.(\d+)\.attn\.qkv\.(weight|bias)$", key)
-        packed = re.match(r"^(?:blocks|encoder\.layer)\.(\d+)\.mlp\.(w12|weights_in|fc1)\.(weight|bias)$", key)
-        if qkv:
-            for name, part in zip(("q_proj", "k_proj", "v_proj"), value.chunk(3, 0)):
-                out[f"encoder.layer.{qkv[1]}.attention.{name}.{qkv[2]}"] = part
-        elif packed and (swiglu or packed[2] != "fc1"):
-            for name, part in zip(("gate_proj", "up_proj"), value.chunk(2, 0)):
-                out[f"encoder.layer.{packed[1]}.mlp.{name}.{packed[3]}"] = part
-        else:
-            for pattern, repl in _OFFICIAL if official else _HF_OLD:
-                key = re.sub(pattern, repl, key)
-            if official:  # a plain MLP keeps its fc1/fc2 names
-                key = re.sub(r"^blocks\.(\d+)\.mlp\.fc([12])\.", r"encoder.layer.\1.mlp.fc\2.", key)
-            out[key] = value
-    if swiglu:  # timm's packed SwiGLU names its output layer fc2
-        out = {re.sub(r"(encoder\.layer\.\d+\.mlp)\.fc2\.", r"\1.down_proj.", k): v for k, v in out.items()}
-    if "embeddings.cls_token" in out and out["embeddings.cls_token"].dim() == 2:
-        out["embeddings.cls_token"] = out["embeddings.cls_token"][None]
-    return out
-
-
-def read_checkpoint(path: Path) -> dict:
-    """The tensors of a ``.pth``/``.pt`` (torch, weights only) or ``.safetensors`` file, unwrapped from
-    a ``{"model"|"state_dict"|"teacher": …}`` wrapper. Unreadable files raise one-line DataErrors."""
-    fix = "pass --weights an official dinov2_vit?14_pretrain.pth or a timm/HF model.safetensors (docs/features.md)"
-    if not path.is_file():
-        raise DataError(path, "is missing", fix)
-    import torch
-
-    try:
-        if path.suffix == ".safetensors":
-            from safetensors.torch import load_file
-
-            state = load_file(str(path))
-        else:
-            state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # noqa: BLE001 - torch/safetensors raise many types for a bad file
-        raise DataError(path, f"is not a readable checkpoint ({type(err).__name__}: {str(err)[:120]})",
-                        "it may be truncated or another format: download it again; " + fix) from None
-    for wrapper in ("model", "state_dict", "teacher"):
-        if isinstance(state, dict) and isinstance(state.get(wrapper), dict):
-            state = state[wrapper]
-    if not isinstance(state, dict) or not state or not all(isinstance(v, torch.Tensor) for v in state.values()):
-        raise DataError(path, "holds no state dict of tensors", fix)
-    return state
-
-
-def check_state(path: Path, state: dict, expected: dict, backbone: str) -> None:
-    """Raise one DataError when ``state`` (transformers names) does not fit ``expected`` (the model's
-    own state dict): naming the backbone the file holds when it is another one."""
-    width = _width(state)
-    found = _depth(state)
-    if width is not None and width != BACKBONES[backbone][0]:
-        other = next((n for n, b in BACKBONES.items() if b[0] == width), f"a {width}-wide ViT")
-        raise DataError(path, f"holds DINOv2 {other} weights ({width}-dim tokens, {found} blocks), not {backbone}",
-                        f"pass --backbone {other}" if other in BACKBONES else f"pass {backbone} weights")
-    if 0 < found < _depth(expected):
-        raise DataError(path, f"has {found} blocks, block {_depth(expected) - 1} is asked for",
-                        "set --set features.block lower, or pass the full checkpoint")
-    missing = [k for k in expected if k not in state and not k.endswith("mask_token")]
-    if missing:
-        raise DataError(path, f"is not a DINOv2 {backbone} checkpoint: it lacks {missing[0]} "
-                        f"({len(missing)} of {len(expected)} tensors missing; {found} blocks found)",
-                        "pass an official .pth or timm/HF .safetensors of that backbone (docs/features.md)")
-    for key, tensor in expected.items():
-        if key in state and tuple(state[key].shape) != tuple(tensor.shape):
-            raise DataError(path, f"has {key} of shape {tuple(state[key].shape)}, {backbone} needs "
-                            f"{tuple(tensor.shape)}", "pass weights of that backbone")
-
-
-def _width(state: dict) -> int | None:
-    cls = state.get("embeddings.cls_token")
-    return None if cls is None else int(cls.shape[-1])
-
-
-def _depth(state: dict) -> int:
-    return len({m[1] for k in state if (m := re.match(r"^encoder\.layer\.(\d+)\.", k))})
-
-
-def cache_candidates(backbone: str) -> list[Path]:
-    """Where a checkpoint of ``backbone`` is looked for when ``--weights`` is not given: the torch-hub
-    cache (``$TORCH_HOME/hub/checkpoints``) and the HF hub cache (``$HF_HUB_CACHE``) for the
-    facebook and timm repositories. Only paths: nothing is fetched."""
-    *_, hub, repo, timm = BACKBONES[backbone]
-    torch_home = Path(os.environ.get("TORCH_HOME", Path(os.environ.get("XDG_CACHE_HOME", "~/.cache")) / "torch"))
-    hf = Path(os.environ.get("HF_HUB_CACHE") or Path(os.environ.get("HF_HOME", "~/.cache/huggingface")) / "hub")
-    out = [torch_home.expanduser() / "hub" / "checkpoints" / f"{hub}_pretrain.pth"]
-    for name in (repo, f"timm/{timm}"):
-        out.append(hf.expanduser() / f"models--{name.replace('/', '--')}" / "snapshots" / "*" / "model.safetensors")
-    return out
-
-
-def find_weights(backbone: str, weights: Path | None) -> Path:
-    """``weights`` when given, else the first cached checkpoint of :func:`cache_candidates`; when there
-    is none, one DataError naming every place looked and how to get the file."""
-    if weights is not None:
-        return Path(weights)
-    looked = cache_candidates(backbone)
-    for pattern in looked:
-        found = sorted(pattern.parent.parent.glob(f"*/{pattern.name}")) if "*" in str(pattern) else \
-            ([pattern] if pattern.is_file() else [])
-        if found:
-            return found[-1]
-    hub, repo = BACKBONES[backbone][4:6]
-    raise DataError("--weights", f"not given, and no {backbone} checkpoint in {', '.join(map(str, looked))}",
-                    f"download https://dl.fbaipublicfiles.com/dinov2/{hub}/{hub}_pretrain.pth (or `hf download "
-                    f"{repo} model.safetensors`) and pass --weights PATH; sgprep never downloads")
-
-
-# -- the model --------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Spec:
-    """What identifies a built backbone: plain data, so a job pickles to any worker."""
+    """What identifies a built backbone: plain data, so a job pickles to any worker. ``precision``
+    is a resolved one of :data:`PRECISIONS` (never ``auto``)."""
 
     backbone: str
     weights: str
@@ -210,6 +63,7 @@ class Spec:
     block: int
     facet: str
     device: str
+    precision: str = "float32"
 
 
 def official_pos_embed(pos: "torch.Tensor", rows: int, cols: int) -> "torch.Tensor":
@@ -229,61 +83,155 @@ def official_pos_embed(pos: "torch.Tensor", rows: int, cols: int) -> "torch.Tens
     return torch.cat((pos[:, :1].float(), patch.permute(0, 2, 3, 1).reshape(1, rows * cols, -1)), 1).to(pos.dtype)
 
 
+def check_weights(spec: Spec) -> int:
+    """Read and check ``spec``'s checkpoint as a worker will (format, float and finite values, keys,
+    shapes) against a model built on the ``meta`` device, which holds no memory; keep nothing.
+    Returns the blocks the file holds. One DataError for a bad file or block."""
+    return _weights(spec)[1]
+
+
+def _weights(spec: Spec):
+    """(the meta-device model, its needed tensors, the blocks in the file), checked."""
+    import torch
+    from transformers import Dinov2Model
+
+    depth = BACKBONES[spec.backbone][1]
+    if not 0 <= spec.block < depth:
+        raise DataError("features.block", f"block {spec.block} is not in {spec.backbone}'s 0…{depth - 1}",
+                        "set --set features.block=N")
+    path = Path(spec.weights)
+    state, found = needed_weights(path, spec.backbone, spec.block + 1)
+    with torch.device("meta"):  # shapes only: no memory, no random init
+        model = Dinov2Model(hf_config(spec.backbone, spec.block + 1))  # later blocks are never needed
+    expected = model.state_dict()
+    check_state(path, state, expected, spec.backbone, found)
+    return model, {k: v for k, v in state.items() if k in expected}, found
+
+
+class _Stop(Exception):
+    """Raised by the facet's hook: nothing after the facet of the block read changes the output."""
+
+
 class Backbone:
     """A frozen DINOv2 truncated after the block read, returning that block's facet.
 
-    ``__call__`` takes (B, 3, H, W) float32 normalised images (H, W multiples of 14) and returns
-    (B, 1 + H/14·W/14, C) float32 tokens, CLS first, patches row-major, L2-normalised per token when
-    ``l2_norm`` (what the original's ``DinoV2ExtractFeatures`` returns before dropping CLS).
+    ``__call__`` takes (B, 3, H, W) float32 normalised images, :meth:`encode` (B, H, W, 3) uint8
+    pixels normalised on the device (H, W multiples of 14); both return (B, 1 + H/14·W/14, C)
+    float32 tokens, CLS first, patches row-major, L2-normalised per token when ``l2_norm`` (what
+    the original's ``DinoV2ExtractFeatures`` returns before dropping CLS), or only (B, 1, C) CLS
+    rows with ``cls_only``.
     """
 
     def __init__(self, spec: Spec):
         import torch
-        from transformers import Dinov2Model
 
-        path = Path(spec.weights)
-        try:
-            state = to_transformers(read_checkpoint(path), BACKBONES[spec.backbone][3])
-        except ValueError as err:
-            raise DataError(path, str(err), "pass the weights of a model without registers") from None
-        if not 0 <= spec.block < BACKBONES[spec.backbone][1]:
-            raise DataError("features.block", f"block {spec.block} is not in {spec.backbone}'s 0…"
-                            f"{BACKBONES[spec.backbone][1] - 1}", "set --set features.block=N")
-        depth = _depth(state)
-        model = Dinov2Model(hf_config(spec.backbone, spec.block + 1))  # later blocks are never needed
-        expected = model.state_dict()
-        check_state(path, state, expected, spec.backbone)
-        model.load_state_dict({k: v for k, v in state.items() if k in expected}, strict=False)
+        model, state, self.blocks_in_file = _weights(spec)
+        # the file's tensors become the parameters (mmap-backed for a torch zip file): no copy on CPU
+        model.load_state_dict(state, strict=False, assign=True)
+        token = model.embeddings.mask_token  # unused without masks, absent from some files
+        if token.is_meta:
+            model.embeddings.mask_token = torch.nn.Parameter(torch.zeros(token.shape), requires_grad=False)
         model.embeddings.interpolate_pos_encoding = self._positions  # DINOv2's own interpolation
         self.device = resolve_device(spec.device)  # on the worker that runs it
-        self.model, self.spec, self.blocks_in_file = model.eval().to(self.device), spec, depth
+        with gpu_lock(self.device):
+            if self.device == "cuda":
+                self.device = pick_gpu()
+            self.model = model.eval().requires_grad_(False).to(self.device)
+        self.spec, self.precision, self.torch = spec, spec.precision, torch
         self._out: list = []
         layer = model.encoder.layer[spec.block]
         module = layer if spec.facet == "token" else getattr(layer.attention, spec.facet[0] + "_proj")
-        module.register_forward_hook(lambda _m, _i, out: self._out.append(out))
-        self.torch = torch
+        module.register_forward_hook(self._capture)
+
+    def _capture(self, _module, _inputs, out):
+        self._out.append(out[0] if isinstance(out, tuple) else out)
+        raise _Stop
 
     def _positions(self, embeddings, height: int, width: int):
         return official_pos_embed(self.model.embeddings.position_embeddings, height // PATCH, width // PATCH)
 
-    def __call__(self, images: np.ndarray, l2_norm: bool = True) -> np.ndarray:
-        """(B, 3, H, W) float32 → (B, 1 + (H/14)(W/14), C) float32 numpy."""
+    def __call__(self, images: np.ndarray, l2_norm: bool = True, cls_only: bool = False) -> np.ndarray:
+        """(B, 3, H, W) float32 normalised images → (B, 1 + (H/14)(W/14), C) float32 numpy."""
         if images.ndim != 4 or images.shape[1] != 3 or images.shape[2] % PATCH or images.shape[3] % PATCH:
             raise ValueError(f"images must be (B, 3, H, W) with H, W multiples of {PATCH}, got {images.shape}")
+        return self._forward(self._to_device(images), l2_norm, cls_only)
+
+    def encode(self, pixels: np.ndarray, mean, std, l2_norm: bool = True, cls_only: bool = False) -> np.ndarray:
+        """(B, H, W, 3) uint8 pixels → tokens as :meth:`__call__`, normalised on the device as
+        ``images.normalise`` does on the host (``(x/255 − mean)/std`` in float32, bit for bit): a
+        quarter of the bytes cross to the device."""
+        if pixels.ndim != 4 or pixels.shape[3] != 3 or pixels.dtype != np.uint8 \
+                or pixels.shape[1] % PATCH or pixels.shape[2] % PATCH:
+            raise ValueError(f"pixels must be (B, H, W, 3) uint8 with H, W multiples of {PATCH}, got "
+                             f"{pixels.shape} {pixels.dtype}")
+        torch = self.torch
+        with torch.inference_mode():
+            x = self._to_device(pixels).permute(0, 3, 1, 2).float()
+            x = x / torch.tensor(255.0, device=x.device)
+            x = (x - torch.tensor(mean, dtype=torch.float32, device=x.device)[:, None, None]) \
+                / torch.tensor(std, dtype=torch.float32, device=x.device)[:, None, None]
+            return self._forward(x.contiguous(), l2_norm, cls_only)
+
+    def _to_device(self, array: np.ndarray):
+        """A host array on the device: through pinned memory and a non-blocking copy on CUDA."""
+        x = self.torch.from_numpy(np.ascontiguousarray(array))
+        if self.device.startswith("cuda"):
+            return x.pin_memory().to(self.device, non_blocking=True)
+        return x
+
+    def _forward(self, x, l2_norm: bool, cls_only: bool) -> np.ndarray:
         torch = self.torch
         self._out.clear()
-        with torch.inference_mode():
-            self.model(pixel_values=torch.from_numpy(np.ascontiguousarray(images)).to(self.device))
-            tokens = self._out[0].float()
+        with torch.inference_mode(), self._precision():
+            try:
+                self.model(pixel_values=x)
+            except _Stop:
+                pass
+            tokens = self._out[0][:, :1] if cls_only else self._out[0]  # only what is kept comes back
+            tokens = tokens.float()
             if l2_norm:
                 tokens = torch.nn.functional.normalize(tokens, dim=-1)
         return tokens.cpu().numpy()
 
+    @contextmanager
+    def _precision(self):
+        """The compute mode of :attr:`precision` around one forward; float32 sets TF32 off on CUDA
+        (cuDNN's default is on), so it is float32's exact numbers on every device."""
+        torch, cuda = self.torch, self.device.startswith("cuda")
+        flags = (torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32)
+        if cuda:
+            torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = self.precision == "tf32"
+        half = self.precision in ("bfloat16", "float16")
+        try:
+            with torch.autocast("cuda" if cuda else "cpu", getattr(torch, self.precision)) if half else nullcontext():
+                yield
+        finally:
+            torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = flags
+
+
+def load_backbone(spec: Spec) -> Backbone:
+    """The backbone of ``spec``, built once per process (workers reuse it across scans, and a
+    calibration's model is the run's: only the compute precision differs)."""
+    model = _built(replace(spec, precision="float32"))
+    model.precision = spec.precision
+    return model
+
 
 @lru_cache(maxsize=1)
-def load_backbone(spec: Spec) -> Backbone:
-    """The backbone of ``spec``, built once per process (workers reuse it across scans)."""
+def _built(spec: Spec) -> Backbone:
     return Backbone(spec)
+
+
+def release_backbones() -> None:
+    """Drop this process's model (and its GPU memory): workers elsewhere hold their own."""
+    _built.cache_clear()
+    import gc
+
+    gc.collect()
+    import torch
+
+    if torch.cuda.is_available():
+        torch.cuda.empty_cache()
 
 
 def resolve_device(device: str) -> str:
@@ -295,3 +243,36 @@ def resolve_device(device: str) -> str:
     if device == "cuda" and not torch.cuda.is_available():
         raise DataError("--device cuda", "torch sees no CUDA device here", "use --device cpu, or a CUDA build of torch")
     return device
+
+
+#: where workers of one machine take turns choosing a GPU
+GPU_LOCK = Path(os.environ.get("TMPDIR", "/tmp")) / f"sgprep-gpu-{os.getuid() if hasattr(os, 'getuid') else 0}.lock"
+
+
+@contextmanager
+def gpu_lock(device: str):
+    """Held while a worker picks a GPU and moves its model there, so the next worker sees it taken."""
+    if not device.startswith("cuda"):
+        yield
+        return
+    import fcntl
+
+    with open(GPU_LOCK, "a") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def pick_gpu(free=None) -> str:
+    """``cuda:i`` of the visible GPU with the most free memory (``free()``: [bytes per GPU], default
+    torch's ``mem_get_info``): with ``--jobs N`` on a node of N GPUs each worker, loading its model
+    under :func:`gpu_lock`, takes a GPU no other worker holds. ``cuda`` when there is one."""
+    import torch
+
+    count = torch.cuda.device_count() if free is None else None
+    if free is None and count <= 1:
+        return "cuda"
+    memory = free() if free is not None else [torch.cuda.mem_get_info(i)[0] for i in range(count)]
+    return f"cuda:{int(np.argmax(memory))}"

@@ -30,15 +30,20 @@ def resize_bicubic(rgb: np.ndarray, width: int, height: int) -> np.ndarray:
     return np.asarray(Image.fromarray(rgb).resize((width, height), Image.BICUBIC))
 
 
-def frame_input(rgb: np.ndarray, resize: tuple[int, int], turn: bool, mean, std) -> np.ndarray:
-    """(H, W, 3) uint8 frame → (3, h, w) float32 model input: resized to ``resize`` (width, height),
-    turned 90° clockwise when ``turn``, normalised. Both sides must be multiples of 14."""
+def frame_pixels(rgb: np.ndarray, resize: tuple[int, int], turn: bool) -> np.ndarray:
+    """(H, W, 3) uint8 frame → (h, w, 3) uint8 model pixels: resized to ``resize`` (width, height),
+    turned 90° clockwise when ``turn``. Both sides must be multiples of 14."""
     if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
         raise ValueError(f"a frame must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
     if resize[0] % PATCH or resize[1] % PATCH:
         raise ValueError(f"resize {resize} is not a multiple of {PATCH} px")
     small = resize_bicubic(rgb, *resize)
-    return normalise(rotate_image_cw(small) if turn else small, mean, std)
+    return rotate_image_cw(small) if turn else small
+
+
+def frame_input(rgb: np.ndarray, resize: tuple[int, int], turn: bool, mean, std) -> np.ndarray:
+    """(H, W, 3) uint8 frame → (3, h, w) float32 model input: :func:`frame_pixels`, normalised."""
+    return normalise(frame_pixels(rgb, resize, turn), mean, std)
 
 
 def token_grid(resize: tuple[int, int]) -> tuple[int, int]:
@@ -73,10 +78,13 @@ def crop(rgb: np.ndarray, box, turn: bool) -> np.ndarray:
     return rotate_image_cw(part) if turn else np.ascontiguousarray(part)
 
 
-def crop_inputs(rgb: np.ndarray, boxes, scale: tuple[float, float], turn: bool, size: int, mean, std) -> np.ndarray:
-    """(L, 3, size, size) float32 inputs of one view's L crop ``boxes`` (at ``project``'s resolution,
-    ``scale`` = colour size / that size)."""
+def crop_pixels(rgb: np.ndarray, boxes, scale: tuple[float, float], turn: bool, size: int) -> np.ndarray:
+    """(L, size, size, 3) uint8 pixels of one view's L crop ``boxes`` (at ``project``'s resolution,
+    ``scale`` = colour size / that size): cut, turned, resized."""
     h, w = rgb.shape[:2]
-    out = [normalise(resize_bicubic(crop(rgb, scale_box(b, *scale, w, h), turn), size, size), mean, std)
-           for b in boxes]
-    return np.stack(out)
+    return np.stack([resize_bicubic(crop(rgb, scale_box(b, *scale, w, h), turn), size, size) for b in boxes])
+
+
+def crop_inputs(rgb: np.ndarray, boxes, scale: tuple[float, float], turn: bool, size: int, mean, std) -> np.ndarray:
+    """(L, 3, size, size) float32 inputs of one view's L crop ``boxes``: :func:`crop_pixels`, normalised."""
+    return np.stack([normalise(p, mean, std) for p in crop_pixels(rgb, boxes, scale, turn, size)])
