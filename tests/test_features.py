@@ -338,3 +338,66 @@ def test_precision_is_a_setting_resume_compares(projected, weights, tmp_path):
     assert b'"precision": "bfloat16"' in meta
     with pytest.raises(DataError, match="other settings"):
         extract.run(cfg.model_copy(update={"features": cfg.features.model_copy(update={"precision": "float32"})}))
+
+
+# -- memory ---------------------------------------------------------------------------------------
+_PEAK = r"""
+import sys
+import torch, transformers  # imported before the baseline: only the loading is measured
+from transformers import Dinov2Model
+from sgprep.features.backbone import Backbone, Spec, hf_config
+from sgprep.features.checkpoint import to_transformers
+path, way = sys.argv[1], sys.argv[2]
+
+def status(key):
+    return next(int(line.split()[1]) * 1024 for line in open("/proc/self/status") if line.startswith(key))
+
+open("/proc/self/clear_refs", "w").write("5")  # the peak (VmHWM) starts again from here
+base = status("VmRSS:")
+if way == "new":
+    model = Backbone(Spec("vitg14", path, "t", 2, "value", "cpu"))
+else:  # the loading before this change: a randomly initialised model, then the whole file beside it
+    model = Dinov2Model(hf_config("vitg14", 3))
+    model.load_state_dict(to_transformers(torch.load(path, weights_only=True), True), strict=False)
+print(status("VmHWM:") - base)
+"""
+
+
+@pytest.mark.skipif(not Path("/proc/self/clear_refs").exists(), reason="reads peak RSS from /proc (Linux)")
+def test_a_vitg_width_checkpoint_loads_in_about_its_own_size(tmp_path):
+    """3 blocks of ViT-g/14 width (1536, SwiGLU): the peak RSS of loading (VmHWM, reset after the
+    imports) ≤ 1.25 × the file; control: the old way (random init, then the whole file beside it)
+    needs more."""
+    import subprocess
+    import sys
+
+    path = save_official(tmp_path / "dinov2_vitg14_pretrain.pth", width=1536, depth=3, swiglu=True)
+    size = path.stat().st_size
+    grown = {}
+    for way in ("new", "old"):
+        run = subprocess.run([sys.executable, "-c", _PEAK, str(path), way], capture_output=True, text=True, timeout=300)
+        assert run.returncode == 0, run.stderr[-2000:]
+        grown[way] = int(run.stdout.split()[-1])
+    assert grown["new"] <= 1.25 * size, (grown, size)
+    assert grown["old"] > 1.25 * size, (grown, size)  # control
+
+
+@pytest.fixture(scope="module")
+def two_scans(tmp_path_factory):
+    """A 3RScan room and its rescan, 2 frames each, projected."""
+    top = tmp_path_factory.mktemp("two")
+    write_rscan(top / "3rscan", rooms=1, rescans=1, frames=2, seed=6, detail=2.0)
+    cfg = load_config("3rscan", root=str(top / "3rscan"), out=str(top / "out"))
+    project.run(cfg)
+    return cfg
+
+
+def test_jobs_2_keeps_no_model_in_the_main_process(two_scans, weights, tmp_path):
+    from sgprep.features import backbone
+
+    backbone.release_backbones()
+    _run(two_scans, weights, tmp_path / "a", jobs=2)
+    assert backbone._built.cache_info().currsize == 0  # the 2 workers hold the 2 models
+    _run(two_scans, weights, tmp_path / "b", jobs=1)
+    assert backbone._built.cache_info().currsize == 1  # control: a serial run keeps (and uses) its own
+    assert _shards(tmp_path / "a", "3rscan") == _shards(tmp_path / "b", "3rscan")

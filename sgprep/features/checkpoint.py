@@ -30,6 +30,7 @@ BACKBONES = {
     "vitl14": (1024, 24, 16, False, "dinov2_vitl14", "facebook/dinov2-large", "vit_large_patch14_dinov2.lvd142m"),
     "vitg14": (1536, 40, 24, True, "dinov2_vitg14", "facebook/dinov2-giant", "vit_giant_patch14_dinov2.lvd142m"),
 }
+CHUNK = 1 << 20  # values checked finite at a time
 FIX = "pass --weights an official dinov2_vit?14_pretrain.pth or a timm/HF model.safetensors (docs/features.md)"
 
 
@@ -163,7 +164,9 @@ class _Reader:
         if not tensor.is_floating_point():
             raise DataError(self.path, f"holds {key} as {str(tensor.dtype).replace('torch.', '')}, not floating-point "
                             "weights (a quantised file?)", "pass the float16/float32 checkpoint; " + FIX)
-        if not bool(self.torch.isfinite(tensor).all()):
+        # in slices: isfinite of a whole tensor makes temporaries as large as it
+        flat = tensor.reshape(-1)
+        if not all(bool(self.torch.isfinite(flat[i:i + CHUNK]).all()) for i in range(0, len(flat), CHUNK)):
             raise DataError(self.path, f"has NaN or inf values in {key}", "the file is damaged: download it again")
         return tensor.float()  # float32 already: the same tensor, no copy
 

@@ -299,13 +299,14 @@ def run(cfg: Config, on_scan=None, force: bool = False, on_note=None) -> tuple[P
     (or replaced with ``--force``)."""
     _require_torch()
     spec = spec_of(cfg)
-    serial = cfg.executor == "local" and cfg.jobs == 1  # then this process runs the scans with its model
-    # a bad weights file fails here, once, before any scan; only a serial run keeps the model it built
-    load_backbone(spec) if serial else check_weights(spec)
     with locked(cfg.out):
         splits, scans = select_scans(cfg)
         projected = Manifest(cfg.out, cfg.dataset, "project").section.get("scans", {})
         scans = [s for s in scans if s in projected and not projected[s]["report"]["error"]]
+        # then this process runs the scans, with the model it builds here
+        serial = cfg.executor == "local" and min(cfg.jobs, len(scans)) <= 1
+        # a bad weights file fails here, once, before any scan; only a serial run keeps a model
+        load_backbone(spec) if serial else check_weights(spec)
         previous = {} if force else Manifest(cfg.out, cfg.dataset, "dinov2").section
         spec, record = resolved_precision(cfg, spec, scans[0] if scans else None, previous, on_note)
         if not serial:  # the workers build their own models: this process keeps none (N models for --jobs N)
