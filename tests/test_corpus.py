@@ -609,7 +609,38 @@ def _pickled_list(path: Path) -> None:
     torch.save([1, 2, 3], path)
 
 
+def _edit_weights(edit) -> Callable[[Path], None]:
+    """A fault: the checkpoint saved again with ``edit(state)`` applied to its tensors."""
+    def fault(path: Path) -> None:
+        import torch
+
+        state = torch.load(path, weights_only=True)
+        edit(state)
+        torch.save(state, path)
+
+    return fault
+
+
+def _poison_weight(value: float):
+    return _edit_weights(lambda state: state["blocks.0.attn.qkv.weight"].view(-1).__setitem__(7, value))
+
+
+def _replace_with(kind: str) -> Callable[[Path], None]:
+    def fault(path: Path) -> None:
+        path.unlink()
+        path.mkdir() if kind == "directory" else os.mkfifo(path)
+
+    return fault
+
+
 WEIGHT_CASES = {  # case → (fault applied to a good vits14 checkpoint, extra args, text stderr must hold)
+    "nan-in-a-weight": (_poison_weight(float("nan")), (), "has NaN or inf values in blocks.0.attn.qkv.weight"),
+    "inf-in-a-weight": (_poison_weight(float("inf")), (), "has NaN or inf values in blocks.0.attn.qkv.weight"),
+    "int8-weights": (_edit_weights(lambda state: state.update({k: v.to(__import__("torch").int8)
+                                                               for k, v in state.items()})), (), "as int8, not floating"),
+    "a-directory": (_replace_with("directory"), (), "is a directory, not a checkpoint file"),
+    "a-fifo": (_replace_with("fifo"), (), "is a named pipe (FIFO)"),
+    "empty-string": (lambda p: None, ("--weights=",), "is a directory, not a checkpoint file"),
     **{kind: (fault, (), "dinov2_vits14_pretrain.pth") for kind, fault in F.FILE_FAULTS.items()},
     "garbage": (lambda p: p.write_bytes(GARBAGE(b"")), (), "not a readable checkpoint"),
     "not-a-state-dict": (_pickled_list, (), "holds no state dict"),
@@ -624,10 +655,13 @@ def test_bad_weights(case: str, samples: Path, tmp_path: Path):
     pytest.importorskip("transformers")
     from dinov2_files import save_official
 
+    from sgprep.features.backbone import Spec, check_weights
+
     fault, args, text = WEIGHT_CASES[case]
     weights = save_official(tmp_path / "w" / "dinov2_vits14_pretrain.pth")
+    assert check_weights(Spec("vits14", str(weights), "", 1, "value", "cpu")) == 2  # control: good before the fault
     fault(weights)
-    given = () if "--no-weights" in args else ("--weights", weights)
+    given = () if "--no-weights" in args or "--weights=" in args else ("--weights", weights)
     env_cache = {"TORCH_HOME": str(tmp_path / "torch"), "HF_HUB_CACHE": str(tmp_path / "hf")}
     result = subprocess.run([sys.executable, "-m", "sgprep", "features", "--dataset", "3rscan", "--root",
                              str(samples / "3rscan"), "--out", str(tmp_path / "out"), "--backbone", "vits14",
@@ -706,7 +740,32 @@ def _drop(table: str, split: str) -> Callable[[Path], Path]:
     return fault
 
 
+def _non_finite(table: str, split: str, column: str) -> Callable[[Path], Path]:
+    """A fault: one value of the middle row of the first ``split`` scan's ``table`` shard made NaN."""
+    import numpy as np
+    import pyarrow as pa
+
+    def fault(out: Path) -> Path:
+        path = _first_shard(out, table, split)
+        t = pq.read_table(path)
+        rows = t.column(column).to_pylist()
+        row = rows[len(rows) // 2]
+        (row[0] if isinstance(row[0], list) else row)[0] = float("nan")
+        values = pa.array(rows, t.schema.field(column).type)
+        pq.write_table(t.set_column(t.schema.get_field_index(column), column, values), path)
+        assert np.isnan(np.asarray(pq.read_table(path).column(column).combine_chunks().flatten().flatten()
+                                   if column == "embeddings" else pq.read_table(path).column(column)
+                                   .combine_chunks().flatten(), np.float32)).any()
+        return path
+
+    return fault
+
+
 BASELINE_CASES = {  # case → (OUT, fault of a copy of it (returns the file to name), args, text, modules not installed)
+    "nan-in-object-embeddings": ("featured", _non_finite("object_embeddings", "test", "embeddings"),
+                                 ("object-retrieval",), "holds NaN or inf", ()),
+    "nan-in-patch-tokens": ("featured", _non_finite("patch_tokens", "val", "tokens"), ("image-db",),
+                            "holds NaN or inf", ()),
     "no-out": ("none", None, ("image-db",), "manifest.json: is missing", ()),
     "no-features": ("projected", None, ("image-db",), "patch_tokens: is missing or empty", ()),
     "object-embeddings-of-another-backbone": ("featured", _other_network("object_embeddings", "test", backbone="vitb14",
@@ -745,3 +804,44 @@ def test_bad_baseline_runs(case: str, baseline_outs: dict[str, Path], tmp_path: 
     assert len(lines) == 1 and lines[0].startswith("error:") and text in lines[0], lines
     assert named is None or str(named) in lines[0], lines
     assert not (out / "3rscan" / "evaluation").exists()  # nothing kept of a failed run
+
+
+# -- `sgprep features` and what it reads: its inputs are `project`'s shards; its extra is `features` ------
+def test_features_without_torch_names_the_features_extra(samples: Path, tmp_path: Path):
+    start = "import sys; sys.modules['torch'] = None; from sgprep.cli import app; app()"
+    result = subprocess.run([sys.executable, "-c", start, "features", "--dataset", "3rscan", "--root",
+                             str(samples / "3rscan"), "--out", str(tmp_path / "out")],
+                            cwd=tmp_path, capture_output=True, text=True, timeout=300,
+                            env={**os.environ, "COLUMNS": "400", "NO_COLOR": "1"})
+    _no_traceback(result)
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert result.returncode == 2 and len(lines) == 1, result.stderr
+    assert "torch: is not installed. pip install 'sgprep[features]'" in lines[0], lines
+
+
+@pytest.mark.parametrize("table,fault", [("patches", "truncated"), ("object_views", "missing"),
+                                         ("patches", None)])
+def test_features_on_a_damaged_project_shard_say_rerun_project(table: str, fault, baseline_outs, tmp_path: Path):
+    """A damaged or missing ``patches``/``object_views`` shard fails its scan saying to rerun
+    ``project``, never "a bug in sgprep"; control (None): the same run on intact shards succeeds."""
+    from dinov2_files import save_official
+    from sgprep.config import load_config
+    from sgprep.features import extract
+
+    out = tmp_path / "out"
+    shutil.copytree(baseline_outs["projected"], out)
+    scan = _first_shard(out, table, "val").stem.removeprefix("part-")
+    if fault:
+        F.FILE_FAULTS[fault](_first_shard(out, table, "val"))
+    weights = save_official(tmp_path / "w" / "dinov2_vits14_pretrain.pth")
+    cfg = load_config("3rscan", root=str(baseline_outs["projected"].parent / "root"), out=str(out), split="val", **{"features.backbone": "vits14", "features.block": 1, "features.crop_size": 28,
+                                                                   "features.device": "cpu",
+                                                                   "features.weights": str(weights)})
+    _, results = extract.run(cfg)
+    errors = {r["scan_id"]: r["report"]["error"] for r in results}
+    if fault is None:
+        assert not any(errors.values()), errors
+        return
+    assert f"{table}/part-{scan}.parquet" in errors[scan] and "rerun `sgprep project" in errors[scan], errors[scan]
+    assert "bug" not in errors[scan]
+    assert not any(e for s, e in errors.items() if s != scan), errors  # the other scans are unharmed

@@ -401,3 +401,15 @@ def test_jobs_2_keeps_no_model_in_the_main_process(two_scans, weights, tmp_path)
     _run(two_scans, weights, tmp_path / "b", jobs=1)
     assert backbone._built.cache_info().currsize == 1  # control: a serial run keeps (and uses) its own
     assert _shards(tmp_path / "a", "3rscan") == _shards(tmp_path / "b", "3rscan")
+
+
+def test_format_is_told_by_the_bytes_not_the_name(weights, tmp_path):
+    """A good safetensors file named .pth loads as safetensors; control: text named .safetensors is refused."""
+    from safetensors.torch import save_file
+
+    save_file({k: v.contiguous() for k, v in torch.load(weights, weights_only=True).items()}, tmp_path / "model.pth")
+    x = np.random.default_rng(0).standard_normal((1, 3, 28, 42)).astype(np.float32)
+    assert np.array_equal(Backbone(_spec(weights))(x), Backbone(_spec(tmp_path / "model.pth"))(x))
+    (tmp_path / "text.safetensors").write_text("not a checkpoint at all")
+    with pytest.raises(DataError, match="neither safetensors nor a torch file"):
+        Backbone(_spec(tmp_path / "text.safetensors"))

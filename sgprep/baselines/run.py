@@ -76,8 +76,19 @@ def load_tokens(index: ShardIndex, scan_id: str) -> tuple[np.ndarray, np.ndarray
     meta = json.loads(table.schema.metadata[b"sgprep"])
     col = table.column("tokens").combine_chunks()
     values = np.asarray(col.flatten(), np.float32)
-    return (np.asarray(table.column("frame_idx"), np.int64),
-            values.reshape(len(table), meta["rows"] * meta["cols"], meta["dims"]))
+    frames = np.asarray(table.column("frame_idx"), np.int64)
+    finite(index, "patch_tokens", scan_id, values.reshape(len(table), -1), [f"frame {f}" for f in frames])
+    return frames, values.reshape(len(table), meta["rows"] * meta["cols"], meta["dims"])
+
+
+def finite(index: ShardIndex, table: str, scan_id: str, rows: np.ndarray, names: list[str]) -> None:
+    """Refuse a feature shard with a NaN or inf: one line naming the shard, the row and what it is
+    (a baseline scored on it would rank at random, silently)."""
+    bad = np.flatnonzero(~np.isfinite(rows).all(1))
+    if len(bad):
+        raise DataError(index.shard_path(table, scan_id), f"row {bad[0]} ({names[bad[0]]}) holds NaN or inf"
+                        + (f", and {len(bad) - 1} more rows" if len(bad) > 1 else ""),
+                        f"rerun `sgprep features --dataset {index.dataset} --force` (it checks every batch now)")
 
 
 def one_origin(index: ShardIndex, shards: list[tuple[str, str]]) -> None:
@@ -182,8 +193,11 @@ def load_objects(index: ShardIndex, scans: list[str]) -> dict[str, np.ndarray]:
     for sc in scans:
         if not index.rows("object_embeddings", sc):
             continue
-        rows = index.read("object_embeddings", sc, ["embeddings"]).column("embeddings").to_pylist()
+        table = index.read("object_embeddings", sc, ["object_id", "embeddings"])
+        rows = table.column("embeddings").to_pylist()
         out[sc] = np.array([np.mean(np.asarray(views, np.float32), axis=0) for views in rows], np.float32)
+        finite(index, "object_embeddings", sc, out[sc].reshape(len(rows), -1),
+               [f"object {o}" for o in table.column("object_id").to_pylist()])
     return out
 
 

@@ -87,7 +87,7 @@ def check_weights(spec: Spec) -> int:
     """Read and check ``spec``'s checkpoint as a worker will (format, float and finite values, keys,
     shapes) against a model built on the ``meta`` device, which holds no memory; keep nothing.
     Returns the blocks the file holds. One DataError for a bad file or block."""
-    return _weights(spec)[1]
+    return _weights(spec)[2]
 
 
 def _weights(spec: Spec):

@@ -219,11 +219,13 @@ def _read(cfg: Config, table: str, scan_id: str, columns=None) -> pa.Table:
 
 def _require_torch() -> None:
     """The one-line error naming the ``features`` extra when torch or transformers is not installed."""
-    from importlib.util import find_spec
-
-    for name in ("torch", "transformers", "safetensors"):
-        if find_spec(name) is None:
-            raise DataError(name, "is not installed", "pip install 'sgprep[features]'")
+    try:
+        import safetensors  # noqa: F401
+        import torch  # noqa: F401
+        import transformers  # noqa: F401
+    except ImportError as err:  # not `train`'s hint: this stage needs transformers and safetensors too
+        raise DataError((err.name or "torch").partition(".")[0], "is not installed",
+                        "pip install 'sgprep[features]'") from None
 
 
 def spec_of(cfg: Config) -> Spec:
