@@ -413,3 +413,23 @@ def test_format_is_told_by_the_bytes_not_the_name(weights, tmp_path):
     (tmp_path / "text.safetensors").write_text("not a checkpoint at all")
     with pytest.raises(DataError, match="neither safetensors nor a torch file"):
         Backbone(_spec(tmp_path / "text.safetensors"))
+
+
+def test_a_run_redirected_to_a_file_logs_progress_lines_with_an_eta(two_scans, weights, tmp_path):
+    import re
+    import subprocess
+    import sys
+
+    shutil.copytree(two_scans.out, tmp_path / "out")
+    with open(tmp_path / "log", "w") as log:  # not a terminal: no bars, plain lines
+        run = subprocess.run([sys.executable, "-m", "sgprep", "features", "--dataset", "3rscan", "--root",
+                              str(two_scans.root), "--out", str(tmp_path / "out"), "--weights", str(weights),
+                              "--backbone", "vits14", "--device", "cpu", "--set", "features.block=1",
+                              "--set", "features.crop_size=28"], stdout=log, stderr=subprocess.STDOUT, timeout=600)
+    text = (tmp_path / "log").read_text()
+    assert run.returncode == 0, text
+    lines = re.findall(r"^features \(3rscan\): (\d)/2 scans, (\d+)/(\d+) frames \([\d.]+ frames/s\), (\d+) crops "
+                       r"\([\d.]+ crops/s\), ETA (\d+:\d\d:\d\d|-:--:--)$", text, re.M)
+    assert [n for n, *_ in lines] == ["1", "2"], text  # one at each scan's end, the first while it runs
+    assert lines[0][4] != "-:--:--" and int(lines[0][1]) > 0 and int(lines[0][3]) > 0, lines
+    assert lines[-1][4] == "0:00:00"

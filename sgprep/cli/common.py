@@ -196,9 +196,51 @@ def _compile_notice(count: dict):
     return timer
 
 
-def run_with_progress(label: str, run, frames: bool = False, **kwargs) -> tuple:
-    """Run a stage with progress bars over scans (and frames) with totals, rate and ETA; print its
-    notes, the scans that failed, and off a terminal one summary line."""
+#: seconds between two plain progress lines off a terminal (a SLURM log gets a heartbeat)
+LINE_EVERY_S = 30.0
+
+
+class ProgressLine:
+    """Off a terminal, where bars cannot draw: one plain line at most every :data:`LINE_EVERY_S`
+    seconds and at each scan's end, the same for every stage: ``label: done/total scans, done/total
+    frames (F frames/s), C crops (R crops/s), ETA h:mm:ss`` (ETA from frames when they are counted)."""
+
+    def __init__(self, label: str, scans: int, frames: int | None):
+        import time
+
+        self.clock, self.label, self.start = time.monotonic, label, time.monotonic()
+        self.last, self.totals = self.start, {"scans": scans, "frames": frames}
+        self.done = {"scans": 0, "frames": 0, "crops": 0}
+
+    def add(self, unit: str, n: int = 1, force: bool = False) -> None:
+        self.done[unit] += n
+        if force or self.clock() - self.last >= LINE_EVERY_S:
+            self.last = self.clock()
+            say(self.line())
+
+    def line(self) -> str:
+        elapsed = max(self.clock() - self.start, 1e-9)
+        parts = [f"{self.done['scans']}/{self.totals['scans']} scans"]
+        if self.totals["frames"] is not None:
+            parts.append(f"{self.done['frames']}/{self.totals['frames']} frames ({self.done['frames'] / elapsed:.2f} "
+                         "frames/s)")
+        if self.done["crops"]:
+            parts.append(f"{self.done['crops']} crops ({self.done['crops'] / elapsed:.1f} crops/s)")
+        unit = "frames" if self.totals["frames"] else "scans"
+        done, total = self.done[unit], self.totals[unit] or 0
+        eta = "-:--:--" if not done else _clock(elapsed * (total - done) / done)
+        return f"{self.label}: {', '.join(parts)}, ETA {eta}"
+
+
+def _clock(seconds: float) -> str:
+    seconds = max(0, int(round(seconds)))
+    return f"{seconds // 3600}:{seconds // 60 % 60:02d}:{seconds % 60:02d}"
+
+
+def run_with_progress(label: str, run, frames: bool = False, crops: bool = False, **kwargs) -> tuple:
+    """Run a stage with progress bars over scans (and frames, crops) with totals, rate and ETA, and
+    off a terminal a :class:`ProgressLine`; print its notes, the scans that failed, and off a
+    terminal one summary line."""
     import time
 
     from sgprep.datasets import select_scans
@@ -208,12 +250,16 @@ def run_with_progress(label: str, run, frames: bool = False, **kwargs) -> tuple:
     scan_ids = select_scans(kwargs["cfg"])[1]
     planned = frame_counts(kwargs["cfg"], scan_ids) if frames else {}
     count = {"seen": 0, "done": 0}  # frames reported one by one (serial), frames of finished scans
+    plain = None if sys.stderr.isatty() else ProgressLine(label, len(scan_ids), sum(planned.values()) if frames else None)
     with progress_bar() as bar:
         scans = bar.add_task(label, total=len(scan_ids))
         frame_task = bar.add_task("frames", total=sum(planned.values())) if frames else None
+        crop_task = bar.add_task("crops", total=None) if crops else None
 
         def frames_progress():
             bar.update(frame_task, completed=max(count["seen"], count["done"]))
+            if plain:
+                plain.add("frames", max(count["seen"], count["done"]) - plain.done["frames"])
 
         def scan_done(result):
             bar.advance(scans)
@@ -222,10 +268,15 @@ def run_with_progress(label: str, run, frames: bool = False, **kwargs) -> tuple:
             if frames:  # workers elsewhere report a scan's frames when it finishes
                 count["done"] += planned.get(result["scan_id"], 0)
                 frames_progress()
+            if plain:
+                plain.add("scans", force=True)
 
         if frames:
             kwargs["on_frame"] = lambda: (count.__setitem__("seen", count["seen"] + 1), frames_progress())
-        notice = _compile_notice(count) if frames and kwargs["cfg"].jobs == 1 else None  # frames reported one by one
+        if crops:
+            kwargs["on_crops"] = lambda n: (bar.advance(crop_task, n), plain and plain.add("crops", n))
+        # frames reported one by one; features' first frame waits for its model, not for numba
+        notice = _compile_notice(count) if frames and not crops and kwargs["cfg"].jobs == 1 else None
         try:
             manifest, results = run(on_scan=scan_done, **kwargs)
         finally:

@@ -182,7 +182,8 @@ def features(dataset: str = DatasetOpt, root: Optional[Path] = RootOpt, out: Opt
         "out": str(out) if out else None, "split": split, "split_scheme": split_scheme, "jobs": jobs,
         "executor": executor, "address": address, "features.weights": str(weights) if weights else None,
         "features.backbone": backbone, "features.device": device, "features.dtype": dtype})
-    manifest, results, failed = run_with_progress(f"features ({dataset})", run, cfg=cfg, force=force)
+    manifest, results, failed = run_with_progress(f"features ({dataset})", run, frames=True, crops=True, cfg=cfg,
+                                                  force=force)
     frames = sum(r["report"]["frames"] for r in results)
     objects = sum(r["report"]["objects"] for r in results)
     console.print(f"{dataset}: {len(results) - len(failed)} scans, {frames} frames with tokens, {objects} objects "

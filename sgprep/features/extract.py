@@ -47,11 +47,12 @@ class FeatureJob:
     spec: Spec
 
 
-def feature_scan(job: FeatureJob, threads: int = 1) -> dict:
-    """Compute and write one scan's two tables; returns its manifest entry. Bad data is reported, not raised."""
+def feature_scan(job: FeatureJob, threads: int = 1, on_frame=None, on_crops=None) -> dict:
+    """Compute and write one scan's two tables; returns its manifest entry. Bad data is reported, not
+    raised. ``on_frame()`` / ``on_crops(n)``: called as frames and crops are encoded (a serial run's progress)."""
     report = {"frames": 0, "objects": 0, "views": 0, "error": None}
     with scan_errors(job.scan_id, report, job.cfg.out) as failed:
-        tables = scan_tables(job, threads)
+        tables = scan_tables(job, threads, (on_frame or (lambda: None), on_crops or (lambda n: None)))
         folder, meta = Path(job.cfg.out) / job.cfg.dataset, table_metadata(job)
         shards = {}
         for name, table in tables.items():
@@ -71,7 +72,7 @@ def table_metadata(job: FeatureJob) -> dict:
             "weights_sha256": job.spec.sha256, "precision": job.spec.precision}
 
 
-def scan_tables(job: FeatureJob, threads: int) -> dict[str, pa.Table]:
+def scan_tables(job: FeatureJob, threads: int, progress=(lambda: None, lambda n: None)) -> dict[str, pa.Table]:
     """The ``patch_tokens`` and ``object_embeddings`` tables of one scan."""
     cfg, f = job.cfg, job.cfg.features
     scan = open_dataset(cfg.dataset, cfg.root).scan(job.scan_id)
@@ -81,7 +82,7 @@ def scan_tables(job: FeatureJob, threads: int) -> dict[str, pa.Table]:
     frames = [fr for fr in scan.frames() if fr.index in kept or fr.index in wanted]
     res = cfg.project.resolution
     # decoding and cropping in as many threads as this task has cores, 2 per thread queued ahead
-    tokens, cls = _encode(model, f, job.scan_id, ordered_map(lambda fr: _prepare(fr, f, fr.index in kept, wanted, res),
+    tokens, cls = _encode(model, f, job.scan_id, progress, ordered_map(lambda fr: _prepare(fr, f, fr.index in kept, wanted, res),
                                                              frames, max(1, threads)))
     rows, cols = token_grid(f.resize)
     if set(tokens) != kept:
@@ -129,7 +130,7 @@ def _prepare(frame, f: FeaturesConfig, tokens: bool, wanted: dict, resolution) -
     return frame.index, image, turn, crops
 
 
-def _encode(model, f: FeaturesConfig, scan_id: str, prepared) -> tuple[dict, dict]:
+def _encode(model, f: FeaturesConfig, scan_id: str, progress, prepared) -> tuple[dict, dict]:
     """Run the model over prepared frames in batches of ``batch_size``: frame → (P, D) patch tokens
     in ``patches`` order, (object, rank) → (L, D) CLS tokens of the view's levels. Every batch's
     output is checked finite (a NaN there would otherwise be stored and exit 0)."""
@@ -152,6 +153,7 @@ def _encode(model, f: FeaturesConfig, scan_id: str, prepared) -> tuple[dict, dic
         for (index, _, turned), t in zip(frame_batch, out):
             grid = to_patch_order(t[1:], rows, cols, turned)
             tokens[index] = (grid if f.drop_cls else np.concatenate([t[:1], grid])).astype(dtype)
+            progress[0]()
         frame_batch.clear()
 
     def flush_crops():
@@ -161,6 +163,7 @@ def _encode(model, f: FeaturesConfig, scan_id: str, prepared) -> tuple[dict, dic
         for key, x in crop_batch:
             cls[key] = out[at:at + len(x)]
             at += len(x)
+        progress[1](at)
         crop_batch.clear()
 
     for index, image, turned, crops in prepared:
@@ -295,10 +298,10 @@ def calibration_batch(cfg: Config, scan_id: str | None, size: int) -> tuple[np.n
     return np.stack(frames) if frames else none, np.stack(crops) if crops else none
 
 
-def run(cfg: Config, on_scan=None, force: bool = False, on_note=None) -> tuple[Path, list[dict]]:
+def run(cfg: Config, on_scan=None, force: bool = False, on_note=None, **progress) -> tuple[Path, list[dict]]:
     """The features of every selected scan ``project`` wrote, resuming: a scan is recomputed when its
     frames or its ``patches``/``object_views`` shards changed; other settings or weights are refused
-    (or replaced with ``--force``)."""
+    (or replaced with ``--force``). ``progress``: ``on_frame``/``on_crops`` of :func:`feature_scan`."""
     _require_torch()
     spec = spec_of(cfg)
     with locked(cfg.out):
@@ -323,4 +326,4 @@ def run(cfg: Config, on_scan=None, force: bool = False, on_note=None) -> tuple[P
                       extra={"backbone": spec.backbone, "block": spec.block, "weights": spec.weights,
                              "weights_sha256": spec.sha256, "precision_auto": None, **record},
                       gpus=1.0 if cfg.features.device == "cuda" else 0.0)
-        return run_stage(cfg, stage, splits, scans, on_scan, force, on_note)
+        return run_stage(cfg, stage, splits, scans, on_scan, force, on_note, **progress)
