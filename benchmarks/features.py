@@ -1,12 +1,14 @@
-"""`sgprep features` speed on CPU: frames per second and MB written for a randomly initialised
-ViT-S/14 (its default block 9: 10 of 12 blocks run), and the cost of every part besides the model
-(decode, resize, crops, writing) as a share of the model's time, measured side by side in one run.
+"""Which part bounds `sgprep features` on this machine: the host pipeline (decode, resize, turn, crop
+in 1…N threads) against the model at each precision on the device it runs on, side by side in one
+run, with the ratio host ÷ model (above 1: the host feeds faster than the model eats, the model
+bounds the stage; below 1: the host does).
 
-    python benchmarks/features.py [--frames 12] [--backbone vits14] [--threads 2]
+    python benchmarks/features.py [--frames 12] [--backbone vits14] [--crop-size 224] [--workers N]
 
 No weights can be downloaded here: the checkpoint is random, in the official key names (the model's
-cost does not depend on its values). Storage is also given for ViT-g/14's 1536 dims, from the bytes
-of one vitg14-wide shard (a 1-block random ViT-g/14, its per-frame size does not depend on depth).
+cost does not depend on its values); its default block (vits14: 9, 10 of 12 blocks run). The
+device is CUDA when torch sees one (TF32 is then measured too), else the CPU, where bfloat16 and
+float16 are emulated and slower.
 """
 
 from __future__ import annotations
@@ -27,76 +29,75 @@ def timed(fn, *args):
     return out, time.perf_counter() - start
 
 
+def host_rates(cfg, scan_id: str, workers: int) -> tuple[float, float]:
+    """(frames/s, crops/s) of the host pipeline alone: every frame of the scan decoded and prepared
+    as the stage does (:func:`sgprep.features.extract._prepare`) in ``workers`` threads."""
+    from sgprep.datasets import open_dataset
+    from sgprep.features.extract import _prepare, _wanted
+    from sgprep.store.runner import ordered_map
+
+    kept, _, wanted = _wanted(cfg, scan_id)
+    frames = [fr for fr in open_dataset(cfg.dataset, cfg.root).scan(scan_id).frames()
+              if fr.index in kept or fr.index in wanted]
+    prepared, seconds = timed(lambda: list(ordered_map(
+        lambda fr: _prepare(fr, cfg.features, fr.index in kept, wanted, cfg.project.resolution), frames, workers)))
+    crops = sum(len(x) for *_, views in prepared for *_, x in views)
+    return sum(image is not None for _, image, _, _ in prepared) / seconds, crops / seconds
+
+
+def model_rates(model, frames, crops, f, mode: str) -> tuple[float, float]:
+    """(frames/s, crops/s) of the model alone at ``mode`` on uint8 batches already prepared."""
+    model.precision = mode
+    model.encode(frames[:1], f.mean, f.std), model.encode(crops[:1], f.mean, f.std, cls_only=True)  # warm-up
+    _, tf = timed(model.encode, frames, f.mean, f.std)
+    _, tc = timed(lambda: model.encode(crops, f.mean, f.std, cls_only=True))
+    model.precision = "float32"
+    return len(frames) / tf, len(crops) / tc
+
+
 def main() -> None:
+    from sgprep.store.runner import usable_cpus
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=12)
     ap.add_argument("--backbone", default="vits14")
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--crop-size", type=int, default=224)
+    ap.add_argument("--workers", type=int, default=usable_cpus())
     args = ap.parse_args()
 
-    import numpy as np
-    import pyarrow.parquet as pq
     import torch
 
     from dinov2_files import save_official
     from sgprep.config import load_config
-    from sgprep.datasets import open_dataset
     from sgprep.features import extract
-    from sgprep.features.backbone import BACKBONES, Spec, load_backbone
-    from sgprep.features.images import crop_inputs, frame_input
+    from sgprep.features.backbone import BACKBONES, load_backbone
     from sgprep.products import project
     from sgprep.sample import write_rscan
-    from sgprep.store.shards import write_shard
 
-    torch.set_num_threads(args.threads)
     tmp = Path(tempfile.mkdtemp(prefix="sgprep-bench-features-"))
     try:
         width, depth, _, swiglu, *_ = BACKBONES[args.backbone]
         weights = save_official(tmp / "w.pth", width=width, depth=depth, swiglu=swiglu)
         write_rscan(tmp / "root", rooms=1, rescans=0, frames=args.frames, seed=1, detail=2.0)
-        sets = {"features.backbone": args.backbone, "features.weights": str(weights), "features.device": "cpu"}
-        cfg = load_config("3rscan", root=str(tmp / "root"), out=str(tmp / "out"), **sets)
+        cfg = load_config("3rscan", root=str(tmp / "root"), out=str(tmp / "out"), **{
+            "features.backbone": args.backbone, "features.weights": str(weights), "features.crop_size": args.crop_size})
         project.run(cfg)
         spec = extract.spec_of(cfg)
+        scan_id = sorted(p.stem.removeprefix("part-") for p in (tmp / "out" / "3rscan" / "patches").glob("*.parquet"))[0]
         model = load_backbone(spec)
-        f = cfg.features
-        scan_id = open_dataset("3rscan", cfg.root).scan_ids()[0]
-        scan = open_dataset("3rscan", cfg.root).scan(scan_id)
-        views = pq.read_table(next((tmp / "out" / "3rscan" / "object_views").glob("*.parquet"))).to_pylist()
-
-        frames = list(scan.frames())
-        rgbs, t_decode = timed(lambda: [fr.color() for fr in frames])
-        inputs, t_resize = timed(lambda: np.stack([frame_input(x, f.resize, True, f.mean, f.std) for x in rgbs]))
-        by_frame = {fr.index: x for fr, x in zip(frames, rgbs)}
-        crops, t_crops = timed(lambda: [crop_inputs(by_frame[v["frame_idx"]], v["crops"], (1.0, 1.0), True,
-                                                    f.crop_size, f.mean, f.std) for r in views for v in r["views"]])
-        batch = f.batch_size
-        _, t_model = timed(lambda: [model(inputs[i:i + batch]) for i in range(0, len(inputs), batch)])
-        stacked = np.concatenate(crops) if crops else np.zeros((0, 3, f.crop_size, f.crop_size), np.float32)
-        _, t_model_crops = timed(lambda: [model(stacked[i:i + batch]) for i in range(0, len(stacked), batch)])
-
-        tables, t_stage = timed(lambda: extract.scan_tables(extract.FeatureJob(cfg, scan_id, spec), args.threads))
-        _, t_write = timed(lambda: [write_shard(t, tmp / "w" / f"{n}.parquet", {}) for n, t in tables.items()])
-        mb = {n: (tmp / "w" / f"{n}.parquet").stat().st_size / 1e6 for n in tables}
-
-        n, c = len(frames), len(stacked)
-        print(f"{args.backbone} random weights, block {spec.block}, {n} frames at {f.resize[0]}x{f.resize[1]} "
-              f"(3RScan, upright), {c} crops at {f.crop_size}², batch {batch}, {args.threads} torch threads")
-        print(f"  model, frames : {t_model:7.2f} s  {n / t_model:6.2f} frames/s")
-        print(f"  model, crops  : {t_model_crops:7.2f} s  {c / max(t_model_crops, 1e-9):6.2f} crops/s")
-        model_time = t_model + t_model_crops
-        for name, t in (("decode", t_decode), ("resize+normalise", t_resize), ("crops", t_crops), ("writing", t_write)):
-            print(f"  {name:<16}: {t:7.3f} s  {100 * t / model_time:5.1f} % of the model's time")
-        print(f"  whole scan (scan_tables, decoding ahead in threads): {t_stage:.2f} s = {n / t_stage:.2f} frames/s")
-        print(f"  written: patch_tokens {mb['patch_tokens']:.3f} MB = {mb['patch_tokens'] / n:.4f} MB per frame "
-              f"({f.dtype}); object_embeddings {mb['object_embeddings']:.3f} MB for {len(views)} objects")
-        wide = save_official(tmp / "g.pth", width=1536, depth=1, swiglu=True)
-        gcfg = load_config("3rscan", root=str(tmp / "root"), out=str(tmp / "out"), **{
-            **sets, "features.backbone": "vitg14", "features.weights": str(wide), "features.block": 0})
-        gtables = extract.scan_tables(extract.FeatureJob(gcfg, scan_id, extract.spec_of(gcfg)), args.threads)
-        write_shard(gtables["patch_tokens"], tmp / "g.parquet", {})
-        per = (tmp / "g.parquet").stat().st_size / 1e6 / n
-        print(f"  vitg14 width (1536 dims, float16): {per:.4f} MB per frame vs the original's 0.88 (float32 pickle)")
+        frames, crops = extract.calibration_batch(cfg, scan_id, 16)
+        print(f"device {model.device} ({torch.get_num_threads()} torch threads), {args.backbone} block {spec.block}, "
+              f"frames {frames.shape[1]}x{frames.shape[2]}, crops {args.crop_size}², batches of 16")
+        modes = ["float32", *(["tf32"] if model.device.startswith("cuda") else []), "bfloat16", "float16"]
+        rates = {m: model_rates(model, frames, crops, cfg.features, m) for m in modes}
+        print(f"{'':22}" + "".join(f"{m:>22}" for m in modes))
+        print(f"{'model frames/s':22}" + "".join(f"{rates[m][0]:>22.2f}" for m in modes))
+        print(f"{'model crops/s':22}" + "".join(f"{rates[m][1]:>22.2f}" for m in modes))
+        for workers in range(1, args.workers + 1):
+            fps, cps = host_rates(cfg, scan_id, workers)
+            print(f"host {workers} worker(s): {fps:.1f} frames/s, {cps:.1f} crops/s; host ÷ model (crops): "
+                  + ", ".join(f"{m} {cps / rates[m][1]:.1f}×" for m in modes)
+                  + "  (> 1: the model bounds the stage)")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
