@@ -20,7 +20,8 @@ from sgprep.config import load_config  # noqa: E402
 from sgprep.datasets import open_dataset  # noqa: E402
 from sgprep.errors import DataError  # noqa: E402
 from sgprep.features import extract  # noqa: E402
-from sgprep.features.backbone import Backbone, Spec, check_state, hf_config, to_transformers  # noqa: E402
+from sgprep.features.backbone import Backbone, Spec, hf_config  # noqa: E402
+from sgprep.features.checkpoint import check_state, to_transformers  # noqa: E402
 from sgprep.features.images import crop_inputs, frame_input, normalise, resize_bicubic, scale_box, \
     to_patch_order  # noqa: E402
 from sgprep.products import project  # noqa: E402
@@ -225,7 +226,7 @@ def test_scaled_boxes_cover_the_same_region():
 
 
 def test_weights_are_found_in_the_local_caches_only(tmp_path, monkeypatch):
-    from sgprep.features.backbone import find_weights
+    from sgprep.features.checkpoint import find_weights
 
     monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch"))
     monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "hf"))
@@ -239,3 +240,196 @@ def test_weights_are_found_in_the_local_caches_only(tmp_path, monkeypatch):
     assert find_weights("vits14", None) == hub  # the torch-hub cache is looked in first
     with pytest.raises(DataError, match="dinov2_vitb14_pretrain.pth"):
         find_weights("vitb14", None)  # another backbone's file is not taken
+
+
+# -- float32 is pinned: every speed-up keeps today's numbers bit for bit -----------------------------
+#: sha256 of float32 outputs computed with the code before precision modes, uint8 transfers, bounded
+#: batches, deduplicated crops and the early stop existed (this machine's CPU torch; another CPU's
+#: BLAS may round otherwise, then recompute them at the commit that added this test)
+PINNED = {"value": "d4759450cecc3c8de904ac9c13ee89cb7406515ae0ce250228da5a43fc4720c5",
+          "token": "4add756d89765b52a81804dc9c84fa25ca1c9d430af206af4ef555e12b615f01",
+          "3rscan": "e85eb23e1b79257cf7fd518d2cef6874802429d35142980fc8a4dc873581d38b",
+          "scannet": "cabb1afbff60441b4ada6e4ca9b35fb28eeb5fd2887e749adb9fd5bf9c476070"}
+
+
+@pytest.mark.parametrize("facet", ["value", "token"])
+def test_float32_model_output_is_pinned(weights, facet):
+    x = np.random.default_rng(7).standard_normal((3, 3, 126, 224)).astype(np.float32)
+    out = Backbone(_spec(weights, facet=facet))(x)
+    assert hashlib.sha256(out.tobytes()).hexdigest() == PINNED[facet]
+    out[0, 0, 0] = np.nextafter(out[0, 0, 0], np.float32(2))  # control: one ulp is another hash
+    assert hashlib.sha256(out.tobytes()).hexdigest() != PINNED[facet]
+
+
+@pytest.mark.parametrize("dataset", ["3rscan", "scannet"])
+def test_float32_stage_output_is_pinned(projected, weights, tmp_path, dataset):
+    _run(projected[dataset], weights, tmp_path / "p", **{"features.dtype": "float32", "features.keep_levels": True})
+    h = hashlib.sha256()
+    for table, column in (("patch_tokens", "tokens"), ("object_embeddings", "embeddings"),
+                          ("object_embeddings", "levels")):
+        for path in sorted((tmp_path / "p" / dataset / table).glob("*.parquet")):
+            h.update(_values(path, column).tobytes())
+    assert h.hexdigest() == PINNED[dataset]
+
+
+# -- precision ------------------------------------------------------------------------------------
+def test_pixels_normalised_on_the_device_are_the_hosts_bit_for_bit(weights):
+    """Every uint8 value in every channel: the device's (x/255 − mean)/std is normalise()'s."""
+    cfg = load_config("3rscan").features
+    model = Backbone(_spec(weights))
+    pixels = np.stack(np.meshgrid(np.arange(256), np.arange(3), indexing="ij"), -1)[..., 0].astype(np.uint8)
+    pixels = np.repeat(pixels[:, :, None], 3, 2)  # (256, 3, 3): value v in every channel
+    with torch.inference_mode():
+        x = model._to_device(pixels[None]).permute(0, 3, 1, 2).float()
+        x = x / torch.tensor(255.0)
+        x = (x - torch.tensor(cfg.mean)[:, None, None]) / torch.tensor(cfg.std)[:, None, None]
+    host = normalise(pixels, cfg.mean, cfg.std)
+    assert np.array_equal(x[0].numpy(), host)
+    assert not np.array_equal(normalise(pixels, cfg.mean, (0.23, 0.224, 0.225)), host)  # control: another std
+
+
+@pytest.mark.parametrize("mode", ["bfloat16", "float16"])
+def test_half_precision_on_cpu_agrees_with_float32(weights, mode):
+    rng = np.random.default_rng(3)
+    pixels = rng.integers(0, 256, (4, 126, 224, 3), dtype=np.uint8)
+    cfg = load_config("3rscan").features
+    model = Backbone(_spec(weights))
+    ref = model.encode(pixels, cfg.mean, cfg.std).reshape(-1, 384)
+    model.precision = mode
+    low = model.encode(pixels, cfg.mean, cfg.std).reshape(-1, 384)
+    cos = (ref * low).sum(1)  # both L2-normalised
+    assert cos.mean() >= 0.9999 and not np.array_equal(ref, low)
+    assert np.array_equal((low @ ref.T).argmax(1), np.arange(len(ref)))  # each token's nearest is itself
+    shuffled = np.roll(low, 1, axis=0)  # control: tokens out of place are not their own nearest
+    assert not np.array_equal((shuffled @ ref.T).argmax(1), np.arange(len(ref)))
+
+
+def test_auto_chooses_the_fastest_mode_that_clears_the_threshold():
+    from sgprep.features.precision import Measured, choose
+
+    measured = [Measured("float32", 1.0, 1.0), Measured("tf32", 0.3, 0.9999),
+                Measured("bfloat16", 0.1, 0.79), Measured("float16", 0.2, 0.9995)]
+    assert choose(measured, 0.999)[0].mode == "float16"
+    assert choose(measured, 0.5)[0].mode == "bfloat16"
+    assert choose(measured, 0.99999)[0].mode == "float32"
+
+
+def test_auto_that_no_mode_satisfies_falls_back_to_float32_and_records_it(projected, weights, tmp_path):
+    import json
+
+    cfg = _run(projected["3rscan"], weights, tmp_path / "a",
+               **{"features.precision": "auto", "features.min_cosine": 1.0})
+    section = json.loads((tmp_path / "a" / "manifest.json").read_text())["datasets"]["3rscan"]["dinov2"]
+    assert section["precision"] == "float32"
+    measured = section["precision_auto"]["measured"]
+    assert set(measured) == {"float32", "bfloat16", "float16"} and measured["float32"]["worst_cosine"] == 1.0
+    assert measured["bfloat16"]["worst_cosine"] < 1.0  # the threshold, not chance, ruled bfloat16 out
+    meta = json.loads(pq.read_schema(next((tmp_path / "a" / "3rscan" / "patch_tokens").glob("*.parquet")))
+                      .metadata[b"sgprep"])
+    assert meta["precision"] == "float32"
+    # the same float32 numbers as a plain float32 run: the calibration leaves the model in float32
+    _run(projected["3rscan"], weights, tmp_path / "b")
+    assert _shards(tmp_path / "a", "3rscan") == _shards(tmp_path / "b", "3rscan")
+
+
+def test_precision_is_a_setting_resume_compares(projected, weights, tmp_path):
+    cfg = _run(projected["3rscan"], weights, tmp_path / "a", **{"features.precision": "bfloat16"})
+    meta = pq.read_schema(next((tmp_path / "a" / "3rscan" / "patch_tokens").glob("*.parquet"))).metadata[b"sgprep"]
+    assert b'"precision": "bfloat16"' in meta
+    with pytest.raises(DataError, match="other settings"):
+        extract.run(cfg.model_copy(update={"features": cfg.features.model_copy(update={"precision": "float32"})}))
+
+
+# -- memory ---------------------------------------------------------------------------------------
+_PEAK = r"""
+import sys
+import torch, transformers  # imported before the baseline: only the loading is measured
+from transformers import Dinov2Model
+from sgprep.features.backbone import Backbone, Spec, hf_config
+from sgprep.features.checkpoint import to_transformers
+path, way = sys.argv[1], sys.argv[2]
+
+def status(key):
+    return next(int(line.split()[1]) * 1024 for line in open("/proc/self/status") if line.startswith(key))
+
+open("/proc/self/clear_refs", "w").write("5")  # the peak (VmHWM) starts again from here
+base = status("VmRSS:")
+if way == "new":
+    model = Backbone(Spec("vitg14", path, "t", 2, "value", "cpu"))
+else:  # the loading before this change: a randomly initialised model, then the whole file beside it
+    model = Dinov2Model(hf_config("vitg14", 3))
+    model.load_state_dict(to_transformers(torch.load(path, weights_only=True), True), strict=False)
+print(status("VmHWM:") - base)
+"""
+
+
+@pytest.mark.skipif(not Path("/proc/self/clear_refs").exists(), reason="reads peak RSS from /proc (Linux)")
+def test_a_vitg_width_checkpoint_loads_in_about_its_own_size(tmp_path):
+    """3 blocks of ViT-g/14 width (1536, SwiGLU): the peak RSS of loading (VmHWM, reset after the
+    imports) ≤ 1.25 × the file; control: the old way (random init, then the whole file beside it)
+    needs more."""
+    import subprocess
+    import sys
+
+    path = save_official(tmp_path / "dinov2_vitg14_pretrain.pth", width=1536, depth=3, swiglu=True)
+    size = path.stat().st_size
+    grown = {}
+    for way in ("new", "old"):
+        run = subprocess.run([sys.executable, "-c", _PEAK, str(path), way], capture_output=True, text=True, timeout=300)
+        assert run.returncode == 0, run.stderr[-2000:]
+        grown[way] = int(run.stdout.split()[-1])
+    assert grown["new"] <= 1.25 * size, (grown, size)
+    assert grown["old"] > 1.25 * size, (grown, size)  # control
+
+
+@pytest.fixture(scope="module")
+def two_scans(tmp_path_factory):
+    """A 3RScan room and its rescan, 2 frames each, projected."""
+    top = tmp_path_factory.mktemp("two")
+    write_rscan(top / "3rscan", rooms=1, rescans=1, frames=2, seed=6, detail=2.0)
+    cfg = load_config("3rscan", root=str(top / "3rscan"), out=str(top / "out"))
+    project.run(cfg)
+    return cfg
+
+
+def test_jobs_2_keeps_no_model_in_the_main_process(two_scans, weights, tmp_path):
+    from sgprep.features import backbone
+
+    backbone.release_backbones()
+    _run(two_scans, weights, tmp_path / "a", jobs=2)
+    assert backbone._built.cache_info().currsize == 0  # the 2 workers hold the 2 models
+    _run(two_scans, weights, tmp_path / "b", jobs=1)
+    assert backbone._built.cache_info().currsize == 1  # control: a serial run keeps (and uses) its own
+    assert _shards(tmp_path / "a", "3rscan") == _shards(tmp_path / "b", "3rscan")
+
+
+def test_format_is_told_by_the_bytes_not_the_name(weights, tmp_path):
+    """A good safetensors file named .pth loads as safetensors; control: text named .safetensors is refused."""
+    from safetensors.torch import save_file
+
+    save_file({k: v.contiguous() for k, v in torch.load(weights, weights_only=True).items()}, tmp_path / "model.pth")
+    x = np.random.default_rng(0).standard_normal((1, 3, 28, 42)).astype(np.float32)
+    assert np.array_equal(Backbone(_spec(weights))(x), Backbone(_spec(tmp_path / "model.pth"))(x))
+    (tmp_path / "text.safetensors").write_text("not a checkpoint at all")
+    with pytest.raises(DataError, match="neither safetensors nor a torch file"):
+        Backbone(_spec(tmp_path / "text.safetensors"))
+
+
+def test_a_run_redirected_to_a_file_logs_progress_lines_with_an_eta(two_scans, weights, tmp_path):
+    import re
+    import subprocess
+    import sys
+
+    shutil.copytree(two_scans.out, tmp_path / "out")
+    with open(tmp_path / "log", "w") as log:  # not a terminal: no bars, plain lines
+        run = subprocess.run([sys.executable, "-m", "sgprep", "features", "--dataset", "3rscan", "--root",
+                              str(two_scans.root), "--out", str(tmp_path / "out"), "--weights", str(weights),
+                              "--backbone", "vits14", "--device", "cpu", "--set", "features.block=1",
+                              "--set", "features.crop_size=28"], stdout=log, stderr=subprocess.STDOUT, timeout=600)
+    text = (tmp_path / "log").read_text()
+    assert run.returncode == 0, text
+    lines = re.findall(r"^features \(3rscan\): (\d)/2 scans, (\d+)/(\d+) frames \([\d.]+ frames/s\), (\d+) crops "
+                       r"\([\d.]+ crops/s\), ETA (\d+:\d\d:\d\d|-:--:--)$", text, re.M)
+    assert [n for n, *_ in lines] == ["1", "2"], text  # one at each scan's end, the first while it runs
+    assert lines[0][4] != "-:--:--" and int(lines[0][1]) > 0 and int(lines[0][3]) > 0, lines
+    assert lines[-1][4] == "0:00:00"
