@@ -90,6 +90,18 @@ def set_zip_method(path: Path, name: str, method: int) -> None:
     path.write_bytes(bytes(data))
 
 
+def encrypt_zip(path: Path) -> None:
+    """Mark every member of a zip as encrypted (general purpose flag bit 0, in its local header and
+    its central-directory entry), as a password-protected archive is: zipfile then refuses to read it."""
+    data = bytearray(path.read_bytes())
+    for signature, flags in ((b"PK\x03\x04", 6), (b"PK\x01\x02", 8)):
+        pos = data.find(signature)
+        while pos >= 0:
+            data[pos + flags] |= 1
+            pos = data.find(signature, pos + 4)
+    path.write_bytes(bytes(data))
+
+
 def bomb(data: bytes, size: int = 16 << 20) -> bytes:
     """A JPEG with its header intact and ``size`` bytes of zeros before its end marker: a member that
     inflates far beyond what its header's width × height × channels can hold."""

@@ -125,6 +125,9 @@ RSCAN = [
          names="frame-000002.color.jpg"),
     Case("zip-deflate64-colour", "3rscan", lambda r: F.set_zip_method(F.rscan_file(r, "sequence.zip"),
          "frame-000002.color.jpg", 9), skipped={UNREADABLE_COLOUR: 1}, names="frame-000002.color.jpg"),
+    # one encrypted sequence.zip fails its scan only: nothing reads a scan outside the scan's error handling
+    Case("zip-encrypted", "3rscan", lambda r: F.encrypt_zip(F.rscan_file(r, "sequence.zip")), project=1, failed=1,
+         names="sequence.zip"),
     Case("fifo-colour", "3rscan", lambda r: F.fifo(F.unzip_sequence(r) / "frame-000002.color.jpg"),
          skipped={UNREADABLE_COLOUR: 1}, names="frame-000002.color.jpg"),
     # frame counts come from the scan's metadata: a file of a frame beyond it is one finding, read by no stage

@@ -144,9 +144,9 @@ class Sequence:
                 return head + fh.read()
         except KeyError:
             raise MissingFileError(where, _RESEQUENCE) from None
-        except NotImplementedError as err:  # zipfile: "That compression method is not supported"
+        except (NotImplementedError, RuntimeError) as err:  # zipfile: an unsupported method, an encrypted member
             raise DataError(where, f"is stored in a way sgprep cannot read ({err})",
-                            "re-zip sequence.zip with deflate (zip -r)") from None
+                            "re-zip sequence.zip with deflate and no password (zip -r)") from None
         except (zipfile.BadZipFile, OSError, EOFError, zlib.error) as err:
             raise DataError(self.path, f"member '{name}' is unreadable ({err})", _RESEQUENCE) from None
 
