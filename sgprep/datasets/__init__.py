@@ -41,7 +41,7 @@ def open_dataset(name: str, root: str | Path) -> Dataset:
     cls, root = reader(name), Path(root)
     stamps = tuple((p.name, p.stat().st_size, p.stat().st_mtime_ns) for p in cls.shared_files(root)) \
         if root.is_dir() else ()
-    key = (name, str(root.resolve()), stamps)
+    key = (name, str(root), str(root.resolve()), stamps)  # a reader keeps its root as given: both
     if key not in _OPENED:
         if len(_OPENED) > 8:
             _OPENED.clear()
