@@ -198,10 +198,12 @@ def parse_sets(items) -> dict[str, object]:
     return out
 
 
-def load_config(dataset: str, path: str | Path | None = None, sets: dict | None = None, **overrides) -> Config:
-    """Validated config of ``dataset``: the bundled ``configs/<dataset>.yaml``, then ``path`` (a full
-    or partial YAML, merged over it field by field), then ``sets`` (``--set`` pairs, from
-    :func:`parse_sets`), then ``overrides`` (the commands' own flags).
+def load_config(dataset: str, path: str | Path | None = None, sets: dict | None = None, *,
+                recorded: dict | None = None, **overrides) -> Config:
+    """Validated config of ``dataset``: the bundled ``configs/<dataset>.yaml``, then ``recorded``
+    (what OUT's manifest records, nested like the config), then ``path`` (a full or partial YAML,
+    merged over it field by field), then ``sets`` (``--set`` pairs, from :func:`parse_sets`), then
+    ``overrides`` (the commands' own flags).
 
     ``sets`` and ``overrides`` use dotted names for nested fields (``{"sample.seed": 3}``); ``None``
     override values are ignored. A bad value is reported against where it came from: the flag,
@@ -212,6 +214,9 @@ def load_config(dataset: str, path: str | Path | None = None, sets: dict | None 
     bundled = f"configs/{dataset}.yaml"
     data = _read_yaml(resources.files("sgprep.configs") / f"{dataset}.yaml", bundled)
     origin: dict[str, str] = {}  # dotted key → where its value came from, for error messages
+    if recorded:
+        data = _merge(data, recorded)
+        origin.update({k: "OUT/manifest.json" for k in _keys(recorded)})
     if path is not None:
         source = Path(path)
         if not source.is_file():

@@ -90,3 +90,23 @@ def test_progress_totals_are_known_up_front_with_any_jobs(tmp_path):
                       "--set", "project.frame_step=2")
         assert result.exit_code == 0, result.output
         assert "projecting 3rscan, this run: 6 scans computed (0 failed), 36 frames in" in result.output
+
+
+def test_frame_counting_runs_inside_each_scans_error_handling(tmp_path, monkeypatch):
+    """A scan whose frame listing raises anything (a RuntimeError, as zipfile does for an encrypted
+    member) counts 0 frames, and fails in the run with its reason; the run goes on (issue 28 §3)."""
+    from sgprep.cli.common import frame_counts, run_config
+    from sgprep.datasets import select_scans
+    from sgprep.datasets.rscan import RScanScan
+
+    cfg = run_config("3rscan", None, [], out=str(tmp_path / "o"))
+    scans, real = select_scans(cfg)[1], RScanScan.frame_indices
+
+    def listing(scan):
+        if scan.scan_id == scans[0]:
+            raise RuntimeError("File is encrypted, password required for extraction")
+        return real(scan)
+
+    monkeypatch.setattr(RScanScan, "frame_indices", listing)
+    counts = frame_counts(cfg, scans)
+    assert counts[scans[0]] == 0 and all(counts[s] == 12 for s in scans[1:])

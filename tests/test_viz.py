@@ -258,7 +258,7 @@ def test_viz_says_which_frames_and_scans_there_are(shards, tmp_path):
     ok = viz("frame", "-d", "3rscan", "--scan", scan.scan_id, "--frame", done[-1], "--out", out, "--to", tmp_path)
     assert ok.exit_code == 0 and (tmp_path / f"{scan.scan_id}-frame.png").is_file(), ok.output
     wrong = viz("frame", "-d", "3rscan", "--scan", scan.scan_id, "--out", out, "--root", SAMPLE / "3rscan")
-    assert "is not a scan of" in one_line(wrong)  # --root overrides the manifest
+    assert "contradicts" in one_line(wrong)  # OUT's labels are of its own root: another --root is refused
 
 
 def test_viz_without_its_extra_names_it(shards, tmp_path, monkeypatch):

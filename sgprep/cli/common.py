@@ -83,12 +83,26 @@ SetOpt = typer.Option(None, "--set", help="set any config field, repeatable: --s
                       "(`sgprep config` lists them)")
 
 
-def run_config(dataset: str, config: Path | None, sets, **overrides) -> Config:
-    """The run's config (:func:`sgprep.config.load_config`), its default root found wherever the
-    command runs: when the root is the bundled sample's relative ``sample_data/<dataset>`` and the
-    working directory has none, the checkout's own (an editable install), else a copy generated once
-    into the user cache from the same sample settings."""
-    cfg = load_config(dataset, config, parse_sets(sets), **overrides)
+def run_config(dataset: str, config: Path | None, sets, stage: str | None = None, force: bool = False,
+               from_out: bool = True, **overrides) -> Config:
+    """The run's config (:func:`sgprep.config.load_config`) laid over what OUT's manifest records
+    (``from_out``, docs/architecture.md): the root and the settings its outputs were made with come
+    from there (:func:`sgprep.store.stage.recorded_settings`), and a value that contradicts them is
+    refused before anything is read (:func:`sgprep.store.stage.check_settings`; ``stage``: the first
+    stage the command runs, whose own settings change with ``force``; None: the command only reads
+    OUT). The default root is found wherever the command runs: when OUT records none and the root
+    is the bundled sample's relative ``sample_data/<dataset>`` and the working directory has none,
+    the checkout's own (an editable install), else a copy generated once into the user cache from
+    the same sample settings."""
+    sets = parse_sets(sets)
+    cfg = load_config(dataset, config, sets, **overrides)
+    if from_out:
+        from sgprep.store.stage import check_settings, recorded_settings
+
+        recorded = recorded_settings(cfg.out, dataset, cfg.graphs.source)
+        if recorded:
+            cfg = load_config(dataset, config, sets, recorded=recorded, **overrides)
+            check_settings(cfg, stage, force)
     if cfg.root != Path(_bundled()[dataset]["root"]) or cfg.root.is_dir():
         return cfg
     import sgprep
@@ -103,6 +117,13 @@ def run_config(dataset: str, config: Path | None, sets, **overrides) -> Config:
         console.print(f"{cfg.root} is not here: generating the bundled sample into {path} (first use only)")
         cached(dataset, lambda folder: write_sample(dataset, folder, cfg.sample), cfg.sample, "sample")
     return cfg.model_copy(update={"root": path})
+
+
+def out_records(out: Path | None, dataset: str) -> bool:
+    """Whether ``out`` (None: not given) records a run of ``dataset``: the root then comes from there."""
+    from sgprep.store.stage import recorded_settings
+
+    return out is not None and "root" in recorded_settings(out, dataset)
 
 
 INTERRUPTED = "interrupted (Ctrl-C): the scans finished so far are kept, and a rerun of the command goes on from them"
@@ -164,15 +185,16 @@ def progress_bar() -> Progress:
 
 def frame_counts(cfg: Config, scan_ids: list[str]) -> dict[str, int]:
     """Frames ``project`` will label per scan, known up front from each scan's frame listing (the
-    ``sequence.zip`` index, the ``.sens`` header); 0 for a scan that cannot be opened (it fails)."""
+    ``sequence.zip`` index, the ``.sens`` header); 0 for a scan that cannot be read (it then fails
+    in the run, with its reason). Reading a scan, this runs inside the scan's own error handling."""
     from sgprep.datasets import open_dataset
+    from sgprep.store.runner import scan_errors
 
     dataset, step, out = open_dataset(cfg.dataset, cfg.root), cfg.project.frame_step, {}
     for scan_id in scan_ids:
-        try:
+        out[scan_id] = 0
+        with scan_errors(scan_id, {"error": None}, cfg.out):
             out[scan_id] = sum(1 for i in dataset.scan(scan_id).frame_indices() if i % step == 0)
-        except (DataError, OSError, ValueError):
-            out[scan_id] = 0
     return out
 
 

@@ -67,7 +67,7 @@ def check(dataset: str = DatasetOpt, root: Optional[Path] = RootOpt,
     (quirks the stages handle); 1: errors (or warnings, with --strict); 2: usage."""
     from sgprep.datasets.check import check_dataset
 
-    cfg = run_config(dataset, config, sets, root=str(root) if root else None)
+    cfg = run_config(dataset, config, sets, from_out=False, root=str(root) if root else None)
     with progress_bar() as bar:
         scans, frames = bar.add_task(f"checking {cfg.root}", total=None), bar.add_task("frames", total=None)
         report = check_dataset(dataset, cfg.root, on_scan=lambda _: bar.advance(scans), quick=quick,
@@ -118,7 +118,7 @@ def project(dataset: str = DatasetOpt,
             size = [int(v) for v in resolution.lower().split("x")]
         except ValueError:
             raise DataError("--resolution", f"'{resolution}' is not WIDTHxHEIGHT", "e.g. --resolution 480x270") from None
-    cfg = run_config(dataset, config, sets, root=str(root) if root else None, **{
+    cfg = run_config(dataset, config, sets, "project", force, root=str(root) if root else None, **{
         "out": str(out) if out else None, "split": split, "split_scheme": split_scheme, "jobs": jobs,
         "executor": executor, "address": address, "verify_inputs": verify_inputs, "project.engine": engine, "project.patch_rule": patch_rule,
         "project.resolution": size, "project.save_id_maps": save_id_maps})
@@ -150,9 +150,9 @@ def graphs(dataset: Optional[str] = AnyDatasetOpt,
         raise DataError("--export", f"unknown format '{export}'", "use graphml or json")
     code = 0
     for name in _datasets(dataset, out, config, sets):
-        cfg = run_config(name, config, sets, root=str(root) if root else None, out=str(out) if out else None,
-                      split=split, split_scheme=split_scheme, jobs=jobs, executor=executor, address=address,
-                      verify_inputs=verify_inputs)
+        cfg = run_config(name, config, sets, "graphs", force, root=str(root) if root else None,
+                         out=str(out) if out else None, split=split, split_scheme=split_scheme, jobs=jobs,
+                         executor=executor, address=address, verify_inputs=verify_inputs)
         manifest, results, failed = run_with_progress(f"scene graphs ({name})", run, cfg=cfg,
                                                rebuild_vocabulary=rebuild_vocabulary, export_format=export, force=force)
         nodes = sum(r["report"]["nodes"] for r in results)
@@ -178,7 +178,7 @@ def features(dataset: str = DatasetOpt, root: Optional[Path] = RootOpt, out: Opt
     patch-label order, and top-K multi-level object embeddings. Resumes and exits like ``project``."""
     from sgprep.features.extract import run
 
-    cfg = run_config(dataset, config, sets, root=str(root) if root else None, **{
+    cfg = run_config(dataset, config, sets, "dinov2", force, root=str(root) if root else None, **{
         "out": str(out) if out else None, "split": split, "split_scheme": split_scheme, "jobs": jobs,
         "executor": executor, "address": address, "features.weights": str(weights) if weights else None,
         "features.backbone": backbone, "features.device": device, "features.dtype": dtype})

@@ -9,7 +9,6 @@ import typer
 
 from sgprep.cli.common import (ConfigOpt, DatasetOpt, OutOpt, SetOpt, run_config,
                                data_errors, progress_bar, app, console, say)
-from sgprep.config import load_config, parse_sets
 from sgprep.errors import DataError
 
 
@@ -24,7 +23,7 @@ def viz(kind: str = typer.Argument(..., help=", ".join(VIZ_KINDS)),
         object_id: Optional[int] = typer.Option(None, "--object",
                                                 help="instance id (object; default: the most seen non-structural)"),
         root: Optional[Path] = typer.Option(None, "--root", "-r", help="dataset root (default: the one `project` "
-                                            "wrote OUT from, as its manifest says)"),
+                                            "wrote OUT from, as its manifest says; another is refused)"),
         out: Optional[Path] = OutOpt, to: Path = typer.Option(Path("viz"), help="folder for the PNG"),
         sets: Optional[list[str]] = SetOpt, config: Optional[Path] = ConfigOpt) -> None:
     """Draw one picture of the ground truth as PNG: a frame's label overlay and patch grid, an object's
@@ -36,10 +35,7 @@ def viz(kind: str = typer.Argument(..., help=", ".join(VIZ_KINDS)),
 
     if kind not in VIZ_KINDS:
         raise DataError("KIND", f"'{kind}' is not a picture sgprep draws", f"use one of {', '.join(VIZ_KINDS)}")
-    out = out or load_config(dataset, config, parse_sets(sets)).out
-    if root is None and config is None and "root" not in parse_sets(sets):
-        root = _written_root(out, dataset)
-    cfg = run_config(dataset, config, sets, out=str(out), root=str(root) if root else None)
+    cfg = run_config(dataset, config, sets, out=str(out) if out else None, root=str(root) if root else None)
     if kind == "stats":
         console.print(f"wrote {pictures.save_picture(plots.stats_plot(cfg.out, dataset), to / f'{dataset}-stats.png')}")
         return
@@ -68,16 +64,6 @@ def viz(kind: str = typer.Argument(..., help=", ".join(VIZ_KINDS)),
         raise DataError("--scan", f"{scan} is a reference scan: it has nothing to be compared with",
                         "pass one of its rescans")
     console.print(f"wrote {pictures.save_picture(image, to / f'{scan}-{kind}.png')}")
-
-
-def _written_root(out: Path, dataset: str) -> Path | None:
-    """The dataset root ``project`` wrote ``out`` from (its manifest's config), None when unknown."""
-    from sgprep.store.manifest import MANIFEST, read_manifest
-
-    try:
-        return Path(read_manifest(Path(out) / MANIFEST)["datasets"][dataset]["project"]["config"]["root"])
-    except (OSError, DataError, KeyError, TypeError):
-        return None
 
 
 def _one_scan(data, scan: str | None, root: Path, kind: str) -> str:

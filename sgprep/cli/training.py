@@ -10,7 +10,7 @@ from rich.console import Console
 from rich.table import Table
 
 from sgprep.cli.common import (ConfigOpt, DatasetOpt, ForceOpt, OutOpt, RootOpt, SetOpt, run_config,
-                               data_errors, progress_bar, run_with_progress, app, console, say)
+                               data_errors, out_records, progress_bar, run_with_progress, app, console, say)
 from sgprep.config import DATASETS, load_config, parse_sets
 from sgprep.errors import DataError
 
@@ -52,10 +52,10 @@ def train_minimal(dataset: str = typer.Option("3rscan", "--dataset", "-d", help=
         raise DataError("--loss", f"'{loss}' is not 'paper' or 'v1'", "see --help")
     if not modalities or set(modalities) - set(MODALITIES):
         raise DataError("--modalities", f"'{modalities}' is not a combination of {''.join(MODALITIES)}", "e.g. PASR")
-    if root is None and config is None and "root" not in parse_sets(sets):
+    if root is None and config is None and "root" not in parse_sets(sets) and not out_records(out, dataset):
         root, out = _training_set(dataset), out or Path(load_config(dataset).out) / "synthetic"
-    cfg = run_config(dataset, config, sets, root=str(root) if root else None, out=str(out) if out else None,
-                  **{"features.weights": str(weights) if weights else None})
+    cfg = run_config(dataset, config, sets, "project", force, root=str(root) if root else None,
+                     out=str(out) if out else None, **{"features.weights": str(weights) if weights else None})
     run_with_progress("projecting", project_stage.run, frames=True, cfg=cfg, force=force)
     run_with_progress("scene graphs", graphs_stage.run, cfg=cfg, force=force)
     tables = {}

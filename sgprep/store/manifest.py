@@ -131,10 +131,22 @@ class Manifest:
             removed = [p for entry in self.section.get("scans", {}).values() for p in self.shard_paths(entry)]
             self.section = {}
         self.data["datasets"][self.dataset]["splits"] = splits
-        self.section = {**self.section, "config_hash": settings, "config": json.loads(cfg.model_dump_json()),
+        # the root absolute: later stages, `report` and `viz` read it from any working directory
+        config = {**json.loads(cfg.model_dump_json()), "root": str(Path(cfg.root).resolve())}
+        self.section = {**self.section, "config_hash": settings, "config": config,
                         **(extra or {}), "scans": self.section.get("scans", {})}
         self.data["datasets"][self.dataset][self.stage] = self.section
         return removed
+
+    def drop(self, stages: set[str]) -> list[Path]:
+        """Remove the sections ``stages`` of the dataset (outputs of settings a forced run replaces,
+        this stage's own included); returns their shard paths."""
+        sections = self.data["datasets"].setdefault(self.dataset, {})
+        paths = [p for name in sorted(stages) for entry in sections.pop(name, {}).get("scans", {}).values()
+                 for p in self.shard_paths(entry)]
+        if self.stage in stages:
+            self.section = {}
+        return paths
 
     def shard_paths(self, entry: dict) -> list[Path]:
         return [self.out / shard["path"] for shard in entry["shards"].values()]

@@ -4,11 +4,16 @@ finishes, and removing shards that no longer belong to the outputs (docs/reliabi
 A scan is skipped when its manifest entry has no error, its shards are all present with the
 recorded size and sha256, and it was made under the same settings hash from the same inputs: the
 sizes and modification times of every file the scan reads (:func:`fingerprint`).
+
+OUT's manifest is the one source of truth for the settings its outputs were made with
+(:data:`READS`, docs/architecture.md): :func:`recorded_settings` gives them to the config of the
+next run, and :func:`run_stage` refuses a run that contradicts them.
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -17,7 +22,8 @@ from sgprep.config import Config
 from sgprep.datasets import Dataset, open_dataset
 from sgprep.errors import DataError
 from sgprep.store.card import write_card
-from sgprep.store.manifest import Manifest, own_folder
+from sgprep.store.manifest import MANIFEST, Manifest, own_folder, read_manifest
+from sgprep.store.schemas import graph_table_name
 from sgprep.store.shards import sha256
 from sgprep.store.runner import run_scans, usable_cpus
 
@@ -46,6 +52,131 @@ class Stage:
     inputs: Callable[[str], str] | None = None
     extra: dict = field(default_factory=dict)
     gpus: float = 0.0
+
+
+#: The config fields (dotted prefixes) that shape each stage's outputs, stages in pipeline order.
+#: A field's recorded value is the one of the first section of OUT, in this order, that records it:
+#: the stage that made it, whose outputs the later ones read. Every ``graphs_<source>`` section is a
+#: ``graphs`` one; ``features`` is train-minimal's built-in features, made from project's shards.
+READS: dict[str, tuple[str, ...]] = {"project": ("root", "split_scheme", "project"),
+                                     "graphs": ("root", "split_scheme", "graphs"),
+                                     "dinov2": ("root", "split_scheme", "project", "features"),
+                                     "features": ("root", "split_scheme", "project")}
+#: fields under those prefixes that shape no output: where the model runs, its batch, and the
+#: weights' path (their content does, through the sha256 in the settings hash)
+UNSHAPING = ("features.weights", "features.device", "features.batch_size")
+#: the section whose shards a stage reads: without it the stage has nothing to do
+UPSTREAM = {"dinov2": "project", "features": "project"}
+#: the command that writes a section
+COMMANDS = {"project": "project", "graphs": "graphs", "dinov2": "features", "features": "train-minimal"}
+
+
+def _kind(section: str) -> str:
+    return "graphs" if section.startswith("graphs") else section
+
+
+def _reads(section: str, source: str) -> tuple[str, ...]:
+    """The fields ``section`` records for a run of graphs source ``source``: a graphs section of
+    another source shares only the root and the splits."""
+    if _kind(section) == "graphs" and section != graph_table_name("graphs", source):
+        return READS["graphs"][:2]
+    return READS.get(_kind(section), ())
+
+
+def _shaping(config: dict, prefixes: tuple[str, ...], prefix: str = "") -> dict[str, object]:
+    """{dotted field: value} of the leaves of a config mapping under ``prefixes``, :data:`UNSHAPING` left out."""
+    out = {}
+    for key, value in config.items():
+        name = prefix + key
+        if isinstance(value, dict):
+            out.update(_shaping(value, prefixes, name + "."))
+        elif name not in UNSHAPING and any(name == p or name.startswith(p + ".") for p in prefixes):
+            out[name] = value
+    return out
+
+
+def _sections(data: dict, dataset: str, source: str) -> list[tuple[str, dict[str, object]]]:
+    """(section, the settings it records) of every stage section of ``dataset``, in stage order."""
+    sections = data["datasets"].get(dataset, {})
+    named = sorted((s for s in sections if _kind(s) in READS), key=lambda s: list(READS).index(_kind(s)))
+    return [(s, _shaping(sections[s]["config"], _reads(s, source))) for s in named
+            if isinstance(sections[s], dict) and isinstance(sections[s].get("config"), dict)]
+
+
+def _records(data: dict, dataset: str, source: str) -> dict[str, tuple[object, str]]:
+    """dotted field → (its recorded value, the section it comes from: the first in stage order)."""
+    out: dict[str, tuple[object, str]] = {}
+    for section, settings in _sections(data, dataset, source):
+        for key, value in settings.items():
+            out.setdefault(key, (value, section))
+    return out
+
+
+def recorded_settings(out: Path, dataset: str, source: str = "annotations") -> dict:
+    """The settings OUT's manifest records for ``dataset`` (:data:`READS`; the root absolute), as a
+    nested mapping to lay under a run's own (``load_config(recorded=…)``); empty when OUT records no
+    run of it. ``source``: the run's graphs source, which picks the graphs section."""
+    path = Path(out) / MANIFEST
+    nested: dict = {}
+    for key, (value, _) in (_records(read_manifest(path), dataset, source) if path.is_file() else {}).items():
+        *parents, leaf = key.split(".")
+        node = nested
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = value
+    return nested
+
+
+def _same(key: str, a, b) -> bool:
+    return Path(a).resolve() == Path(b).resolve() if key == "root" else a == b
+
+
+def _shown(key: str, value) -> str:
+    return str(Path(value).resolve()) if key == "root" else value if isinstance(value, str) else json.dumps(value)
+
+
+def check_settings(cfg: Config, stage: str | None, force: bool = False) -> set[str]:
+    """Refuse a run of ``stage`` whose settings contradict what OUT records, in one line naming both
+    values: before a command reads anything (``run_config``), and again as the stage starts. A field
+    an earlier stage made is that stage's to change; one that ``stage`` makes changes with ``force``:
+    returns the sections recorded with its old value (this one's included), whose outputs are then
+    replaced. ``stage`` None: a command that only reads OUT (``viz``), which may change nothing."""
+    path = Path(cfg.out) / MANIFEST
+    data = read_manifest(path) if path.is_file() else {"datasets": {}}
+    source, order = cfg.graphs.source, list(READS)
+    stage = graph_table_name("graphs", source) if stage and _kind(stage) == "graphs" else stage
+    sections, records = _sections(data, cfg.dataset, source), _records(data, cfg.dataset, source)
+    reads = _reads(stage, source) if stage else tuple(dict.fromkeys(p for v in READS.values() for p in v))
+    replaced: set[str] = set()
+    for key, value in _shaping(json.loads(cfg.model_dump_json()), reads).items():
+        if key not in records or _same(key, value, records[key][0]):
+            continue
+        was, section = records[key]
+        upstream = stage is None or order.index(_kind(section)) < order.index(_kind(stage))
+        if upstream or not force:
+            fix = (f"leave it out (OUT gives it), or rerun `sgprep {COMMANDS[_kind(section)]}` with it and --force"
+                   if upstream else "leave it out to go on with the recorded value, pass --force to replace "
+                   "those outputs, or pass another --out")
+            raise DataError("--" + key.replace("_", "-") if "." not in key else key,
+                            f"{_shown(key, value)} contradicts the {_shown(key, was)} that {path} records for its "
+                            f"{cfg.dataset} '{section}' outputs", fix)
+        replaced |= {s for s, settings in sections if key in settings and not _same(key, value, settings[key])}
+    return replaced
+
+
+def _upstream(cfg: Config, stage: str, manifest: Manifest, scans: list[str]) -> None:
+    """A stage that reads another's shards, with none of them to read, says so (run-level)."""
+    needs = UPSTREAM.get(stage)
+    if needs is None or scans:
+        return
+    where = f"--out {cfg.out}"
+    if needs not in manifest.data["datasets"].get(cfg.dataset, {}):
+        raise DataError(manifest.path, f"records no `{needs}` run of {cfg.dataset}, so `sgprep {COMMANDS[stage]}` has "
+                        "nothing to do",
+                        f"run `sgprep {needs} --dataset {cfg.dataset} --root DIR {where}` first")
+    raise DataError(manifest.path, f"lists no {cfg.dataset} scan of --split {cfg.split} that `{needs}` wrote "
+                    f"without error, so `sgprep {COMMANDS[stage]}` has nothing to do",
+                    f"run `sgprep {needs} --dataset {cfg.dataset} {where}` on them first (its failed scans say why)")
 
 
 def fingerprint(paths: list[Path], root: Path, content: bool = False) -> str:
@@ -77,7 +208,9 @@ def run_stage(cfg: Config, stage: Stage, splits: dict, scans: list[str], on_scan
     for table in stage.tables:
         own_folder(cfg.out, Path(cfg.out) / cfg.dataset / table)
     manifest = Manifest(cfg.out, cfg.dataset, stage.name)
-    stale = manifest.begin(cfg, stage.settings, splits, stage.extra, force)
+    _upstream(cfg, stage.name, manifest, scans)
+    stale = manifest.drop(check_settings(cfg, stage.name, force))
+    stale += manifest.begin(cfg, stage.settings, splits, stage.extra, force)
     dataset = open_dataset(cfg.dataset, cfg.root)
     present = set(dataset.scan_ids())
     stale += manifest.forget([s for s in manifest.section["scans"] if s not in present])
