@@ -272,3 +272,11 @@ def test_the_readme_journey_gives_root_once(projected, weights, tmp_path):
                     *(a for s in SMOKE for a in ("--set", s)))
     assert result.exit_code == 0, result.output
     assert result.output.count("0 scans computed (0 failed)") == 3, result.output  # project, graphs, features
+
+
+def test_train_minimal_refuses_a_contradicting_project_setting(at_480, weights, tmp_path):
+    out = Path(shutil.copytree(at_480, tmp_path / "o"))
+    line = one_line(sgprep("train-minimal", "--features", "dinov2", "--out", out, "--weights", weights, "--epochs", "1",
+                           "--set", "project.top_k=10"))
+    assert "project.top_k" in line and "10" in line and "2" in line and "--force" in line
+    assert set(manifest(out)) == {"splits", "project"}  # nothing ran
