@@ -317,7 +317,7 @@ def test_auto_chooses_the_fastest_mode_that_clears_the_threshold():
 def test_auto_that_no_mode_satisfies_falls_back_to_float32_and_records_it(projected, weights, tmp_path):
     import json
 
-    cfg = _run(projected["3rscan"], weights, tmp_path / "a",
+    _run(projected["3rscan"], weights, tmp_path / "a",
                **{"features.precision": "auto", "features.min_cosine": 1.0})
     section = json.loads((tmp_path / "a" / "manifest.json").read_text())["datasets"]["3rscan"]["dinov2"]
     assert section["precision"] == "float32"

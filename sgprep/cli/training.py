@@ -10,7 +10,7 @@ from rich.console import Console
 from rich.table import Table
 
 from sgprep.cli.common import (ConfigOpt, DatasetOpt, ForceOpt, OutOpt, SetOpt, run_config,
-                               data_errors, progress_bar, run_with_progress, app, console, results, say)
+                               data_errors, out_records, progress_bar, run_with_progress, app, console, results, say)
 from sgprep.config import DATASETS, from_flags, load_config, parse_sets
 from sgprep.errors import DataError, install_hint
 
@@ -49,13 +49,13 @@ def train_minimal(dataset: str = typer.Option("3rscan", "--dataset", "-d", help=
     from sgprep.train.settings import MODALITIES, TrainSettings
 
     _check_choices(features, frame, loss, modalities)
-    if root is None and config is None and "root" not in parse_sets(sets):
+    if root is None and config is None and "root" not in parse_sets(sets) and not out_records(out, dataset):
         root, out = _training_set(dataset), out or Path(load_config(dataset).out) / "synthetic"
     overrides = {"features.weights": str(weights) if weights else None}
     if weights and "features.backbone" not in parse_sets(sets):
         overrides["features.backbone"] = _backbone_of(weights)
-    cfg = run_config(dataset, config, sets, root=str(root) if root else None, out=str(out) if out else None,
-                     **overrides)
+    cfg = run_config(dataset, config, sets, "project", force, root=str(root) if root else None,
+                     out=str(out) if out else None, **overrides)
     tables = _stages(cfg, features, force)
     report_path = report or cfg.out / dataset / "train" / "report.json"
     settings = TrainSettings(epochs=epochs, modalities=modalities, seed=seed, frame=frame, loss=loss, **tables)
