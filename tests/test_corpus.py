@@ -993,7 +993,7 @@ def test_features_without_torch_names_the_features_extra(samples: Path, tmp_path
     _no_traceback(result)
     lines = [line for line in result.stderr.splitlines() if line.strip()]
     assert result.returncode == 2 and len(lines) == 1, result.stderr
-    assert "torch: is not installed. pip install 'sgprep[features]'" in lines[0], lines
+    assert "torch: is not installed." in lines[0] and "pip install 'sgprep[features]'" in lines[0], lines
 
 
 @pytest.mark.parametrize("table,fault", [("patches", "truncated"), ("object_views", "missing"),

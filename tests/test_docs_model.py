@@ -41,7 +41,7 @@ def _installs_without_cpu_line(text: str) -> list[str]:
             and not any(CPU in near for near in lines[max(0, k - 6):k + 7])]
 
 
-@pytest.mark.parametrize("doc", ["README.md", "docs/data.md", "docs/baselines.md"])
+@pytest.mark.parametrize("doc", ["README.md", "docs/data.md", "docs/baselines.md", "docs/features.md"])
 def test_every_torch_extra_install_has_the_cpu_line_beside_it(doc):
     assert _installs_without_cpu_line((REPO / doc).read_text()) == []
     assert _installs_without_cpu_line("pip install 'sgprep[features]'") != []  # the control

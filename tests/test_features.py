@@ -336,7 +336,7 @@ def test_precision_is_a_setting_resume_compares(projected, weights, tmp_path):
     cfg = _run(projected["3rscan"], weights, tmp_path / "a", **{"features.precision": "bfloat16"})
     meta = pq.read_schema(next((tmp_path / "a" / "3rscan" / "patch_tokens").glob("*.parquet"))).metadata[b"sgprep"]
     assert b'"precision": "bfloat16"' in meta
-    with pytest.raises(DataError, match="other settings"):
+    with pytest.raises(DataError, match="float32 contradicts the bfloat16"):  # OUT's record, unless --force
         extract.run(cfg.model_copy(update={"features": cfg.features.model_copy(update={"precision": "float32"})}))
 
 

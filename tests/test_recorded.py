@@ -31,7 +31,9 @@ def sgprep(*args):
 
 
 def one_line(result) -> str:
-    lines = [line for line in result.output.splitlines() if line.strip()]
+    """The one error line of a refused run (a note said before it, such as train-minimal's backbone
+    read from --weights, is not an error line)."""
+    lines = [line for line in result.output.splitlines() if line.strip() and not line.startswith("note:")]
     assert result.exit_code == 2 and len(lines) == 1 and "Traceback" not in result.output, result.output
     return lines[0]
 

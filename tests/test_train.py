@@ -41,7 +41,7 @@ def test_first_run_learns_beyond_the_untrained_references(trained):
     row, oracle = rows["N10"], report["reference"]["semantic_oracle"]["test"]["temporal"]["N10"]
     untrained = {name: report["reference"][name]["test"]["temporal"]["N10"]["R@1"]
                  for name in ("untrained_model", "raw_descriptor_matcher")}
-    assert row["R@1"] >= max(untrained.values()) + MARGIN, (row, untrained)
+    assert row["R@1"] >= round(max(untrained.values()) + MARGIN, 6), (row, untrained)
     assert oracle["chance_R@1"] < oracle["R@1"] < 1.0, oracle
     assert report["loss"][-1] < report["loss"][0]
 
@@ -51,7 +51,10 @@ def test_a_second_run_reuses_the_generated_set(trained):
     result = CliRunner().invoke(app, ["train-minimal", "--out", str(tmp / "out"), "--epochs", "1",
                                       "--report", str(tmp / "again.json")], env=env)
     assert result.exit_code == 0, result.output
-    assert "generated on an earlier run" in result.output and "first use" not in result.output
+    # OUT records the generated set as its root: the rerun reads it from there, generates nothing and
+    # keeps every stage's outputs
+    assert "first use" not in result.output and "generating" not in result.output, result.output
+    assert "projecting, this run: 0 scans computed" in result.output, result.output
 
 
 def test_a_symbolic_link_at_the_report_or_checkpoint_is_refused_before_training(tmp_path):

@@ -40,7 +40,8 @@ def test_dinov2_tokens_train_above_twice_chance(trained):
     _, report = trained
     row = report["retrieval"]["test"]["temporal"]["N10"]  # the maps use images (I): no static rows
     assert row["R@1"] >= 2 * row["chance_R@1"], row
-    assert row["R@1"] >= _untrained(report) + MARGIN, (row, _untrained(report))  # learnt, not the untrained level
+    # learnt, not the untrained level; the report's values are rounded to 6 decimals (0.3 is not >= 0.2 + 0.1)
+    assert row["R@1"] >= round(_untrained(report) + MARGIN, 6), (row, _untrained(report))
     assert report["settings"]["patch_table"] == "patch_tokens"
 
 

@@ -102,12 +102,9 @@ def _check_choices(features: str, frame: str, loss: str, modalities: str) -> Non
 
 def _backbone_of(weights: Path) -> str:
     """The DINOv2 backbone a checkpoint holds, from its token width (each backbone has its own), said on stderr."""
-    from sgprep.features.backbone import BACKBONES, read_checkpoint, to_transformers
+    from sgprep.features.checkpoint import BACKBONES, held_backbone
 
-    state = to_transformers(read_checkpoint(weights), False)
-    cls = state.get("embeddings.cls_token")
-    width = None if cls is None else int(cls.shape[-1])
-    name = next((n for n, b in BACKBONES.items() if b[0] == width), None)
+    name, width = held_backbone(weights)
     if name is None:
         raise DataError(weights, f"holds no DINOv2 backbone sgprep knows ({width}-dim tokens)",
                         f"pass weights of one of {', '.join(BACKBONES)} (docs/features.md)")

@@ -185,6 +185,15 @@ def needed_weights(path: Path, backbone: str, blocks: int) -> tuple[dict, int]:
     return to_transformers({k: reader[k] for k in keep}, BACKBONES[backbone][3]), found
 
 
+def held_backbone(path: Path) -> tuple[str | None, int | None]:
+    """(the DINOv2 backbone of :data:`BACKBONES` a checkpoint holds, or None; its token width), told by
+    its ``cls_token`` alone (each backbone has its own width): one tensor read, whatever the file's size."""
+    reader = _Reader(Path(path))
+    key = next((k for k in reader.keys if k.rsplit(".", 1)[-1] == "cls_token"), None)
+    width = None if key is None else int(reader[key].shape[-1])
+    return next((n for n, b in BACKBONES.items() if b[0] == width), None), width
+
+
 def check_state(path: Path, state: dict, expected: dict, backbone: str, found: int | None = None) -> None:
     """Raise one DataError when ``state`` (transformers names) does not fit ``expected`` (the model's
     own state dict, shapes only: meta tensors do): naming the backbone the file holds when it is

@@ -20,7 +20,7 @@ import pyarrow as pa
 from sgprep import __version__
 from sgprep.config import Config, FeaturesConfig
 from sgprep.datasets import open_dataset, select_scans
-from sgprep.errors import DataError
+from sgprep.errors import DataError, install_hint
 from sgprep.features import precision
 from sgprep.features.backbone import (Spec, check_weights, default_block, load_backbone, release_backbones,
                                       resolve_device)
@@ -228,7 +228,7 @@ def _require_torch() -> None:
         import transformers  # noqa: F401
     except ImportError as err:  # not `train`'s hint: this stage needs transformers and safetensors too
         raise DataError((err.name or "torch").partition(".")[0], "is not installed",
-                        "pip install 'sgprep[features]'") from None
+                        install_hint("features")) from None
 
 
 def spec_of(cfg: Config) -> Spec:

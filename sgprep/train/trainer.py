@@ -132,16 +132,18 @@ class EpochScore:
         self.features = {k: f for k, f in features.items() if k[0] in scans}
         self.graphs = {k: g for k, g in graphs.items() if k in scans}
         self.index, self.protocol = index, protocol_of(index, Options(s.seed, map_images="I" in s.modalities))[0]
-        self.what = f"{split} {self.protocol.scenarios[0]} {self.size}, else among all"
+        # a set with no scenario to score (no rescan, and maps with images: no static rows) shows loss only
+        self.scenario = next(iter(self.protocol.scenarios), None)
+        self.what = f"{split} {self.scenario} {self.size}, else among all" if self.scenario else "no scenario to score"
 
     def __call__(self, patch_enc, node_enc) -> float | None:
-        if not self.features or not self.graphs:
+        if not self.features or not self.graphs or self.scenario is None:
             return None
         patches, nodes = embed(self.features, self.graphs, patch_enc, node_enc)
         width = next(iter(nodes.values()))[1].shape[1]
         queries = queries_of(self.index, patches, width, "train-minimal", splits=(EPOCH_SCORE[0],))[0]
         rows = retrieval(queries, {k: e for k, (_, e) in nodes.items()}, self.protocol)["splits"]
-        rows = rows.get(EPOCH_SCORE[0], {}).get(self.protocol.scenarios[0], {})
+        rows = rows.get(EPOCH_SCORE[0], {}).get(self.scenario, {})
         row = rows.get(self.size) or rows.get("all")
         return None if row is None else round(row["R@1"], 6)
 
