@@ -79,3 +79,19 @@ def test_control_a_jitted_module_of_its_own_caches_in_its_folder(tmp_path):
     (tmp_path / "probe.py").write_text("from numba import njit\n\n@njit(cache=True)\ndef f(x):\n    return x + 1\n")
     run_python("import probe; assert probe.f(1) == 2", tmp_path, {})
     assert jit_files(tmp_path / "__pycache__")
+
+
+def _unlisted_packages(listed: list[str], root: Path) -> list[str]:
+    """Folders of the package (holding an ``__init__.py``) that pyproject's explicit list leaves out:
+    a non-editable install would lack them (``sgprep.cli`` once did: the console script failed)."""
+    found = {".".join(p.parent.relative_to(root).parts) for p in (root / "sgprep").rglob("__init__.py")}
+    return sorted(found - set(listed))
+
+
+def test_every_subpackage_is_listed_for_a_non_editable_install():
+    import tomllib
+
+    root = Path(__file__).resolve().parents[1]
+    listed = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]
+    assert _unlisted_packages(listed, root) == []
+    assert _unlisted_packages([p for p in listed if p != "sgprep.cli"], root) == ["sgprep.cli"]  # the control
