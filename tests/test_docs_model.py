@@ -57,9 +57,8 @@ def test_the_install_hint_of_a_missing_torch_gives_the_cpu_line():
 def test_data_md_says_what_the_loader_and_the_feature_tables_do():
     text = " ".join((REPO / "docs" / "data.md").read_text().split())
     assert "`OUT/<dataset>/patch_tokens` is read directly" in text
-    from sgprep.train import data
-
-    assert '"tokens" if "tokens" in table.column_names' in inspect.getsource(data)  # ...as the code does
+    source = (REPO / "sgprep" / "train" / "data.py").read_text()  # read, not imported: it needs torch
+    assert '"tokens" if "tokens" in table.column_names' in source  # ...as the code does
     assert "2.36 MB per frame" in text and "5.9 TB" in text and "frame_step" in text
     assert round(24 * 32 * 1536 * 2 / 1e6, 2) == 2.36  # the arithmetic: ScanNet's grid at ViT-g, float16
     assert "`object_embeddings` and `nodes` cover different objects" in text

@@ -223,9 +223,9 @@ def _read(cfg: Config, table: str, scan_id: str, columns=None) -> pa.Table:
 def _require_torch() -> None:
     """The one-line error naming the ``features`` extra when torch or transformers is not installed."""
     try:
-        import safetensors  # noqa: F401
-        import torch  # noqa: F401
+        import torch  # noqa: F401  (first: without torch, torch is the one to name)
         import transformers  # noqa: F401
+        import safetensors  # noqa: F401
     except ImportError as err:  # not `train`'s hint: this stage needs transformers and safetensors too
         raise DataError((err.name or "torch").partition(".")[0], "is not installed",
                         install_hint("features")) from None
