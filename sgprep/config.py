@@ -17,8 +17,8 @@ from pydantic import (BaseModel, ConfigDict, Field, NonNegativeInt, PositiveInt,
 
 from sgprep.errors import DataError
 
-Dataset = Literal["3rscan", "scannet", "scannetpp"]
-DATASETS: tuple[str, ...] = ("3rscan", "scannet", "scannetpp")
+Dataset = Literal["3rscan", "scannet", "scannetpp", "scannetpp-dslr"]
+DATASETS: tuple[str, ...] = ("3rscan", "scannet", "scannetpp", "scannetpp-dslr")
 
 
 class _Strict(BaseModel):

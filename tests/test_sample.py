@@ -65,9 +65,10 @@ def assert_regenerates(fresh: Path, bundled: Path, dataset: str) -> None:
             assert (depth != 0).mean() <= FRAME_TOLERANCE and np.abs(depth).max() <= 1, (scan_id, f.index)
 
 
-#: the datasets sample_data/ bundles; ScanNet++'s sample (1920×1440 frames, tens of MB) is generated into
-#: the user cache on first use instead (tests/test_scannetpp.py)
-BUNDLED = tuple(d for d in DATASETS if d != "scannetpp")
+#: the datasets sample_data/ bundles; ScanNet++'s sample (1920×1440 frames, tens of MB; its DSLR reads the
+#: same one) is generated into the user cache on first use instead (tests/test_scannetpp.py)
+BUNDLED = tuple(d for d in DATASETS if (SAMPLE / d).is_dir())
+assert len(BUNDLED) == 2, BUNDLED
 
 
 @pytest.mark.parametrize("dataset", BUNDLED)

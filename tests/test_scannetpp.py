@@ -1,7 +1,9 @@
 """ScanNet++: the reader on a generated sample of the release layout (labels, class map, poses,
 pixel centres, frames joined by name, both depth.bin encodings, the streamed video), the sample's
 determinism, and the whole journey check → project → graphs → features → train-minimal → evaluate
-→ pack → report through the CLI."""
+→ pack → report through the CLI. The DSLR stills (``--dataset scannetpp-dslr``): the Kannala–Brandt
+model against an independent forward projection, the undistortion against the fisheye images
+raycast through the model, poses, no depth, and their journey."""
 
 from __future__ import annotations
 
@@ -9,7 +11,9 @@ import json
 import shutil
 from pathlib import Path
 
+import cv2
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 
 pytest.importorskip("av")
@@ -21,9 +25,12 @@ from sgprep.cli import app  # noqa: E402
 from sgprep.datasets import open_dataset  # noqa: E402
 from sgprep.datasets.base import Dataset, Scan  # noqa: E402
 from sgprep.errors import DataError, MissingFileError  # noqa: E402
+from sgprep.geometry.camera import Camera  # noqa: E402
+from sgprep.geometry.fisheye import Fisheye  # noqa: E402
+from sgprep.io.images import decode_png16  # noqa: E402
 from sgprep.io.colmap import matrix_quaternion, quaternion_matrix, read_cameras  # noqa: E402
 from sgprep.io.iphone import KEEP, DepthBin, Video, write_depth_bin, write_video  # noqa: E402
-from sgprep.sample.scannetpp import COLOR_K, write_scannetpp  # noqa: E402
+from sgprep.sample.scannetpp import COLOR_K, DSLR_CAMERA, write_scannetpp  # noqa: E402
 
 #: 6 scenes (4 in nvs_sem_val: resplit makes 2 val, 2 test, the fewest a retrieval row needs), 3 JSON
 #: frames each (the video holds 4)
@@ -198,7 +205,6 @@ def test_the_whole_journey(root, tmp_path):
     pytest.importorskip("torch")
     pytest.importorskip("transformers")
     import pyarrow as pa
-    import pyarrow.parquet as pq
 
     from dinov2_files import save_official
     from sgprep.store.schemas import node_embedding_schema, patch_embedding_schema
@@ -257,3 +263,130 @@ def test_the_toolbox_face_rule_is_an_option(ds, monkeypatch):
         projector = FrameProjector(scan, load_config("scannetpp", sets={"project.face_rule": rule}).project)
         labelled[rule] = np.bincount(projector.ids[projector.labels], minlength=70)
     assert not np.array_equal(labelled["majority"], labelled["first"])
+
+
+# -- the DSLR stills ----------------------------------------------------------------------------
+def _kannala_brandt(fisheye: Fisheye, rays: np.ndarray) -> np.ndarray:
+    """(N, 2) pixels of (N, 3) camera-frame rays, straight from the model's definition."""
+    r = np.hypot(rays[:, 0], rays[:, 1])
+    theta = np.arctan2(r, rays[:, 2])
+    k1, k2, k3, k4 = fisheye.k
+    rd = theta + k1 * theta ** 3 + k2 * theta ** 5 + k3 * theta ** 7 + k4 * theta ** 9
+    scale = np.where(r > 0, rd / np.maximum(r, 1e-300), 1.0)
+    return np.stack([fisheye.K[0, 0] * rays[:, 0] * scale + fisheye.K[0, 2],
+                     fisheye.K[1, 1] * rays[:, 1] * scale + fisheye.K[1, 2]], 1)
+
+
+def test_fisheye_rays_invert_the_model():
+    cam = DSLR_CAMERA
+    rays = cam.rays()
+    v, u = (g.ravel() for g in np.mgrid[0:cam.height, 0:cam.width])
+    back = _kannala_brandt(cam, rays)
+    assert np.abs(back - np.stack([u, v], 1)).max() < 1e-6
+    opencv = cv2.fisheye.distortPoints(rays[:, None, :2].copy(), cam.K, np.array(cam.k)).reshape(-1, 2)
+    assert np.abs(opencv - back).max() < 1e-6
+    # control: the pinhole model of the same K puts the corner ray hundreds of pixels away
+    pinhole = Camera(cam.K, cam.width, cam.height).rays()
+    assert np.abs(_kannala_brandt(cam, pinhole) - np.stack([u, v], 1)).max() > 100
+    with pytest.raises(ValueError, match="from its axis"):
+        Fisheye(np.array([[300.0, 0, 875.5], [0, 300.0, 583.5], [0, 0, 1]]), 1752, 1168, (0, 0, 0, 0)).rays()
+
+
+def test_the_undistorted_camera_is_the_toolbox_one_at_the_image_centre():
+    cam = DSLR_CAMERA.undistortion().camera
+    d = np.array(DSLR_CAMERA.k)
+    toolbox = cv2.fisheye.estimateNewCameraMatrixForUndistortRectify(
+        DSLR_CAMERA.K, d, (cam.width, cam.height), np.eye(3), balance=0.0)
+    assert cam.fx == pytest.approx(toolbox[0, 0]) and cam.fy == pytest.approx(toolbox[1, 1])
+    assert (cam.cx, cam.cy) == ((cam.width - 1) / 2, (cam.height - 1) / 2)
+    assert (cam.width, cam.height) == (DSLR_CAMERA.width, DSLR_CAMERA.height)
+
+
+def test_undistorted_labels_match_the_fisheye_images(root, tmp_path):
+    """The id map sgprep projects on the undistorted camera equals, pixel for pixel, the ids raycast
+    through the fisheye model (as the sample's images are) and resampled by the undistortion. Controls:
+    the fisheye image read as if it were undistorted, and nerfstudio's ``transform_matrix`` taken for
+    the pose."""
+    out = tmp_path / "out"
+    result = CliRunner().invoke(app, ["project", "--dataset", "scannetpp-dslr", "--root", str(root), "--out", str(out),
+                                      "--set", "project.resolution=null", "--set", "project.save_id_maps=true"])
+    assert result.exit_code == 0, result.output
+    ds = open_dataset("scannetpp-dslr", root)
+    scan = ds.scan(ds.scan_ids()[0])
+    maps = {r["frame_idx"]: decode_png16(r["png16"]) for r in pq.read_table(
+        out / "scannetpp-dslr" / "id_maps" / f"part-{scan.scan_id}.parquet").to_pylist()}
+    undistort = DSLR_CAMERA.undistortion()
+    mesh = scan.mesh()
+    listed = json.loads((scan.dslr / "nerfstudio" / "transforms.json").read_text())
+    transforms = {f["file_path"]: f["transform_matrix"] for f in listed["frames"] + listed["test_frames"]}
+    for frame in scan.frames():
+        # the sample's renderer raycasts the room mesh it was built from; the scene's mesh is that mesh
+        rays = DSLR_CAMERA.rays()
+        renderer = _scene_renderer(mesh)
+        fisheye_ids = renderer(rays, frame.pose).reshape(DSLR_CAMERA.height, DSLR_CAMERA.width)
+        resampled = cv2.remap(fisheye_ids.astype(np.uint16), undistort.map_x, undistort.map_y, cv2.INTER_NEAREST)
+        agree = (resampled == maps[frame.index]).mean()
+        assert agree > 0.99, agree
+        assert (fisheye_ids == maps[frame.index]).mean() < agree - 0.05  # control: no undistortion
+        nerfstudio = np.array(transforms[scan.names[frame.index]])
+        wrong = cv2.remap(renderer(rays, nerfstudio).reshape(fisheye_ids.shape).astype(np.uint16), undistort.map_x,
+                          undistort.map_y, cv2.INTER_NEAREST)
+        assert (wrong == maps[frame.index]).mean() < 0.7  # control: nerfstudio's pose is in another frame
+    manifest = json.loads((out / "manifest.json").read_text())
+    report = manifest["datasets"]["scannetpp-dslr"]["project"]["scans"][scan.scan_id]["report"]
+    assert report["skipped"] == {} and report["projected"] == 2  # no depth: no pose QA, and no frame skipped for it
+    frames = pq.read_table(out / "scannetpp-dslr" / "frames").to_pylist()
+    assert {f["depth_agreement"] for f in frames} == {None}
+
+
+def _scene_renderer(mesh):
+    """Per-ray first-hit instance id on a scene's mesh (0 = miss or unannotated), by Embree."""
+    from embreex.mesh_construction import TriangleMesh
+    from embreex.rtcore_scene import EmbreeScene
+
+    from sgprep.geometry.engines import world_directions
+
+    scene = EmbreeScene(robust=True)
+    TriangleMesh(scene, mesh.points.astype(np.float32), mesh.faces.astype(np.int32))
+    face_id = mesh.instance[mesh.faces[:, 0]].astype(np.int64)
+
+    def cast(rays, pose):
+        d = world_directions(rays, pose).astype(np.float32)
+        hit = scene.run(np.ascontiguousarray(np.broadcast_to(pose[:3, 3].astype(np.float32), d.shape)), d,
+                        output=True)["primID"]
+        return np.where(hit >= 0, face_id[np.maximum(hit, 0)], 0)
+    return cast
+
+
+def test_the_dslr_journey(root, tmp_path):
+    """check → project → graphs → features → train-minimal → pack → report → viz on the DSLR stills,
+    beside the iPhone products of the same root in the same OUT."""
+    pytest.importorskip("torch")
+    pytest.importorskip("transformers")
+    from dinov2_files import save_official
+
+    out, common = tmp_path / "out", ["--dataset", "scannetpp-dslr", "--root", root]
+    assert "clean" in _cli("check", *common)
+    _cli("project", *common, "--out", out)
+    _cli("project", "--dataset", "scannetpp", "--root", root, "--out", out, "--set", "project.frame_step=1")
+    _cli("graphs", "--dataset", "scannetpp-dslr", "--out", out)
+    weights = save_official(tmp_path / "dinov2_vits14_pretrain.pth", depth=2)
+    _cli("features", "--dataset", "scannetpp-dslr", "--out", out, "--weights", weights, "--set",
+         "features.backbone=vits14", "--set", "features.block=1", "--set", "features.crop_size=56",
+         "--set", "features.device=cpu")
+    tokens = pq.read_table(out / "scannetpp-dslr" / "patch_tokens")
+    assert tokens.num_rows == 12  # 6 scenes × 2 stills
+    assert tokens.schema.field("tokens").type.list_size == 24 * 36 * 384  # the 3:2 grid of 504×336
+    patches = pq.read_table(out / "scannetpp-dslr" / "patches", columns=["scan_id", "frame_idx"]).to_pylist()
+    assert min(p["frame_idx"] for p in patches) > 0  # frame index = the DSC number
+    text = _cli("train-minimal", "--dataset", "scannetpp-dslr", "--out", out, "--epochs", "2", "--modalities", "PASR")
+    assert "no temporal rows" in text
+    _cli("pack", out)
+    _cli("report", out)
+    assert (out / "report" / "scannetpp-dslr").is_dir() and (out / "report" / "scannetpp").is_dir()
+    scan, frame = patches[0]["scan_id"], patches[0]["frame_idx"]
+    for kind in ("object", "frame"):
+        _cli("viz", kind, "--dataset", "scannetpp-dslr", "--out", out, "--scan", scan, "--frame", frame, "--to",
+             tmp_path / "viz")
+    _cli("viz", "pose-qa", "--dataset", "scannetpp-dslr", "--out", out, "--scan", scan, "--to", tmp_path / "viz")
+    assert len(list((tmp_path / "viz").glob("*.png"))) == 3

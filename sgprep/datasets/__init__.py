@@ -12,10 +12,11 @@ from sgprep.datasets.base import Dataset, Scan
 from sgprep.datasets.rscan import RScan
 from sgprep.datasets.scannet import ScanNet
 from sgprep.datasets.scannetpp import ScanNetPP
+from sgprep.datasets.scannetpp_dslr import ScanNetPPDslr
 from sgprep.errors import DataError
 
 #: Dataset name → reader class.
-READERS: dict[str, type] = {cls.name: cls for cls in (RScan, ScanNet, ScanNetPP)}
+READERS: dict[str, type] = {cls.name: cls for cls in (RScan, ScanNet, ScanNetPP, ScanNetPPDslr)}
 
 
 def lookup(table: dict, name: str):
@@ -26,7 +27,7 @@ def lookup(table: dict, name: str):
 
 
 def reader(name: str) -> type:
-    """The reader class of dataset ``name`` (``3rscan``, ``scannet`` or ``scannetpp``): its layout facts
+    """The reader class of dataset ``name`` (``3rscan``, ``scannet``, ``scannetpp``, ``scannetpp-dslr``): its layout facts
     (``sideways``, ``has_reference``) without opening a root."""
     return lookup(READERS, name)
 
@@ -62,4 +63,4 @@ def select_scans(cfg: Config) -> tuple[dict[str, list[str]], list[str]]:
     return splits, [s for s in every if s in wanted]
 
 
-__all__ = ["READERS", "Dataset", "RScan", "Scan", "ScanNet", "ScanNetPP", "lookup", "open_dataset", "reader", "select_scans"]
+__all__ = ["READERS", "Dataset", "RScan", "Scan", "ScanNet", "ScanNetPP", "ScanNetPPDslr", "lookup", "open_dataset", "reader", "select_scans"]

@@ -185,8 +185,9 @@ class Scan(Protocol):
     def to_reference(self) -> np.ndarray | None:
         """(4, 4) this scan's frame → its reference scan's frame; None when unknown or not defined."""
 
-    def cameras(self) -> tuple[Camera, Camera]:
-        """(colour, depth) cameras of the frames as stored (3RScan: sideways)."""
+    def cameras(self) -> tuple[Camera, Camera | None]:
+        """(colour, depth) cameras of the frames as stored (3RScan: sideways); depth None for images
+        without a depth sensor (ScanNet++'s DSLR)."""
 
     def frame_indices(self) -> list[int]:
         """Indices of the frames :meth:`frames` yields, from the frame listing alone (cheap)."""

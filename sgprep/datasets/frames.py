@@ -49,14 +49,14 @@ class Frame:
             (NaN/inf/non-rigid) in real data, or NaN where the reader could not read it
             (:attr:`pose_fault`): check :attr:`pose_problem` before use.
         color_camera: intrinsics and size of :meth:`color`.
-        depth_camera: intrinsics and size of :meth:`depth`.
+        depth_camera: intrinsics and size of :meth:`depth`; None for images without a depth sensor.
         sideways: the images are stored rotated (3RScan's raw orientation); :meth:`upright` fixes it.
     """
 
     index: int
     pose: np.ndarray
     color_camera: Camera
-    depth_camera: Camera
+    depth_camera: Camera | None
     source: FrameSource
     depth_shift: float = 1000.0  # depth units per metre (``m_depthShift`` / the .sens header)
     sideways: bool = False
@@ -95,7 +95,7 @@ class Frame:
         if not self.sideways:
             return self
         return replace(self, pose=self.pose @ RAW_TO_UPRIGHT, color_camera=self.color_camera.rotated_cw(),
-                       depth_camera=self.depth_camera.rotated_cw(), sideways=False, turned=True)
+                       depth_camera=self.depth_camera and self.depth_camera.rotated_cw(), sideways=False, turned=True)
 
 
 def read_pose(index: int, read) -> tuple[np.ndarray, str | None]:

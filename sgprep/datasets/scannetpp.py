@@ -181,9 +181,13 @@ class ScanNetPP:
         return target, classes.get(target, 0) if target is not None else 0
 
     def scan(self, scan_id: str) -> ScanNetPPScan:
+        return ScanNetPPScan(self, self.scene_id(scan_id))
+
+    def scene_id(self, scan_id: str) -> str:
+        """``scan_id`` if it names a scene folder of ``data/``, else a DataError."""
         if not SCENE_RE.match(scan_id) or not (self.root / "data" / scan_id).is_dir():
             raise DataError(self.root / "data" / scan_id, "is not a scene folder", "check the scene id")
-        return ScanNetPPScan(self, scan_id)
+        return scan_id
 
 
 class ExtractedFrames:
@@ -351,12 +355,18 @@ class ScanNetPPScan:
 
     @property
     def has_colmap(self) -> bool:
-        return (self.iphone / "colmap" / "images.txt").is_file()
+        return self.colmap_images.is_file()
 
     @cached_property
     def colmap(self) -> dict[str, tuple[np.ndarray, int]]:
         """COLMAP's registered images: frame name (no ``.jpg``) → (camera-to-world, camera id)."""
-        return {Path(k).stem: v for k, v in read_images(self.iphone / "colmap" / "images.txt").items()}
+        return {Path(k).stem: v for k, v in read_images(self.colmap_images).items()}
+
+    stray_reason = f"that {POSES_FILE} does not list"
+
+    @property
+    def colmap_images(self) -> Path:
+        return self.iphone / "colmap" / "images.txt"
 
     def stray_images(self) -> list[str]:
         """COLMAP images the JSON does not list: not frames of this capture (no stage reads them)."""

@@ -65,6 +65,13 @@ class Camera:
         k[1, 2] = (self.K[1, 2] + 0.5) * sy - 0.5
         return Camera(k, width, height)
 
+    def rays(self, u: np.ndarray | None = None, v: np.ndarray | None = None) -> np.ndarray:
+        """(N, 3) camera-frame ray directions ``K⁻¹ (u, v, 1)`` (z = 1) through (N,) pixel coordinates,
+        integers at pixel centres; without ``u``, ``v``: through every pixel centre, row-major (N = H·W)."""
+        if u is None:
+            v, u = (g.ravel() for g in np.mgrid[0:self.height, 0:self.width])
+        return np.stack([(u - self.cx) / self.fx, (v - self.cy) / self.fy, np.ones(len(u))], 1)
+
     def rotated_cw(self) -> Camera:
         """The camera of the image rotated 90° clockwise (``fx'=fy, fy'=fx, cx'=H−1−cy, cy'=cx``)."""
         k = np.array(

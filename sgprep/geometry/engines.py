@@ -67,7 +67,7 @@ class EmbreeEngine:
     def _camera_rays(self, camera: Camera) -> np.ndarray:
         key = (camera.width, camera.height, *camera.K.ravel().tolist())
         if key not in self._rays:
-            self._rays = {key: pixel_directions(camera)}
+            self._rays = {key: camera.rays()}
         return self._rays[key]
 
     def _cast(self, origin: np.ndarray, d: np.ndarray, threads: int) -> tuple[np.ndarray, np.ndarray]:
@@ -100,7 +100,7 @@ class EmbreeEngine:
         if not len(v):
             return
         nudge = CRACK_NUDGE * np.array([[-1, -1], [1, -1], [-1, 1], [1, 1]])
-        d_cam = pixel_directions(camera, (u[:, None] + nudge[:, 0]).ravel(), (v[:, None] + nudge[:, 1]).ravel())
+        d_cam = camera.rays((u[:, None] + nudge[:, 0]).ravel(), (v[:, None] + nudge[:, 1]).ravel())
         f, t = self._cast(pose[:3, 3], world_directions(d_cam, pose).astype(np.float32), 1)
         t = np.where(f >= 0, t, np.inf).reshape(-1, 4)
         best = np.argmin(t, 1)
@@ -114,15 +114,6 @@ class EmbreeEngine:
 #: ray's direction (≈6e-8 of its length: ≈1e-4 px at a focal length of 1,000 px), far below anything
 #: an image resolves.
 CRACK_NUDGE = 1e-3
-
-
-def pixel_directions(camera: Camera, u: np.ndarray | None = None, v: np.ndarray | None = None) -> np.ndarray:
-    """(N, 3) camera-frame ray directions ``K⁻¹ (u, v, 1)`` (z = 1) through (N,) pixel coordinates,
-    integers at pixel centres (sgprep's convention, docs/conventions.md); without ``u``, ``v``:
-    through every pixel centre, row-major (N = H·W)."""
-    if u is None:
-        v, u = (g.ravel() for g in np.mgrid[0:camera.height, 0:camera.width])
-    return np.stack([(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, np.ones(len(u))], 1)
 
 
 def world_directions(d_cam: np.ndarray, pose: np.ndarray) -> np.ndarray:

@@ -49,7 +49,8 @@ class FrameProducts:
     Attributes:
         stats: patch labels and per-object pixels/boxes (:class:`~sgprep.products.patches.FrameStats`).
         visibility: (N,) float32 occlusion-aware visibility of ``stats.object_ids`` (NaN = unknown).
-        depth_qa: (valid fraction, agreement, median error m) or None when the depth is unreadable.
+        depth_qa: (valid fraction, agreement, median error m) or None when the depth is unreadable or
+            the camera has no depth sensor.
         labelled: fraction of pixels with a non-zero id.
         png16: the lossless id map as 16-bit PNG bytes, when asked for.
     """
@@ -87,7 +88,8 @@ class FrameProjector:
         self.color_cam = self.stored_cam if p.resolution is None else self.stored_cam.scaled(*p.resolution)
         self.vis_cam = self.color_cam.scaled(max(1, round(self.color_cam.width * p.visibility_scale)),
                                              max(1, round(self.color_cam.height * p.visibility_scale)))
-        self.depth_pixels = depth_pixels(self.color_cam, self.depth_cam)
+        # no depth sensor (a DSLR): no pose QA
+        self.depth_pixels = None if self.depth_cam is None else depth_pixels(self.color_cam, self.depth_cam)
         if p.engine == "embree":
             self.embree = make_engine("embree", self.points, self.faces)
             self.face_label = np.append(self.labels, 0)  # face −1 (a miss) reads label 0
@@ -103,15 +105,15 @@ class FrameProjector:
             return fault
         label, iz, seen, cover = raster.render(self.points, self.faces, self.labels, cam, frame.pose,
                                                visibility=self.vis_cam, miss=0, full=self.embree is None)
+        rendered = {"iz": iz}
         if self.embree:
             face, depth = self.embree.render(cam, frame.pose)
-            label, rendered = self.face_label[face], depth_at(self.depth_pixels, depth=depth)
-        else:
-            rendered = depth_at(self.depth_pixels, iz=iz)
+            label, rendered = self.face_label[face], {"depth": depth}
+        qa = None if self.depth_pixels is None else \
+            depth_qa(frame, depth_at(self.depth_pixels, **rendered), self.depth_cam, p.depth_tolerance_m)
         stats = frame_stats(label, *p.patch_grid, p.patch_rule, p.patch_threshold, values=self.ids)
         oid = np.searchsorted(self.ids, stats.object_ids)
         with np.errstate(invalid="ignore", divide="ignore"):
             visibility = np.where(cover[oid] > 0, seen[oid] / cover[oid], np.nan).astype(np.float32)
         labelled = float(stats.pixels.sum()) / label.size
-        return FrameProducts(stats, visibility, depth_qa(frame, rendered, self.depth_cam, p.depth_tolerance_m),
-                             labelled, encode_png(self.ids[label]) if p.save_id_maps else None)
+        return FrameProducts(stats, visibility, qa, labelled, encode_png(self.ids[label]) if p.save_id_maps else None)

@@ -65,7 +65,7 @@ def _project(job: ScanJob, report: dict, on_frame, threads: int) -> dict:
         if isinstance(products, str):
             skipped[products].append(frame.index)
             continue
-        if products.depth_qa is None:
+        if products.depth_qa is None and projector.depth_cam is not None:
             skipped[NO_DEPTH_QA].append(frame.index)
         report["projected"] += 1
         rows.add(frame, products)

@@ -26,6 +26,7 @@ WRITERS: dict[str, Callable] = {
     "scannetpp": lambda out, c, on_frame: write_scannetpp(out, c.rooms, c.frames, c.seed, c.detail, on_frame=on_frame,
                                                           validation=c.validation, rescans=c.rescans),
 }
+WRITERS["scannetpp-dslr"] = WRITERS["scannetpp"]  # one release holds both cameras
 
 
 def write_sample(dataset: str, out: str | Path, cfg: SampleConfig, on_frame: Callable[[], None] | None = None) -> list:

@@ -77,7 +77,8 @@ def pose_qa_picture(out: Path, dataset: str, scan, resolution, tolerance: float,
     plot = pose_qa_plot(out, dataset, scan.scan_id, threshold)
     rated = [f for f in read_scan(out, dataset, "frames", scan.scan_id).to_pylist() if f["depth_agreement"] is not None]
     if not rated:
-        return text.titled(plot, f"{caption(scan)}, pose QA: no frame has sensor depth to compare with")
+        why = "its camera has no depth sensor" if scan.cameras()[1] is None else "no frame has sensor depth to compare with"
+        return text.titled(plot, f"{caption(scan)}, pose QA: {why}")
     worst = min(rated, key=lambda f: (f["depth_agreement"], f["frame_idx"]))
     return text.titled(stack([depth_picture(scan, worst["frame_idx"], resolution, tolerance), plot]),
                        f"{caption(scan)}, pose QA: worst frame {worst['frame_idx']} (agreement "

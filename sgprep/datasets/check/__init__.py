@@ -6,6 +6,7 @@ The CLI exits non-zero unless the report is clean.
 
 from __future__ import annotations
 
+from functools import partial
 from pathlib import Path
 from typing import Callable
 
@@ -14,8 +15,10 @@ from sgprep.datasets.check.report import Finding, Report
 from sgprep.datasets.check.rscan import check_rscan
 from sgprep.datasets.check.scannet import check_scannet
 from sgprep.datasets.check.scannetpp import check_scannetpp
+from sgprep.datasets.scannetpp_dslr import ScanNetPPDslr
 
-CHECKERS = {"3rscan": check_rscan, "scannet": check_scannet, "scannetpp": check_scannetpp}
+CHECKERS = {"3rscan": check_rscan, "scannet": check_scannet, "scannetpp": check_scannetpp,
+            ScanNetPPDslr.name: partial(check_scannetpp, reader=ScanNetPPDslr)}
 
 
 def check_dataset(name: str, root: str | Path, on_scan: Callable[[str], None] | None = None, quick: bool = False,

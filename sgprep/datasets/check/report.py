@@ -123,6 +123,8 @@ def check_frames(scan, c: Collector, quick: bool = False, on_frame: Callable[[],
         elif frame.pose_problem:
             invalid.append((frame, rigid_problem(frame.pose)))
         for kind, read, camera in (("colour", frame.color, color_cam), ("depth", frame.depth, depth_cam)):
+            if camera is None:  # no depth sensor
+                continue
             image = _decode(frame, kind, read, camera, c)
             if image is not None and image.shape[:2] != (camera.height, camera.width):
                 c.add("frames", frame.source.where(frame.index, kind), f"{kind} image is {image.shape[1]}×"

@@ -1,5 +1,6 @@
-"""``sgprep check`` for ScanNet++: class lists and benchmark map, every scene's files, the iPhone
-stream (colour, both ``depth.bin`` encodings, JSON and COLMAP poses, joined by name) and the
+"""``sgprep check`` for ScanNet++: class lists and benchmark map, every scene's files, its frames
+(``scannetpp``: the iPhone stream, colour, both ``depth.bin`` encodings, JSON and COLMAP poses,
+joined by name; ``scannetpp-dslr``: the DSLR stills, their COLMAP camera and poses) and the
 annotation invariants."""
 
 from __future__ import annotations
@@ -10,19 +11,20 @@ from typing import Callable
 from sgprep.datasets.check.report import Collector, Report, check_frames
 from sgprep.datasets.scannetpp import (ANNOTATION_FILE, MESH_FILE, POSES_FILE, SEGMENTS_FILE, ScanNetPP,
                                        ScanNetPPScan)
+from sgprep.datasets.scannetpp_dslr import IMAGES, ScanNetPPDslrScan
 from sgprep.errors import DataError
 
 _REDOWNLOAD = "re-download the scene with the ScanNet++ download script"
 
 
 def check_scannetpp(root: str | Path, on_scan: Callable[[str], None] | None = None, quick: bool = False,
-                    on_frame: Callable[[], None] | None = None) -> Report:
+                    on_frame: Callable[[], None] | None = None, reader: type[ScanNetPP] = ScanNetPP) -> Report:
     """Check a ScanNet++ root: metadata, every scene's files and frames (``quick``: the first and last
-    of each scene) and its annotation."""
-    report = Report("scannetpp", str(root))
+    of each scene) of ``reader``'s camera, and its annotation."""
+    report = Report(reader.name, str(root))
     c = Collector(report)
     try:
-        ds = ScanNetPP(root)
+        ds = reader(root)
     except DataError as err:
         c.add("missing-file", err.path, err.problem, err.fix)
         return report
@@ -44,28 +46,49 @@ def check_scannetpp(root: str | Path, on_scan: Callable[[str], None] | None = No
 
 
 def _check_scene(scan: ScanNetPPScan, c: Collector, quick: bool, on_frame) -> None:
-    required = [scan.scans / MESH_FILE, scan.scans / SEGMENTS_FILE, scan.scans / ANNOTATION_FILE,
-                scan.iphone / POSES_FILE, scan.iphone / "depth.bin"]
+    required = [scan.scans / MESH_FILE, scan.scans / SEGMENTS_FILE, scan.scans / ANNOTATION_FILE]
     for path in required:
+        if not path.is_file():
+            c.add("missing-file", path, "is missing", _REDOWNLOAD)
+    listing = (_dslr_files if isinstance(scan, ScanNetPPDslrScan) else _iphone_files)(scan, c)
+    if listing is not None:
+        c.run("frames", lambda: _check_stream(scan, c, quick, on_frame, listing))
+    if all(p.is_file() for p in required):
+        c.run("mesh", lambda: _check_annotation(scan, c))
+
+
+def _iphone_files(scan: ScanNetPPScan, c: Collector) -> Path | None:
+    """Record the iPhone stream's missing files; the file listing its frames, or None if none can be read."""
+    for path in (scan.iphone / POSES_FILE, scan.iphone / "depth.bin"):
         if not path.is_file():
             c.add("missing-file", path, "is missing", _REDOWNLOAD)
     if not (scan.iphone / "rgb").is_dir() and not (scan.iphone / "rgb.mkv").is_file():
         c.add("missing-file", scan.iphone / "rgb.mkv", "is missing and no frames are extracted into rgb/",
               "download rgb.mkv, or extract its frames with the toolbox")
-    elif (scan.iphone / POSES_FILE).is_file():
-        c.run("frames", lambda: _check_stream(scan, c, quick, on_frame))
-    if all(p.is_file() for p in required[:3]):
-        c.run("mesh", lambda: _check_annotation(scan, c))
+        return None
+    return scan.iphone / POSES_FILE if (scan.iphone / POSES_FILE).is_file() else None
 
 
-def _check_stream(scan: ScanNetPPScan, c: Collector, quick: bool, on_frame) -> None:
+def _dslr_files(scan: ScanNetPPDslrScan, c: Collector) -> Path | None:
+    """Record the DSLR's missing files; ``images.txt``, which lists its frames, or None if it cannot be read."""
+    fix = "download the scene's dslr/ assets with the ScanNet++ download script"
+    paths = (scan.dslr / "colmap" / "cameras.txt", scan.dslr / "colmap" / "images.txt")
+    for path in paths:
+        if not path.is_file():
+            c.add("missing-file", path, "is missing", fix)
+    if not (scan.dslr / IMAGES).is_dir():
+        c.add("missing-file", scan.dslr / IMAGES, "is missing", fix)
+        return None
+    return paths[1] if all(p.is_file() for p in paths) else None
+
+
+def _check_stream(scan: ScanNetPPScan, c: Collector, quick: bool, on_frame, listing: Path) -> None:
     stray = scan.stray_images()
     if stray:
-        c.warn("frame-count", scan.iphone / "colmap" / "images.txt", f"registers {len(stray)} image(s) that "
-               f"{POSES_FILE} does not list (e.g. {stray[0]}): not frames of this capture, no stage reads them",
-               "use colmap/ and the JSON of the same download")
+        c.warn("frame-count", scan.colmap_images, f"registers {len(stray)} image(s) {scan.stray_reason} (e.g. "
+               f"{stray[0]}): no stage reads them", "use the files of one download")
     if not scan.frame_indices():
-        c.add("frames", scan.iphone / POSES_FILE, "lists no frame that the pose source holds", _REDOWNLOAD)
+        c.add("frames", listing, "lists no frame that the pose source holds", _REDOWNLOAD)
         return
     c.report.frames += check_frames(scan, c, quick, on_frame)
 
