@@ -1,4 +1,4 @@
-"""Projection speed, measured side by side in one run on one generated scan (3RScan, ScanNet or ScanNet++).
+"""Projection speed, measured side by side in one run on one generated scan (3RScan, ScanNet, ScanNet++ or its DSLR).
 
 Prints raw engine throughput (zbuffer, embree), sgprep's end-to-end ``project`` throughput, and a
 re-implementation of SceneGraphLoc's original pipeline on the same scan (Open3D raycast per frame,
@@ -15,7 +15,8 @@ with the frame count).
 Needs open3d for the original pipeline (``pip install open3d``; on Debian also ``libusb-1.0-0``);
 without it that row is skipped. Mpix/s = projected pixels per second (frames × width × height at
 the resolution ``project`` labels at: 960×540 for 3RScan, 448×336 for ScanNet and ScanNet++, whose
-1920×1440 iPhone frames are projected every frame here, not every ``frame_step``-th).
+1920×1440 iPhone frames are projected every frame here, not every ``frame_step``-th, and 504×336 for
+ScanNet++'s DSLR stills).
 """
 
 from __future__ import annotations
@@ -77,7 +78,7 @@ def original_pipeline(scan, frames, cam, grid: tuple[int, int], workdir: Path) -
     return time.perf_counter() - t0
 
 
-DATASETS = ("3rscan", "scannet", "scannetpp")
+DATASETS = ("3rscan", "scannet", "scannetpp", "scannetpp-dslr")
 
 
 def end_to_end(dataset: str, frames: int, detail: float, tmp: Path) -> tuple[int, str, float, float]:
@@ -88,7 +89,8 @@ def end_to_end(dataset: str, frames: int, detail: float, tmp: Path) -> tuple[int
     from sgprep.sample import write_sample
 
     cfg = load_config(dataset, root=str(tmp / dataset), out=str(tmp / f"out-{dataset}"), **{"project.frame_step": 1})
-    write_sample(dataset, tmp / dataset, SampleConfig(rooms=1, rescans=0, frames=frames, seed=11, detail=detail))
+    write_sample(dataset, tmp / dataset, SampleConfig(rooms=1, rescans=0, frames=frames, seed=11, detail=detail,
+                                                                stills=frames))
     ds = open_dataset(dataset, tmp / dataset)
     scan = ds.scan(ds.scan_ids()[0])
     cam = scan.cameras()[0]
@@ -107,9 +109,9 @@ def compare(frames: int, detail: float) -> None:
         for dataset in DATASETS:
             print(f"generating and projecting a {dataset} scan ({frames} frames, detail {detail}) …", flush=True)
             rows.append((dataset, *end_to_end(dataset, frames, detail, Path(tmp))))
-    print(f"\n{'dataset':<10} {'triangles':>10} {'labelled at':>12} {'Mpix':>7} {'s':>7} {'Mpix/s':>7}")
+    print(f"\n{'dataset':<15} {'triangles':>10} {'labelled at':>12} {'Mpix':>7} {'s':>7} {'Mpix/s':>7}")
     for dataset, faces, res, mpix, seconds in rows:
-        print(f"{dataset:<10} {faces:>10,} {res:>12} {mpix:7.1f} {seconds:7.2f} {mpix / seconds:7.1f}")
+        print(f"{dataset:<15} {faces:>10,} {res:>12} {mpix:7.1f} {seconds:7.2f} {mpix / seconds:7.1f}")
 
 
 def main() -> None:

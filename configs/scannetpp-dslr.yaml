@@ -14,12 +14,13 @@ verify_inputs: false   # resume by content hashes of the inputs, not sizes and m
 sample:
   rooms: 6
   rescans: 0              # the release has no rescans: must be 0
-  frames: 11              # iPhone frames the JSON lists (the sample is the one of scannetpp, 2 DSLR stills a scene)
+  frames: 11              # iPhone frames the JSON lists (the sample is the one of scannetpp)
   seed: 0
   detail: 2.5
   validation: 4           # the last 4 scenes in nvs_sem_val: resplit makes 2 val, 2 test (a row needs 2 scenes)
   invalid_pose: false     # ScanNet only
   export: false           # ScanNet only
+  stills: 2               # DSLR stills a scene (1752x1168 fisheye)
 project:
   engine: zbuffer
   resolution: [504, 336]    # the DSLR's 1752x1168 is 3:2: 14x14 px patches at 504x336

@@ -20,6 +20,7 @@ sample:
   validation: 4           # the last 4 scenes in nvs_sem_val: resplit makes 2 val, 2 test (a row needs 2 scenes)
   invalid_pose: false     # ScanNet only
   export: false           # ScanNet only
+  stills: 2               # DSLR stills a scene (1752x1168 fisheye)
 project:
   engine: zbuffer
   resolution: [448, 336]    # 1920x1440 is 4:3 too: 14x14 px patches at 448x336

@@ -44,6 +44,8 @@ class SampleConfig(_Strict):
     detail: float = Field(gt=0, le=200, description="mesh grid cells per metre (triangles grow with its square)")
     invalid_pose: bool = Field(False, description="ScanNet only: one all -inf pose per scan, as in real data")
     export: bool = Field(False, description="ScanNet only: also write SensReader's color/ depth/ pose/ intrinsic/")
+    stills: int = Field(2, ge=1, description="ScanNet++ only: fisheye DSLR stills per scene (each costs as much "
+                        "to render as an iPhone frame)")
     validation: Optional[NonNegativeInt] = Field(
         None, description="rooms marked validation (the last ones; resplit divides them into val and test), at "
         "most `rooms`; null: every third room from the second on")

@@ -377,3 +377,35 @@ def colmap_image(scene: Path, frame: int) -> None:
     values = " ".join(f"{v:.9f}" for v in (*matrix_quaternion(w2c[:3, :3]), *w2c[:3, 3]))
     with open(scene / "iphone" / "colmap" / "images.txt", "a") as fh:
         fh.write(f"900 {values} 1 frame_{frame:06d}.jpg\n\n")
+
+
+# -- ScanNet++'s DSLR ------------------------------------------------------------------------------
+def dslr_file(root: Path, name: str) -> Path:
+    """``name`` under the first scene's ``dslr/``; ``still`` is its first registered image."""
+    dslr = sorted((root / "data").iterdir())[0] / "dslr"
+    return sorted((dslr / "resized_images").iterdir())[0] if name == "still" else dslr / name
+
+
+def dslr_camera(root: Path, model: str, params: str) -> None:
+    """Make the first scene's DSLR camera a ``model`` camera of ``params`` (its size kept)."""
+    path = dslr_file(root, "colmap/cameras.txt")
+    lines = path.read_text().splitlines()
+    cam, _, width, height, *_ = lines[-1].split()
+    path.write_text("\n".join(lines[:-1] + [f"{cam} {model} {width} {height} {params}"]) + "\n")
+
+
+def dslr_rename_still(root: Path, name: str) -> None:
+    """Rename the first scene's first still, in resized_images/ and in images.txt."""
+    still = dslr_file(root, "still")
+    edit_text(dslr_file(root, "colmap/images.txt"), lambda t: t.replace(f" {still.name}\n", f" {name}\n"))
+    still.rename(still.with_name(name))
+
+
+def dslr_quaternion(root: Path, value: str) -> None:
+    """Set the first registered still's quaternion in images.txt to ``value`` (4 numbers)."""
+    path = dslr_file(root, "colmap/images.txt")
+    lines = path.read_text().splitlines()
+    n = next(i for i, line in enumerate(lines) if line and not line.startswith("#"))
+    parts = lines[n].split()
+    lines[n] = " ".join([parts[0], *value.split(), *parts[5:]])
+    path.write_text("\n".join(lines) + "\n")

@@ -459,7 +459,31 @@ SCANNETPP = [
          args=SPP),
 ]
 
-CASES = (RSCAN + SCANNET + SCANNETPP + _file_cases("3rscan", RSCAN_FILES) + _file_cases("scannet", SCANNET_FILES) + OUT
+# ScanNet++'s DSLR stills (2 scenes, 2 stills each), the same root read as scannetpp-dslr: a still's fault
+# skips it, a camera or pose list no frame can use fails its scene, graphs never read either
+DSLR = "scannetpp-dslr"
+SCANNETPP_DSLR = [
+    Case("dslr-still-missing", DSLR, lambda r: F.missing(F.dslr_file(r, "still")), skipped={MISSING_COLOUR: 1},
+         names="resized_images/DSC", graphs=0),
+    Case("dslr-still-empty", DSLR, lambda r: F.empty(F.dslr_file(r, "still")), skipped={UNREADABLE_COLOUR: 1},
+         names="resized_images/DSC", graphs=0),
+    Case("dslr-still-truncated", DSLR, lambda r: F.truncated(F.dslr_file(r, "still")),
+         skipped={UNREADABLE_COLOUR: 1}, names="resized_images/DSC", graphs=0),
+    *[Case(f"dslr-{name.replace('/', '-')}-{kind}", DSLR, lambda r, name=name, fault=fault: fault(F.dslr_file(r, name)),
+           project=1, failed=1, names=name, graphs=0)
+      for name in ("colmap/cameras.txt", "colmap/images.txt") for kind, fault in F.FILE_FAULTS.items()],
+    Case("dslr-camera-radial", DSLR, lambda r: F.dslr_camera(r, "RADIAL", "780 875.5 583.5 0.01 0.001"), project=1,
+         failed=1, names="cameras.txt", graphs=0),
+    Case("dslr-camera-pinhole-control", DSLR, lambda r: F.dslr_camera(r, "PINHOLE", "780 780 876 584"), check=0),
+    Case("dslr-still-not-dsc-named", DSLR, lambda r: F.dslr_rename_still(r, "IMG_0001.JPG"), check=0,
+         names="images.txt"),
+    Case("dslr-still-renamed-control", DSLR, lambda r: F.dslr_rename_still(r, "DSC99999.JPG"), check=0),
+    Case("dslr-pose-zero-quaternion", DSLR, lambda r: F.dslr_quaternion(r, "0 0 0 0"), check=0,
+         skipped={INVALID_POSE: 1}, names="images.txt"),
+    Case("dslr-pose-unnormalised-control", DSLR, lambda r: F.dslr_quaternion(r, "2 0 0 0"), check=0),
+]
+
+CASES = (RSCAN + SCANNET + SCANNETPP + SCANNETPP_DSLR + _file_cases("3rscan", RSCAN_FILES) + _file_cases("scannet", SCANNET_FILES) + OUT
          + _shard_cases(("patches", "nodes")))
 
 
@@ -476,6 +500,7 @@ def samples(tmp_path_factory) -> Path:
         sens.unlink()
     if all(importlib.util.find_spec(m) for m in ("av", "lz4")):  # the `scannetpp` extra
         write_scannetpp(base / "scannetpp", **SAMPLES["scannetpp"])
+        (base / DSLR).symlink_to(base / "scannetpp")  # one release holds both cameras
     return base
 
 

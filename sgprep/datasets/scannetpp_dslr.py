@@ -126,6 +126,8 @@ class ScanNetPPDslrScan(ScanNetPPScan):
         where = self.dslr / "colmap" / "cameras.txt"
         cams = read_cameras(where)
         used = {cam for _, cam in self.colmap.values()}
+        if not used:
+            raise DataError(self.colmap_images, "registers no image", _REDOWNLOAD)
         if len(used) != 1 or not used <= set(cams):
             raise DataError(where, f"does not hold the one camera images.txt uses (it uses {sorted(used)})",
                             _REDOWNLOAD)

@@ -24,7 +24,8 @@ WRITERS: dict[str, Callable] = {
                                                       c.invalid_pose, c.export, on_frame=on_frame,
                                                       validation=c.validation),
     "scannetpp": lambda out, c, on_frame: write_scannetpp(out, c.rooms, c.frames, c.seed, c.detail, on_frame=on_frame,
-                                                          validation=c.validation, rescans=c.rescans),
+                                                          validation=c.validation, rescans=c.rescans,
+                                                          stills=c.stills),
 }
 WRITERS["scannetpp-dslr"] = WRITERS["scannetpp"]  # one release holds both cameras
 
