@@ -199,6 +199,10 @@ def test_the_default_root_is_generated_into_the_user_cache(tmp_path, monkeypatch
     assert len(generated) == 1
     again = _cli("check", "--dataset", "scannetpp", *small, env=env)
     assert "generating" not in again and "clean" in again
+    dslr = _cli("check", "--dataset", "scannetpp-dslr", *small, env=env)  # the same release: the same sample
+    assert "generating" not in dslr and "clean" in dslr
+    other = _cli("check", "--dataset", "scannetpp", *small, "--set", "sample.seed=5", env=env)
+    assert "generating" in other  # control: another sample is generated
 
 
 def test_the_whole_journey(root, tmp_path):

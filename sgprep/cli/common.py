@@ -114,10 +114,11 @@ def run_config(dataset: str, config: Path | None, sets, stage: str | None = None
     beside = Path(sgprep.__file__).resolve().parents[1] / cfg.root
     if beside.is_dir():
         return cfg.model_copy(update={"root": beside})
-    path = cached_path(dataset, cfg.sample, "sample")
+    name = cfg.root.name  # not the dataset: scannetpp and scannetpp-dslr read one release's sample
+    path = cached_path(name, cfg.sample, "sample")
     if not ready(path):
         console.print(f"{cfg.root} is not here: generating the bundled sample into {path} (first use only)")
-        cached(dataset, lambda folder: write_sample(dataset, folder, cfg.sample), cfg.sample, "sample")
+        cached(name, lambda folder: write_sample(dataset, folder, cfg.sample), cfg.sample, "sample")
     return cfg.model_copy(update={"root": path})
 
 
