@@ -304,6 +304,14 @@ def spp_scene(root: Path, extracted: bool) -> Path:
     return next(p for p in sorted((root / "data").iterdir()) if (p / "iphone" / "rgb").is_dir() == extracted)
 
 
+def spp_file(root: Path, name: str) -> Path:
+    """A file of the ScanNet++ sample by its release path: ``metadata/`` and ``splits/`` under the root,
+    a scene's file under the scene that has it (``iphone/rgb.mkv``: the video's; else the extracted one's)."""
+    if name.split("/")[0] in ("metadata", "splits"):
+        return root / name
+    return spp_scene(root, extracted=name != "iphone/rgb.mkv") / name
+
+
 def cut_depth_bin(path: Path, frame: int) -> None:
     """Truncate a depth.bin halfway into frame ``frame``: the frames before it stay whole."""
     import zlib

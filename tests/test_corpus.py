@@ -379,11 +379,13 @@ def _export(root: Path, scan: int = 0) -> Path:
     return F.scannet_file(root, ".sens", scan).parent
 
 
-# Every file of both layouts, missing, empty or truncated: check names it; project and graphs fail
+# Every file of the three layouts, missing, empty or truncated: check names it; project and graphs fail
 # the scans whose own file it is when they read it (exit 1), the whole run when it is a dataset-level
-# file (exit 2: a broken root), and go on where they do not read it (exit 0).
-#   file: (check exit, project exit, graphs exit, scans failed by project); a scan's own files are
-#   those of its first scan, the others sit at the dataset root
+# file (exit 2: a broken root), and go on where they do not read it (exit 0). A frame-level file (a
+# frame's image, or a stream of frames) costs the frames it holds under their skip reason instead.
+#   file: (check exit, project exit, graphs exit, scans failed by project[, frames skipped]); a scan's
+#   own files are those of its first scan (ScanNet++: of the scene that has the file), the others sit
+#   at the dataset root
 RSCAN_FILES = {
     "labels.instances.annotated.v2.ply": (1, 1, 1, 1),
     "sequence.zip": (1, 1, 0, 1),
@@ -407,27 +409,71 @@ SCANNET_FILES = {
     "scannetv2-labels.combined.tsv": (1, 2, 2, 0),
 }
 ROOT_FILES = {"3RScan.json", "objects.json", "relationships.json", "relationships.txt", "scannetv2-labels.combined.tsv"}
+# ScanNet++ with --set project.frame_step=1: project reads frames 0, 2 and 3 of each scene (COLMAP's);
+# depth only serves pose QA (a depth fault costs that, never the frame); a stream that cannot be opened
+# fails its scene as a sequence.zip does, one cut short costs the frames from the cut on.
+# splits/nvs_sem_train.txt is read by no stage (a scene in no list is a training scene).
+SCANNETPP_FILES = {
+    "scans/mesh_aligned_0.05.ply": (1, 1, 1, 1),
+    "scans/mesh_aligned_0.05_mask.txt": (1, 1, 1, 1),
+    "scans/segments.json": (1, 1, 1, 1),
+    "scans/segments_anno.json": (1, 1, 1, 1),
+    "iphone/rgb.mkv": (1, 1, 0, 1),
+    "iphone/rgb/frame_000002.jpg": (1, 0, 0, 0, {UNREADABLE_COLOUR: 1}),
+    "iphone/depth.bin": (1, 0, 0, 0, {NO_DEPTH_QA: 3}),
+    "iphone/pose_intrinsic_imu.json": (1, 1, 0, 1),
+    "iphone/colmap/cameras.txt": (1, 1, 0, 1),
+    "iphone/colmap/images.txt": (1, 1, 0, 1),
+    "metadata/semantic_classes.txt": (1, 2, 2, 0),
+    "metadata/instance_classes.txt": (1, 2, 2, 0),
+    "metadata/semantic_benchmark/top100.txt": (1, 2, 2, 0),
+    "metadata/semantic_benchmark/top100_instance.txt": (1, 2, 2, 0),
+    "metadata/semantic_benchmark/map_benchmark.csv": (1, 2, 2, 0),
+    "splits/nvs_sem_val.txt": (1, 2, 2, 0),
+    "splits/sem_test.txt": (1, 2, 2, 0),
+}
 
 
 def _locate(dataset: str, name: str, root: Path) -> Path:
+    if dataset == "scannetpp":
+        return F.spp_file(root, name)
     if name in ROOT_FILES:
         return root / name
     return F.rscan_file(root, name) if dataset == "3rscan" else F.scannet_file(root, name)
 
 
-#: Where a kind of fault on a file is not detectable as such: half of relationships.txt is still a
-#: valid predicate list that every relationship agrees with; check warns that it is not 3DSSG's.
-OVERRIDES = {("relationships.txt", "truncated"): (0, 0, 0, 0)}
+#: Where a kind of fault on a file has its own outcome (fields of its Case). Not detectable as such:
+#: half of relationships.txt is still a valid predicate list that every relationship agrees with
+#: (check warns that it is not 3DSSG's); an empty anonymisation mask is the release's way of masking
+#: nothing, and half of one, like half of a class list, is still a valid, shorter list (nothing to
+#: name: names=""); an empty split list is a split without scenes, and the sample's sem_test.txt is
+#: empty already (its scenes would carry no labels). Frame-level outcomes by kind: a frame file
+#: missing is a missing frame; depth.bin and rgb.mkv cut halfway cost frames 2 and 3.
+UNSEEN = dict(check=0, project=0, graphs=0, failed=0, names="")
+OVERRIDES = {("relationships.txt", "truncated"): dict(check=0, project=0, graphs=0, failed=0),
+             ("scans/mesh_aligned_0.05_mask.txt", "empty"): UNSEEN,
+             ("scans/mesh_aligned_0.05_mask.txt", "truncated"): UNSEEN,
+             **{(name, "truncated"): UNSEEN for name in ("metadata/semantic_classes.txt",
+                                                        "metadata/instance_classes.txt",
+                                                        "metadata/semantic_benchmark/top100.txt",
+                                                        "metadata/semantic_benchmark/top100_instance.txt")},
+             ("splits/nvs_sem_val.txt", "empty"): UNSEEN,
+             ("splits/sem_test.txt", "empty"): UNSEEN,
+             ("splits/sem_test.txt", "truncated"): UNSEEN,
+             ("iphone/rgb/frame_000002.jpg", "missing"): dict(skipped={MISSING_COLOUR: 1}),
+             ("iphone/depth.bin", "truncated"): dict(skipped={NO_DEPTH_QA: 2}),
+             ("iphone/rgb.mkv", "truncated"): dict(project=0, failed=0, skipped={UNREADABLE_COLOUR: 2})}
 
 
-def _file_cases(dataset: str, files: dict) -> list[Case]:
+def _file_cases(dataset: str, files: dict, args: tuple = ()) -> list[Case]:
     cases = []
-    for name, expected in files.items():
+    for name, (check, project, graphs, failed, *skipped) in files.items():
         for kind, fault in F.FILE_FAULTS.items():
-            check, project, graphs, failed = OVERRIDES.get((name, kind), expected)
+            expected = dict(check=check, project=project, graphs=graphs, failed=failed, names=name,
+                            skipped=skipped[0] if skipped else {})
             corrupt = lambda r, name=name, fault=fault: fault(_locate(dataset, name, r))  # noqa: E731
-            cases.append(Case(f"{name}-{kind}", dataset, corrupt, check=check, project=project, graphs=graphs,
-                              failed=failed, names=name))
+            cases.append(Case(f"{name}-{kind}", dataset, corrupt, args=args,
+                              **{**expected, **OVERRIDES.get((name, kind), {})}))
     return cases
 
 
@@ -459,8 +505,8 @@ SCANNETPP = [
          args=SPP),
 ]
 
-CASES = (RSCAN + SCANNET + SCANNETPP + _file_cases("3rscan", RSCAN_FILES) + _file_cases("scannet", SCANNET_FILES) + OUT
-         + _shard_cases(("patches", "nodes")))
+CASES = (RSCAN + SCANNET + SCANNETPP + _file_cases("3rscan", RSCAN_FILES) + _file_cases("scannet", SCANNET_FILES)
+         + _file_cases("scannetpp", SCANNETPP_FILES, SPP) + OUT + _shard_cases(("patches", "nodes")))
 
 
 # -- running a case --------------------------------------------------------------------------

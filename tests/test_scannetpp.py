@@ -163,7 +163,13 @@ def test_the_video_is_decoded_streaming(tmp_path):
     assert wrong > 5  # control: the next frame is off
     assert len(video.cache) <= KEEP  # never the whole stream in memory
     with pytest.raises(MissingFileError):
-        video.frame(12)
+        video.frame(12)  # control: a whole stream holds no frame past its end (missing, not cut)
+    data = (tmp_path / "rgb.mkv").read_bytes()
+    (tmp_path / "cut.mkv").write_bytes(data[: len(data) // 2])
+    cut = Video(tmp_path / "cut.mkv")
+    with pytest.raises(DataError, match=r"is cut at frame \d+ \(truncated: its header declares 12 frames\)") as err:
+        cut.frame(11)
+    assert not isinstance(err.value, MissingFileError)
 
 
 def test_quaternions_round_trip():

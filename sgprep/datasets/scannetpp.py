@@ -114,7 +114,10 @@ class ScanNetPP:
     def _lines(self, name: str) -> list[str]:
         path = self.root / name
         text = read_regular(path, "download the ScanNet++ metadata/ folder").decode("utf-8", "replace")
-        return [line.strip() for line in text.splitlines() if line.strip()]
+        lines = [line.strip() for line in text.splitlines() if line.strip()]
+        if not lines:
+            raise DataError(path, "lists no class", "download the ScanNet++ metadata/ folder")
+        return lines
 
     @cached_property
     def benchmark_classes(self) -> list[str]:
@@ -135,6 +138,10 @@ class ScanNetPP:
         rows = list(csv.DictReader(text.splitlines()))
         if not rows or any(c not in rows[0] for c in MAP_COLUMNS[:3]):
             raise DataError(path, f"lacks the columns {', '.join(MAP_COLUMNS)}", "use the release's map_benchmark.csv")
+        ragged = next((n for n, r in enumerate(rows, 2) if None in r or None in r.values()), None)
+        if ragged:
+            raise DataError(path, f"line {ragged} has another number of fields than the header (cut short?)",
+                            "download the ScanNet++ metadata/ folder")
         out = {}
         for r in rows:
             target = (r["semantic_map_to"] or "").strip()
@@ -158,10 +165,16 @@ class ScanNetPP:
         """Each scene is its own room (one capture session, no rescans)."""
         return {s: [s] for s in self.scan_ids()}
 
-    def split(self, name: str) -> list[str] | None:
-        """Scene ids of ``splits/<name>.txt``, or None if absent."""
+    def split(self, name: str) -> list[str]:
+        """Scene ids of ``splits/<name>.txt`` (MissingFileError when absent, DataError for a line that is
+        not a scene id: a held-out scene must never fall into train unnoticed)."""
         path = self.root / "splits" / f"{name}.txt"
-        return path.read_text().split() if path.is_file() else None
+        ids = read_regular(path, "download the ScanNet++ splits/ folder").decode("utf-8", "replace").split()
+        bad = next((i for i in ids if not SCENE_RE.match(i)), None)
+        if bad is not None:
+            raise DataError(path, f"holds {bad[:20]!r}, not a scene id (10 hex digits)",
+                            "download the ScanNet++ splits/ folder")
+        return ids
 
     def splits(self, scheme: str = "resplit") -> dict[str, list[str]]:
         return scannetpp_splits(self, scheme)
@@ -295,10 +308,9 @@ class ScanNetPPScan:
         return boxes
 
     def masked_vertices(self, count: int) -> np.ndarray:
-        """(V,) bool: the anonymised vertices of ``mesh_aligned_0.05_mask.txt`` (absent or empty: none)."""
+        """(V,) bool: the anonymised vertices of ``mesh_aligned_0.05_mask.txt`` (empty: none; absent: a
+        MissingFileError, as the release always has it)."""
         path, masked = self.scans / MASK_FILE, np.zeros(count, bool)
-        if not path.is_file():
-            return masked
         try:
             ids = np.array(read_regular(path, _REDOWNLOAD).split(), dtype=np.int64)
         except ValueError:
@@ -351,12 +363,16 @@ class ScanNetPPScan:
 
     @property
     def has_colmap(self) -> bool:
-        return (self.iphone / "colmap" / "images.txt").is_file()
+        return (self.iphone / "colmap").is_dir()
 
     @cached_property
     def colmap(self) -> dict[str, tuple[np.ndarray, int]]:
         """COLMAP's registered images: frame name (no ``.jpg``) → (camera-to-world, camera id)."""
-        return {Path(k).stem: v for k, v in read_images(self.iphone / "colmap" / "images.txt").items()}
+        path = self.iphone / "colmap" / "images.txt"
+        images = {Path(k).stem: v for k, v in read_images(path).items()}
+        if not images:
+            raise DataError(path, "registers no image", _REDOWNLOAD)
+        return images
 
     def stray_images(self) -> list[str]:
         """COLMAP images the JSON does not list: not frames of this capture (no stage reads them)."""
@@ -408,8 +424,8 @@ class ScanNetPPScan:
         """Stream the posed frames, colour from ``rgb/`` (extracted) or ``rgb.mkv``, depth from ``depth.bin``."""
         color_cam, depth_cam = self.cameras()
         source = ExtractedFrames(self.iphone)
-        if not source.extracted and not (self.iphone / "rgb.mkv").is_file():
-            raise MissingFileError(self.iphone / "rgb.mkv", "download it, or extract its frames into iphone/rgb/")
+        if source.video is not None:
+            source.video.size()  # missing or not a video: the scene fails, as for a sequence.zip
         for i in self.frame_indices():
             pose, fault = read_pose(i, self.pose)
             yield Frame(i, pose, color_cam, depth_cam, source, 1000.0, pose_fault=fault)

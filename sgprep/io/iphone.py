@@ -15,7 +15,9 @@ costs the frames from the cut on, each a DataError naming the file and the frame
 
 ``rgb.mkv`` (1920×1440, 60 fps) is decoded with PyAV, one frame after the other; a request for an
 earlier frame than the last decoded reopens the stream. Its size comes from the stream header and
-its frame count from demuxing packets, with no frame decoded.
+its frame count from demuxing packets, with no frame decoded. A stream ending well before the frame
+count its header's duration declares is cut (a DataError per frame from the cut on, as for
+``depth.bin``); one ending where the header says simply holds no such frame (missing).
 """
 
 from __future__ import annotations
@@ -282,7 +284,11 @@ class Video:
                         self.cache.popitem(last=False)
                     state[2] += 1
             except StopIteration:
+                declared = _declared(state[0])
                 self.close()
+                if state[2] < declared - 1:  # a frame of slack: the header's duration is rounded
+                    raise DataError(self.path, f"is cut at frame {state[2]} (truncated: its header declares "
+                                    f"{declared} frames)", _REDOWNLOAD) from None
                 raise absent(self.path, f"ends before frame {index}") from None
             except av.error.FFmpegError as err:
                 self.close()
@@ -293,6 +299,13 @@ class Video:
         if self._decoder is not None:
             self._decoder[0].close()
             self._decoder = None
+
+
+def _declared(container) -> int:
+    """Frames a container's header declares (its duration × the stream's average rate; 0 if unsaid):
+    what a stream that ends sooner was cut from, as a cut ``depth.bin`` is told from a short one."""
+    rate = container.streams.video[0].average_rate if container.streams.video else None
+    return int(container.duration * rate / 1_000_000) if container.duration and rate else 0
 
 
 def write_video(path: str | Path, frames, width: int, height: int, fps: int = 60) -> None:

@@ -27,7 +27,8 @@ def check_scannetpp(root: str | Path, on_scan: Callable[[str], None] | None = No
         c.add("missing-file", err.path, err.problem, err.fix)
         return report
     c.run("labels", ds.validate)
-    if report.findings:  # no scene can be labelled without the class lists
+    c.run("splits", ds.splits, "official")  # the split lists every stage reads
+    if report.findings:  # no scene can be labelled or split without them
         return report
     for entry in ds.ignored():
         c.add("misnamed", entry, "is not a scene folder (10 hex digits): no stage reads it", "rename or remove it")
