@@ -245,6 +245,28 @@ def test_the_whole_journey(root, tmp_path):
     assert (out / "report" / "index.html").is_file() or any(out.rglob("index.html"))
 
 
+def test_train_minimal_without_root_generates_a_set_without_rescans(tmp_path, monkeypatch):
+    """train-minimal with no --root generates its training set (sgprep/sample/cache.py) with the dataset's
+    own writer: ScanNet++ has no rescans, so the set it asks for has none (here a smaller set than
+    TRAINING_SET, same rescans); the run ends with static rows only and says why there are no temporal ones."""
+    pytest.importorskip("torch")
+    from sgprep.sample import cache
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(cache, "TRAINING_SET", cache.TRAINING_SET.model_copy(
+        update=dict(rooms=6, frames=3, validation=4)))
+    assert cache.TRAINING_SET.rescans == 2  # what the 3RScan and ScanNet sets ask for
+    env = {"SGPREP_CACHE": str(tmp_path / "cache")}
+    text = _cli("train-minimal", "--dataset", "scannetpp", "--out", tmp_path / "out", "--epochs", "1",
+                "--modalities", "PASR", "--set", "project.frame_step=1", env=env)
+    assert "synthetic scannetpp set of 6 rooms × 1 scan ×" in text and "no temporal rows" in text, text
+    report = json.loads((tmp_path / "out" / "scannetpp" / "train" / "report.json").read_text())
+    assert report["scenarios"] == ["static"] and "temporal_omitted" in report
+    assert report["retrieval"]["test"]["static"]["all"]["queries"] == 4  # 2 test scenes × 2 COLMAP frames
+    # control: the 3RScan set keeps its rescans
+    assert cache.training_set("3rscan").rescans == 2 and cache.training_set("scannetpp").rescans == 0
+
+
 def test_the_toolbox_face_rule_is_an_option(ds, monkeypatch):
     from dataclasses import replace
 

@@ -150,10 +150,12 @@ def _with_baselines(cfg, model: dict, name: str, seed: int) -> None:
 def _training_set(dataset: str) -> Path:
     """The generated 12-room set train-minimal uses without --root (:mod:`sgprep.sample.cache`)."""
     from sgprep.sample import write_sample
-    from sgprep.sample.cache import TRAINING_SET as c, cached, cached_path, ready
+    from sgprep.sample.cache import cached, cached_path, ready, training_set
 
-    path = cached_path(dataset)
-    console.print(f"no --root given: training on a synthetic {dataset} set of {c.rooms} rooms × {1 + c.rescans} scans "
+    c = training_set(dataset)
+    path = cached_path(dataset, c)
+    scans = f"{1 + c.rescans} scan{'s' * bool(c.rescans)}"
+    console.print(f"no --root given: training on a synthetic {dataset} set of {c.rooms} rooms × {scans} "
                   f"× {c.frames} frames ({c.validation} rooms held out) in {path} (pass --root DIR for real data)")
     if ready(path):
         console.print("  generated on an earlier run and kept (delete the folder to regenerate)")
@@ -161,7 +163,7 @@ def _training_set(dataset: str) -> Path:
     total = c.rooms * (1 + c.rescans) * c.frames
     with progress_bar() as bar:
         task = bar.add_task("first use: generating it", total=total)
-        path, _ = cached(dataset, lambda folder: write_sample(dataset, folder, c, lambda: bar.advance(task)))
+        path, _ = cached(dataset, lambda folder: write_sample(dataset, folder, c, lambda: bar.advance(task)), c)
     return path
 
 

@@ -232,6 +232,9 @@ class Dataset(Protocol):
     #: the scans of a room are rescans of one reference scan, registered to its frame and sharing
     #: its instance ids (3RScan); otherwise they share neither (ScanNet)
     has_reference: ClassVar[bool]
+    #: a room can hold several scans (3RScan's rescans, ScanNet's sceneXXXX_01 …); False: one scan a
+    #: room (ScanNet++), and so no temporal products, and no rescans for its sample writer to make
+    has_rescans: ClassVar[bool]
     root: Path
 
     def scan_ids(self) -> list[str]:

@@ -180,6 +180,7 @@ class RScan:
     name = "3rscan"
     sideways = True
     has_reference = True
+    has_rescans = True
 
     def __init__(self, root: str | Path):
         self.root = Path(root)

@@ -82,6 +82,7 @@ class ScanNet:
     name = "scannet"
     sideways = False
     has_reference = False
+    has_rescans = True
     #: ScanNet annotates no relations; the derived ones use 3DSSG's predicate ids
     predicates = PREDICATES
 

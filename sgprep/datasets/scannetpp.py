@@ -99,6 +99,7 @@ class ScanNetPP:
     name = "scannetpp"
     sideways = False
     has_reference = False
+    has_rescans = False
     predicates = PREDICATES  # no annotated relations: the derived ones use 3DSSG's ids
 
     def __init__(self, root: str | Path):

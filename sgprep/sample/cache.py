@@ -4,7 +4,8 @@ uses when no dataset is given, and the bundled sample wherever ``sample_data/`` 
 The bundled sample (2 rooms) cannot show learning: one training room, and no held-out scene of
 another room to rank against. So a first run without ``--root`` generates 12 rooms × (1 + 2
 rescans) × 6 frames once, 8 of the rooms marked validation (resplit: 3 val rooms, 5 test rooms,
-so test queries rank among N = 10 scenes), and keeps it in the user cache for later runs.
+so test queries rank among N = 10 scenes), and keeps it in the user cache for later runs. A
+dataset without rescans (ScanNet++) gets the same rooms of one scan each (:func:`training_set`).
 """
 
 from __future__ import annotations
@@ -19,11 +20,20 @@ from typing import Callable
 
 from sgprep import cache_root
 from sgprep.config import SampleConfig
+from sgprep.datasets import reader
 from sgprep.io.files import write_text_atomic
 
 #: The generated set: enough rooms for N = 10 in the test split, small enough for ~1 min on 2 cores.
 TRAINING_SET = SampleConfig(rooms=12, rescans=2, frames=6, seed=3, detail=2.0, validation=8)
-_DONE = "sgprep-sample.json"  # written last: a folder without it is an interrupted generation
+_DONE = "sgprep-sample.json"
+
+
+def training_set(dataset: str) -> SampleConfig:
+    """:data:`TRAINING_SET` as ``dataset``'s sample writer can make it: without rescans where the
+    dataset has none (its reader's ``has_rescans``)."""
+    return TRAINING_SET if reader(dataset).has_rescans else TRAINING_SET.model_copy(update={"rescans": 0})
+
+  # written last: a folder without it is an interrupted generation
 
 
 def cached_path(dataset: str, cfg: SampleConfig = TRAINING_SET, kind: str = "train-minimal") -> Path:
