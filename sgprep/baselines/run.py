@@ -19,7 +19,7 @@ from sgprep.store.shards import write_text_atomic
 from sgprep.train.benchmark import HEADLINE, NO_TEMPORAL, Options, protocol_of, report_json
 from sgprep.train.candidates import stable_seed
 from sgprep.train.index import ShardIndex
-from sgprep.train.inputs import HELD_OUT, coverage_of, queries_of
+from sgprep.train.inputs import HELD_OUT, coverage_of, queries_of, refuse_non_finite
 from sgprep.train.retrieval import Query, Score, retrieval
 
 METHODS = ("image-db", "object-retrieval")
@@ -75,6 +75,10 @@ def origin_of(table) -> dict:
     return {k: meta.get(k) for k in ORIGIN}
 
 
+#: what to do about a feature shard holding NaN or inf (a baseline scored on it would rank at random)
+_RERUN_FEATURES = "rerun `sgprep features --dataset {} --force` (it checks every batch now)"
+
+
 def load_tokens(index: ShardIndex, scan_id: str) -> tuple[np.ndarray, np.ndarray]:
     """(F,) frame indices and (F, P, D) float32 tokens of one scan's ``patch_tokens`` shard."""
     import json
@@ -84,18 +88,9 @@ def load_tokens(index: ShardIndex, scan_id: str) -> tuple[np.ndarray, np.ndarray
     col = table.column("tokens").combine_chunks()
     values = np.asarray(col.flatten(), np.float32)
     frames = np.asarray(table.column("frame_idx"), np.int64)
-    finite(index, "patch_tokens", scan_id, values.reshape(len(table), -1), [f"frame {f}" for f in frames])
+    refuse_non_finite(index.shard_path("patch_tokens", scan_id), values.reshape(len(table), -1), "frame", frames,
+                      _RERUN_FEATURES.format(index.dataset))
     return frames, values.reshape(len(table), meta["rows"] * meta["cols"], meta["dims"])
-
-
-def finite(index: ShardIndex, table: str, scan_id: str, rows: np.ndarray, names: list[str]) -> None:
-    """Refuse a feature shard with a NaN or inf: one line naming the shard, the row and what it is
-    (a baseline scored on it would rank at random, silently)."""
-    bad = np.flatnonzero(~np.isfinite(rows).all(1))
-    if len(bad):
-        raise DataError(index.shard_path(table, scan_id), f"row {bad[0]} ({names[bad[0]]}) holds NaN or inf"
-                        + (f", and {len(bad) - 1} more rows" if len(bad) > 1 else ""),
-                        f"rerun `sgprep features --dataset {index.dataset} --force` (it checks every batch now)")
 
 
 def one_origin(index: ShardIndex, shards: list[tuple[str, str]]) -> None:
@@ -203,8 +198,8 @@ def load_objects(index: ShardIndex, scans: list[str]) -> dict[str, np.ndarray]:
         table = index.read("object_embeddings", sc, ["object_id", "embeddings"])
         rows = table.column("embeddings").to_pylist()
         out[sc] = np.array([np.mean(np.asarray(views, np.float32), axis=0) for views in rows], np.float32)
-        finite(index, "object_embeddings", sc, out[sc].reshape(len(rows), -1),
-               [f"object {o}" for o in table.column("object_id").to_pylist()])
+        refuse_non_finite(index.shard_path("object_embeddings", sc), out[sc], "object",
+                          table.column("object_id").to_numpy(), _RERUN_FEATURES.format(index.dataset))
     return out
 
 

@@ -25,12 +25,23 @@ from sgprep.train.retrieval import Query
 
 HELD_OUT = ("val", "test")
 SHOWN = 3  # rows or scans named in a message
+MODEL_FIX = "fix the model (an overflow, fp16, a diverged run): non-finite embeddings are not scored"
 
 
 def _listed(items) -> str:
     items = list(items)
     more = f" and {len(items) - SHOWN} more" if len(items) > SHOWN else ""
     return ", ".join(map(str, items[:SHOWN])) + more
+
+
+def refuse_non_finite(path, rows: np.ndarray, what: str, names: np.ndarray, fix: str = MODEL_FIX) -> None:
+    """Refuse float ``rows`` (R, …) holding a NaN or inf anywhere (once, one inf per frame made every
+    query a hit, and a NaN row ranks at random, silently): one DataError naming ``path`` and the
+    rows, as ``what`` followed by their ``names`` (R,), e.g. ``"scan X: node"`` and node ids."""
+    bad = np.flatnonzero(~np.isfinite(rows.reshape(len(rows), -1)).all(1))
+    if len(bad):
+        said = "holds" if len(bad) == 1 else f"({len(bad)} rows) hold"
+        raise DataError(path, f"{what} {_listed(np.asarray(names)[bad])} {said} NaN or inf", fix)
 
 
 def read_patch_embeddings(path: str | Path) -> dict[tuple[str, int], np.ndarray]:
@@ -98,10 +109,7 @@ def check_nodes(index: ShardIndex, nodes: dict[str, tuple[np.ndarray, np.ndarray
             raise DataError(source, f"scan {s}: node ids {_listed(unknown)} are not in its scene graph"
                             if unknown else f"scan {s}: {len(absent)} of its {len(known[s])} nodes have no "
                             f"embedding ({_listed(absent)})", "embed every node of `nodes` (node_id) once")
-        bad = np.flatnonzero(~np.isfinite(emb).all(1))
-        if len(bad):
-            raise DataError(source, f"scan {s}: the embeddings of node(s) {_listed(ids[bad])} hold NaN or inf",
-                            "fix the model (an overflow, fp16, a diverged run): non-finite embeddings are not scored")
+        refuse_non_finite(source, emb, f"scan {s}: the embedding of node", ids)
     widths = {s: e.shape[1] for s, (_, e) in nodes.items()}
     if len(set(widths.values())) > 1:
         raise DataError(source, f"has node embeddings of widths {sorted(set(widths.values()))} "
@@ -140,11 +148,7 @@ def _query(key: tuple[str, int], flat: np.ndarray, labels: np.ndarray, width: in
                         f"patches × the node embeddings' width {width}", "embed patches and nodes into one "
                         "space; flatten patches × dims row-major")
     patches = flat.reshape(len(labels), width)
-    bad = np.flatnonzero(~np.isfinite(patches).all(1))
-    if len(bad):
-        raise DataError(source, f"scan {scan_id} frame {frame}: the embeddings of patch(es) {_listed(bad)} hold NaN "
-                        "or inf", "fix the model (an overflow, fp16, a diverged run): non-finite embeddings are "
-                        "not scored")
+    refuse_non_finite(source, patches, f"scan {scan_id} frame {frame}: the embedding of patch", np.arange(len(labels)))
     return Query(scan_id, frame, patches, labels)
 
 
