@@ -80,14 +80,14 @@ def scannet_splits(dataset, scheme: str = "resplit") -> dict[str, list[str]]:
 
 
 def scannetpp_splits(dataset, scheme: str = "resplit") -> dict[str, list[str]]:
-    """Splits of a :class:`~sgprep.datasets.scannetpp.ScanNetPP`: ``official`` is ``splits/nvs_sem_train``,
-    ``nvs_sem_val`` and ``sem_test`` (whose scenes carry no labels); scenes in none of them go to train.
+    """Splits of a :class:`~sgprep.datasets.scannetpp.ScanNetPP`: ``official`` is ``splits/nvs_sem_val`` and
+    ``sem_test`` (whose scenes carry no labels), both required; every other scene (``nvs_sem_train``) is train.
     ``resplit`` keeps train and halves the official val scenes into val and test (the paper has no
     ScanNet++ split, so no proportion to copy)."""
     every = dataset.scan_ids()
     if scheme not in ("official", "resplit"):
         return _from_folder(Path(scheme), {s: [s] for s in every})
-    lists = {name: set(dataset.split(name) or []) for name in ("nvs_sem_val", "sem_test")}
+    lists = {name: set(dataset.split(name)) for name in ("nvs_sem_val", "sem_test")}  # both required
     official = {"train": sorted(s for s in every if not (s in lists["nvs_sem_val"] or s in lists["sem_test"])),
                 "val": sorted(s for s in every if s in lists["nvs_sem_val"]),
                 "test": sorted(s for s in every if s in lists["sem_test"])}
