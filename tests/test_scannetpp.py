@@ -258,7 +258,9 @@ def test_the_whole_journey(root, tmp_path):
 def test_train_minimal_without_root_generates_a_set_without_rescans(tmp_path, monkeypatch):
     """train-minimal with no --root generates its training set (sgprep/sample/cache.py) with the dataset's
     own writer: ScanNet++ has no rescans, so the set it asks for has none (here a smaller set than
-    TRAINING_SET, same rescans); the run ends with static rows only and says why there are no temporal ones."""
+    TRAINING_SET, same rescans); the run ends with static rows only and says why there are no temporal ones.
+    Its frames are spread around each room, so it keeps every one (ScanNet++'s frame_step 10 would keep
+    frame 0 alone: 2 test queries)."""
     pytest.importorskip("torch")
     from sgprep.sample import cache
 
@@ -268,7 +270,7 @@ def test_train_minimal_without_root_generates_a_set_without_rescans(tmp_path, mo
     assert cache.TRAINING_SET.rescans == 2  # what the 3RScan and ScanNet sets ask for
     env = {"SGPREP_CACHE": str(tmp_path / "cache")}
     text = _cli("train-minimal", "--dataset", "scannetpp", "--out", tmp_path / "out", "--epochs", "1",
-                "--modalities", "PASR", "--set", "project.frame_step=1", env=env)
+                "--modalities", "PASR", env=env)
     assert "synthetic scannetpp set of 6 rooms × 1 scan ×" in text and "no temporal rows" in text, text
     report = json.loads((tmp_path / "out" / "scannetpp" / "train" / "report.json").read_text())
     assert report["scenarios"] == ["static"] and "temporal_omitted" in report

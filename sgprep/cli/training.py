@@ -49,9 +49,12 @@ def train_minimal(dataset: str = typer.Option("3rscan", "--dataset", "-d", help=
     from sgprep.train.settings import MODALITIES, TrainSettings
 
     _check_choices(features, frame, loss, modalities)
+    overrides = {"features.weights": str(weights) if weights else None}
     if root is None and config is None and "root" not in parse_sets(sets) and not out_records(out, dataset):
         root, out = _training_set(dataset), out or Path(load_config(dataset).out) / "synthetic"
-    overrides = {"features.weights": str(weights) if weights else None}
+        # the generated frames are spread around each room, not a video's neighbours: keep every one
+        if "project.frame_step" not in parse_sets(sets):
+            overrides["project.frame_step"] = 1
     if weights and "features.backbone" not in parse_sets(sets):
         overrides["features.backbone"] = _backbone_of(weights)
     cfg = run_config(dataset, config, sets, "project", force, root=str(root) if root else None,
