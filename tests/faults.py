@@ -402,11 +402,17 @@ def dslr_camera(root: Path, model: str, params: str) -> None:
     path.write_text("\n".join(lines[:-1] + [f"{cam} {model} {width} {height} {params}"]) + "\n")
 
 
-def dslr_rename_still(root: Path, name: str) -> None:
-    """Rename the first scene's first still, in resized_images/ and in images.txt."""
-    still = dslr_file(root, "still")
-    edit_text(dslr_file(root, "colmap/images.txt"), lambda t: t.replace(f" {still.name}\n", f" {name}\n"))
-    still.rename(still.with_name(name))
+def dslr_rename(root: Path, rename, files: bool = True) -> None:
+    """Rename the first scene's stills ``rename(k, name)`` (k: 0, 1, … in name order; None keeps the
+    name) in images.txt, and in resized_images/ with ``files``."""
+    stills = sorted((dslr_file(root, "still").parent).iterdir())
+    for k, still in enumerate(stills):
+        name = rename(k, still.name)
+        if name is None:
+            continue
+        edit_text(dslr_file(root, "colmap/images.txt"), lambda t: t.replace(f" {still.name}\n", f" {name}\n"))
+        if files:
+            still.rename(still.with_name(Path(name).name))
 
 
 def dslr_quaternion(root: Path, value: str) -> None:

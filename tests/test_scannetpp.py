@@ -326,16 +326,50 @@ def test_fisheye_rays_invert_the_model():
         Fisheye(np.array([[300.0, 0, 875.5], [0, 300.0, 583.5], [0, 0, 1]]), 1752, 1168, (0, 0, 0, 0)).rays()
 
 
-def test_the_undistorted_camera_is_the_toolbox_one_at_the_image_centre():
-    cam = DSLR_CAMERA.undistortion().camera
-    d = np.array(DSLR_CAMERA.k)
-    toolbox = cv2.fisheye.estimateNewCameraMatrixForUndistortRectify(
-        DSLR_CAMERA.K, d, (cam.width, cam.height), np.eye(3), balance=0.0)
-    assert cam.fx == pytest.approx(toolbox[0, 0]) and cam.fy == pytest.approx(toolbox[1, 1])
-    assert (cam.cx, cam.cy) == ((cam.width - 1) / 2, (cam.height - 1) / 2)
-    assert (cam.width, cam.height) == (DSLR_CAMERA.width, DSLR_CAMERA.height)
+def test_the_undistortion_against_the_toolbox_call():
+    """The toolbox's own call (dslr/undistort.py: COLMAP's cx, cy handed to OpenCV as they are, the new
+    principal point at W/2, H/2) gives the same focal length within 1e-4 and samples each pixel within
+    half a pixel of sgprep's exact maps: 0.18 px on average for the sample's lens (docs/datasets.md)."""
+    ours = DSLR_CAMERA.undistortion()
+    size, d = (DSLR_CAMERA.width, DSLR_CAMERA.height), np.array(DSLR_CAMERA.k)
+    k = DSLR_CAMERA.K.copy()
+    k[:2, 2] += 0.5  # COLMAP's principal point: its pixel centres sit at .5
+    new = cv2.fisheye.estimateNewCameraMatrixForUndistortRectify(k, d, size, np.eye(3), balance=0.0)
+    new[0, 2], new[1, 2] = size[0] / 2, size[1] / 2
+    map_x, map_y = cv2.fisheye.initUndistortRectifyMap(k, d, np.eye(3), new, size, cv2.CV_32FC1)
+    assert abs(new[0, 0] / ours.camera.fx - 1) < 1e-4 and abs(new[1, 1] / ours.camera.fy - 1) < 1e-4
+    assert (ours.camera.cx, ours.camera.cy) == ((size[0] - 1) / 2, (size[1] - 1) / 2)
+    off = np.hypot(map_x - ours.map_x, map_y - ours.map_y)
+    assert 0.1 < off.mean() < 0.25 and off.max() < 0.51, (off.mean(), off.max())
 
 
+def test_the_undistorted_colour_is_the_pinhole_view(root, tmp_path):
+    """A still read through the reader (frame.color(): decoded, undistorted) against the same room
+    raycast straight through the undistorted pinhole camera. Controls: that camera half a pixel off
+    either way, and the fisheye image itself."""
+    from sgprep.io.images import encode_png
+    from sgprep.sample.render import Renderer
+    from sgprep.sample.room import build_mesh, make_room
+
+    copy = tmp_path / "root"
+    shutil.copytree(root, copy, ignore=shutil.ignore_patterns("iphone"))
+    scan = open_dataset("scannetpp-dslr", copy).scan(open_dataset("scannetpp-dslr", copy).scan_ids()[0])
+    frame = next(scan.frames())
+    rng = np.random.default_rng(4)
+    renderer = Renderer(build_mesh(make_room(rng), 2.0, rng))  # any room: only image and camera must agree
+    fisheye = renderer.color(DSLR_CAMERA, frame.pose)
+    (scan.dslr / "resized_images" / scan.names[frame.index]).write_bytes(encode_png(fisheye))  # lossless
+    got = frame.color().astype(float)
+    cam = frame.color_camera
+
+    def error(shift: float) -> float:  # mean |difference| to the view through the camera moved by shift px
+        k = cam.K.copy()
+        k[:2, 2] += shift
+        return float(np.abs(got - renderer.color(Camera(k, cam.width, cam.height), frame.pose)).mean())
+
+    exact, off = error(0.0), (error(-0.5), error(0.5))
+    assert exact < 0.8 * min(off), (exact, off)
+    assert exact < 0.2 * np.abs(got - fisheye).mean(), exact
 def test_undistorted_labels_match_the_fisheye_images(root, tmp_path):
     """The id map sgprep projects on the undistorted camera equals, pixel for pixel, the ids raycast
     through the fisheye model (as the sample's images are) and resampled by the undistortion. Controls:

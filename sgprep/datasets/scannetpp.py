@@ -378,7 +378,8 @@ class ScanNetPPScan:
             raise DataError(self.colmap_images, "registers no image", _REDOWNLOAD)
         return images
 
-    stray_reason = f"that {POSES_FILE} does not list"
+    stray_reason = f"that {POSES_FILE} does not list, not frames of this capture"
+    stray_fix = "use colmap/ and the JSON of the same download"
 
     @property
     def colmap_images(self) -> Path:

@@ -9,7 +9,8 @@ the DSLR images instead of the iPhone stream. Layout::
 
 **Poses** are COLMAP's ``images.txt`` (world-to-camera in the mesh frame, inverted), never
 nerfstudio's ``transforms.json``, which is in another frame (scannetpp#50, #160). **Frames** are the
-images COLMAP registers named ``DSC<number>.JPG``; a frame's index is that number. **Images** are
+images COLMAP registers named ``DSC<number>.JPG`` (any folder prefix dropped); a frame's index is
+that number. **Images** are
 undistorted to a pinhole camera on decode, as the toolbox's ``dslr/undistort.py`` does it
 (:mod:`sgprep.geometry.fisheye`), so every product refers to the undistorted image. There is no depth,
 hence no pose QA. ``train_test_lists.json`` (a novel-view split of one scene's images) and the
@@ -37,7 +38,7 @@ from sgprep.io.images import color_size, decode_color
 
 IMAGE_RE = re.compile(r"^DSC(\d+)\.JPG$")
 IMAGES = "resized_images"
-_REDOWNLOAD = "re-download the scene's dslr/ assets with the ScanNet++ download script"
+REDOWNLOAD = "re-download the scene's dslr/ assets with the ScanNet++ download script"
 
 
 class ScanNetPPDslr(ScanNetPP):
@@ -62,7 +63,7 @@ class DslrImages:
 
     def _jpeg(self, index: int) -> tuple[Path, bytes]:
         path = self.folder / self.names[index]
-        return path, read_regular(path, _REDOWNLOAD, bounded=True)
+        return path, read_regular(path, REDOWNLOAD, bounded=True)
 
     def color(self, index: int) -> np.ndarray:
         path, data = self._jpeg(index)
@@ -70,17 +71,17 @@ class DslrImages:
             image = decode_color(data)
             return self.undistort(image) if self.undistort else image
         except ValueError as err:
-            raise DataError(path, str(err), _REDOWNLOAD) from None
+            raise DataError(path, str(err), REDOWNLOAD) from None
 
     def color_size(self, index: int) -> tuple[int, int]:
         path, data = self._jpeg(index)
         try:
             return color_size(data)
         except ValueError as err:
-            raise DataError(path, str(err), _REDOWNLOAD) from None
+            raise DataError(path, str(err), REDOWNLOAD) from None
 
     def depth(self, index: int) -> np.ndarray:
-        raise DataError(self.folder / self.names[index], "is a DSLR still: it has no depth", "nothing to do")
+        raise NotImplementedError("a DSLR still has no depth: its Frame.depth_camera is None, read nothing")
 
 
 class ScanNetPPDslrScan(ScanNetPPScan):
@@ -102,19 +103,43 @@ class ScanNetPPDslrScan(ScanNetPPScan):
     def colmap_images(self) -> Path:
         return self.dslr / "colmap" / "images.txt"
 
+    @property
+    def colmap_cameras(self) -> Path:
+        return self.dslr / "colmap" / "cameras.txt"
+
     @cached_property
     def colmap(self) -> dict[str, tuple[np.ndarray, int]]:
-        """COLMAP's registered DSLR images: name → (camera-to-world, camera id)."""
+        """COLMAP's registered DSLR images: file name (any folder prefix dropped) → (camera-to-world,
+        camera id). DataError for none, or for one name twice."""
         if not self.colmap_images.is_file():
-            raise MissingFileError(self.colmap_images, _REDOWNLOAD)
-        return read_images(self.colmap_images)
+            raise MissingFileError(self.colmap_images, REDOWNLOAD)
+        images: dict[str, tuple[np.ndarray, int]] = {}
+        for name, entry in read_images(self.colmap_images).items():
+            if images.setdefault(Path(name).name, entry) is not entry:
+                raise DataError(self.colmap_images, f"registers {Path(name).name} twice", REDOWNLOAD)
+        if not images:
+            raise DataError(self.colmap_images, "registers no image", REDOWNLOAD)
+        return images
 
     @cached_property
     def names(self) -> dict[int, str]:
-        """Frame index (the number in ``DSC<number>.JPG``) → image name, of the registered images."""
-        return {int(IMAGE_RE.match(n).group(1)): n for n in self.colmap if IMAGE_RE.match(n)}
+        """Frame index (the number in ``DSC<number>.JPG``) → image name, of the registered images.
+        DataError where none is so named (no frame at all is a fault, not an empty scene) or two
+        names give one number."""
+        names: dict[int, str] = {}
+        for name in sorted(self.colmap):
+            m = IMAGE_RE.match(name)
+            if m and names.setdefault(int(m.group(1)), name) != name:
+                raise DataError(self.colmap_images, f"registers {names[int(m.group(1))]} and {name}: one frame "
+                                "number twice", REDOWNLOAD)
+        if not names:
+            raise DataError(self.colmap_images, f"registers {len(self.colmap)} image(s), none named "
+                            f"DSC<number>.JPG (e.g. {next(iter(sorted(self.colmap)))})",
+                            "sgprep reads the release's DSLR names, DSC<number>.JPG")
+        return names
 
     stray_reason = "not named DSC<number>.JPG"
+    stray_fix = "rename them DSC<number>.JPG to read them"
 
     def stray_images(self) -> list[str]:
         """Registered images not named ``DSC<number>.JPG``: no frame index, no stage reads them."""
@@ -123,21 +148,21 @@ class ScanNetPPDslrScan(ScanNetPPScan):
     @cached_property
     def _camera(self) -> tuple[Camera, Undistortion | None]:
         """(the pinhole camera of the frames, the undistortion that makes them) from ``cameras.txt``."""
-        where = self.dslr / "colmap" / "cameras.txt"
+        where = self.colmap_cameras
         cams = read_cameras(where)
         used = {cam for _, cam in self.colmap.values()}
-        if not used:
-            raise DataError(self.colmap_images, "registers no image", _REDOWNLOAD)
-        if len(used) != 1 or not used <= set(cams):
-            raise DataError(where, f"does not hold the one camera images.txt uses (it uses {sorted(used)})",
-                            _REDOWNLOAD)
+        if len(used) > 1:
+            raise DataError(self.colmap_images, f"uses {len(used)} cameras ({sorted(used)})",
+                            "sgprep reads one DSLR camera a scene, as released")
+        if not used <= set(cams):
+            raise DataError(where, f"lacks camera {min(used)}, which images.txt uses", REDOWNLOAD)
         cam = cams[used.pop()]
         if cam.model == "OPENCV_FISHEYE":
             try:
                 undistort = Fisheye(cam.K, cam.width, cam.height, cam.distortion).undistortion()
             except cv2.error as err:  # degenerate intrinsics
                 raise DataError(where, f"has a fisheye camera OpenCV cannot undistort ({err})".replace("\n", " "),
-                                _REDOWNLOAD) from None
+                                REDOWNLOAD) from None
             camera = undistort.camera
         elif cam.model in ("PINHOLE", "SIMPLE_PINHOLE"):
             camera, undistort = Camera(cam.K, cam.width, cam.height), None
@@ -146,7 +171,7 @@ class ScanNetPPDslrScan(ScanNetPPScan):
                             "OPENCV_FISHEYE (as released) or PINHOLE / SIMPLE_PINHOLE")
         problem = camera_problem(camera)
         if problem:
-            raise DataError(where, problem, _REDOWNLOAD)
+            raise DataError(where, problem, REDOWNLOAD)
         return camera, undistort
 
     def cameras(self) -> tuple[Camera, None]:

@@ -11,7 +11,7 @@ from typing import Callable
 from sgprep.datasets.check.report import Collector, Report, check_frames
 from sgprep.datasets.scannetpp import (ANNOTATION_FILE, MESH_FILE, POSES_FILE, SEGMENTS_FILE, ScanNetPP,
                                        ScanNetPPScan)
-from sgprep.datasets.scannetpp_dslr import IMAGES, ScanNetPPDslrScan
+from sgprep.datasets.scannetpp_dslr import IMAGES, REDOWNLOAD, ScanNetPPDslrScan
 from sgprep.errors import DataError
 
 _REDOWNLOAD = "re-download the scene with the ScanNet++ download script"
@@ -72,13 +72,12 @@ def _iphone_files(scan: ScanNetPPScan, c: Collector) -> Path | None:
 
 def _dslr_files(scan: ScanNetPPDslrScan, c: Collector) -> Path | None:
     """Record the DSLR's missing files; ``images.txt``, which lists its frames, or None if it cannot be read."""
-    fix = "download the scene's dslr/ assets with the ScanNet++ download script"
-    paths = (scan.dslr / "colmap" / "cameras.txt", scan.dslr / "colmap" / "images.txt")
+    paths = (scan.colmap_cameras, scan.colmap_images)
     for path in paths:
         if not path.is_file():
-            c.add("missing-file", path, "is missing", fix)
+            c.add("missing-file", path, "is missing", REDOWNLOAD)
     if not (scan.dslr / IMAGES).is_dir():
-        c.add("missing-file", scan.dslr / IMAGES, "is missing", fix)
+        c.add("missing-file", scan.dslr / IMAGES, "is missing", REDOWNLOAD)
         return None
     return paths[1] if all(p.is_file() for p in paths) else None
 
@@ -87,7 +86,7 @@ def _check_stream(scan: ScanNetPPScan, c: Collector, quick: bool, on_frame, list
     stray = scan.stray_images()
     if stray:
         c.warn("frame-count", scan.colmap_images, f"registers {len(stray)} image(s) {scan.stray_reason} (e.g. "
-               f"{stray[0]}): no stage reads them", "use the files of one download")
+               f"{stray[0]}): no stage reads them", scan.stray_fix)
     if not scan.frame_indices():
         c.add("frames", listing, "lists no frame that the pose source holds", _REDOWNLOAD)
         return
