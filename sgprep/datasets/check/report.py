@@ -91,6 +91,17 @@ class Collector:
     def warn(self, check: str, path, problem: str, fix: str = "") -> None:
         self.add(check, path, problem, fix, "warning")
 
+    def each_scan(self, ds, kind: str, check: Callable[[object], None], on_scan: Callable[[str], None] | None) -> None:
+        """``check(scan)`` for every scan of ``ds``, counted; a scan that cannot be opened is one ``kind``
+        finding and the others go on; ``on_scan(scan_id)`` after each."""
+        for scan_id in ds.scan_ids():
+            self.report.scans += 1
+            scan = self.run(kind, ds.scan, scan_id)
+            if scan is not None:
+                check(scan)
+            if on_scan:
+                on_scan(scan_id)
+
     def run(self, check: str, step: Callable[..., object], *args):
         """``step(*args)``, or None after recording its DataError (and any other exception, as a bug)."""
         try:

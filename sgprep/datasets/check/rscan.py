@@ -11,7 +11,6 @@ import sgprep.datasets.rscan as layout
 from sgprep.datasets.base import PREDICATES
 from sgprep.datasets.check.report import Collector, Report, check_frames, frames_text
 from sgprep.datasets.rscan import RScan, RScanScan
-from sgprep.errors import DataError
 from sgprep.io.images import decode_color
 from sgprep.io.text import load_json
 
@@ -22,10 +21,8 @@ def check_rscan(root: str | Path, on_scan: Callable[[str], None] | None = None, 
     and last frame of each scan), and all cross-file invariants."""
     report = Report("3rscan", str(root))
     c = Collector(report)
-    try:
-        ds = RScan(root)
-    except DataError as err:
-        c.add("missing-file", err.path, err.problem, err.fix)
+    ds = c.run("missing-file", RScan, root)
+    if ds is None:
         return report
     for name in (layout.META_FILE, layout.OBJECTS_FILE, layout.RELATIONSHIPS_FILE):
         c.run("json", lambda name=name: load_json(ds.root / name))
@@ -39,13 +36,7 @@ def check_rscan(root: str | Path, on_scan: Callable[[str], None] | None = None, 
     for folder in ds.ignored():
         c.add("unlisted", folder, "is not a scan of 3RScan.json: no stage reads it", "list it or move it out of the root")
     _check_alignment(ds, c)
-    for scan_id in ds.scan_ids():
-        scan = c.run("scan-entry", lambda: ds.scan(scan_id))
-        report.scans += 1
-        if scan is not None:
-            _check_rscan_scan(scan, predicates, c, quick, on_frame)
-        if on_scan:
-            on_scan(scan_id)
+    c.each_scan(ds, "scan-entry", lambda scan: _check_rscan_scan(scan, predicates, c, quick, on_frame), on_scan)
     return report
 
 

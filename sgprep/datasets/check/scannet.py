@@ -9,7 +9,6 @@ import numpy as np
 
 from sgprep.datasets.check.report import Collector, Report, check_frames
 from sgprep.datasets.scannet import ScanNet, ScanNetScan
-from sgprep.errors import DataError
 
 
 def check_scannet(root: str | Path, on_scan: Callable[[str], None] | None = None, quick: bool = False,
@@ -18,22 +17,15 @@ def check_scannet(root: str | Path, on_scan: Callable[[str], None] | None = None
     each scan), ``.sens`` integrity and annotation invariants."""
     report = Report("scannet", str(root))
     c = Collector(report)
-    try:
-        ds = ScanNet(root)
-    except DataError as err:
-        c.add("missing-file", err.path, err.problem, err.fix)
+    ds = c.run("missing-file", ScanNet, root)
+    if ds is None:
         return report
     if c.run("labels", lambda: ds.label_map) is None:
         return report
     for entry in ds.ignored():
         c.add("misnamed", entry, "is not a sceneXXXX_YY folder: no stage reads it", "rename it sceneXXXX_YY")
-    for scan_id in ds.scan_ids():
-        report.scans += 1
-        scan = c.run("scan-folder", lambda: ds.scan(scan_id))  # an unreadable folder: that scan's error
-        if scan is not None:
-            _check_scannet_scan(scan, c, quick, on_frame)
-        if on_scan:
-            on_scan(scan_id)
+    # an unreadable folder: that scan's error
+    c.each_scan(ds, "scan-folder", lambda scan: _check_scannet_scan(scan, c, quick, on_frame), on_scan)
     if not report.scans:
         c.add("missing-file", ds.root / "scans", "holds no sceneXXXX_YY folders", "download the scans")
     return report

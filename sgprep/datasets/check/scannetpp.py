@@ -12,7 +12,6 @@ from sgprep.datasets.check.report import Collector, Report, check_frames
 from sgprep.datasets.scannetpp import (ANNOTATION_FILE, MESH_FILE, POSES_FILE, SEGMENTS_FILE, ScanNetPP,
                                        ScanNetPPScan)
 from sgprep.datasets.scannetpp_dslr import IMAGES, REDOWNLOAD, ScanNetPPDslrScan
-from sgprep.errors import DataError
 
 _REDOWNLOAD = "re-download the scene with the ScanNet++ download script"
 
@@ -23,10 +22,8 @@ def check_scannetpp(root: str | Path, on_scan: Callable[[str], None] | None = No
     of each scene) of ``reader``'s camera, and its annotation."""
     report = Report(reader.name, str(root))
     c = Collector(report)
-    try:
-        ds = reader(root)
-    except DataError as err:
-        c.add("missing-file", err.path, err.problem, err.fix)
+    ds = c.run("missing-file", reader, root)
+    if ds is None:
         return report
     c.run("labels", ds.validate)
     c.run("splits", ds.splits, "official")  # the split lists every stage reads
@@ -34,13 +31,7 @@ def check_scannetpp(root: str | Path, on_scan: Callable[[str], None] | None = No
         return report
     for entry in ds.ignored():
         c.add("misnamed", entry, "is not a scene folder (10 hex digits): no stage reads it", "rename or remove it")
-    for scan_id in ds.scan_ids():
-        report.scans += 1
-        scan = c.run("scan-folder", lambda: ds.scan(scan_id))
-        if scan is not None:
-            _check_scene(scan, c, quick, on_frame)
-        if on_scan:
-            on_scan(scan_id)
+    c.each_scan(ds, "scan-folder", lambda scan: _check_scene(scan, c, quick, on_frame), on_scan)
     if not report.scans:
         c.add("missing-file", ds.root / "data", "holds no scene folders", "download the scenes")
     return report
