@@ -27,8 +27,8 @@ def lookup(table: dict, name: str):
 
 
 def reader(name: str) -> type:
-    """The reader class of dataset ``name`` (``3rscan``, ``scannet``, ``scannetpp``, ``scannetpp-dslr``): its layout facts
-    (``sideways``, ``has_reference``) without opening a root."""
+    """The reader class of dataset ``name`` (``3rscan``, ``scannet``, ``scannetpp``, ``scannetpp-dslr``):
+    its layout facts (``sideways``, ``has_reference``) without opening a root."""
     return lookup(READERS, name)
 
 
@@ -63,4 +63,5 @@ def select_scans(cfg: Config) -> tuple[dict[str, list[str]], list[str]]:
     return splits, [s for s in every if s in wanted]
 
 
-__all__ = ["READERS", "Dataset", "RScan", "Scan", "ScanNet", "ScanNetPP", "ScanNetPPDslr", "lookup", "open_dataset", "reader", "select_scans"]
+__all__ = ["READERS", "Dataset", "RScan", "Scan", "ScanNet", "ScanNetPP", "ScanNetPPDslr", "lookup", "open_dataset",
+           "reader", "select_scans"]

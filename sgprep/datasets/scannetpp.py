@@ -28,7 +28,7 @@ import re
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import Iterator
+from typing import Callable, Iterator
 
 import numpy as np
 
@@ -204,6 +204,34 @@ class ScanNetPP:
         return scan_id
 
 
+class ImageFiles:
+    """Colour frames stored one image file a frame, ``path(index)``, decoded on demand and passed
+    through ``transform`` (same size, e.g. an undistortion); a bad file is a DataError telling ``fix``."""
+
+    def __init__(self, path: Callable[[int], Path], fix: str,
+                 transform: Callable[[np.ndarray], np.ndarray] | None = None):
+        self.path, self.fix, self.transform = path, fix, transform
+
+    def _read(self, index: int) -> tuple[Path, bytes]:
+        path = self.path(index)
+        return path, read_regular(path, self.fix, bounded=True)
+
+    def color(self, index: int) -> np.ndarray:
+        path, data = self._read(index)
+        try:
+            image = decode_color(data)
+            return self.transform(image) if self.transform else image
+        except ValueError as err:
+            raise DataError(path, str(err), self.fix) from None
+
+    def color_size(self, index: int) -> tuple[int, int]:
+        path, data = self._read(index)
+        try:
+            return color_size(data)
+        except ValueError as err:
+            raise DataError(path, str(err), self.fix) from None
+
+
 class ExtractedFrames:
     """Colour from ``rgb/frame_%06d.jpg`` (the toolbox's extraction) or ``rgb.mkv``; depth from
     ``depth.bin`` (a FrameSource)."""
@@ -212,37 +240,25 @@ class ExtractedFrames:
         self.iphone = iphone
         self.extracted = (iphone / "rgb").is_dir()
         self.video = None if self.extracted else Video(iphone / "rgb.mkv")
+        self.files = ImageFiles(lambda i: iphone / "rgb" / f"frame_{i:06d}.jpg",
+                                "extract the frames again with the toolbox")
         self.depth_bin = None
 
     def where(self, index: int, kind: str) -> str:
         if kind == "colour":
-            return str(self.iphone / "rgb" / f"frame_{index:06d}.jpg") if self.extracted else \
+            return str(self.files.path(index)) if self.extracted else \
                 f"{self.iphone / 'rgb.mkv'} frame {index}"
         return f"{self.iphone / ('depth.bin' if kind == 'depth' else POSES_FILE)} frame {index}"
 
-    def _jpeg(self, index: int) -> tuple[Path, bytes]:
-        path = self.iphone / "rgb" / f"frame_{index:06d}.jpg"
-        return path, read_regular(path, "extract the frames again with the toolbox", bounded=True)
-
     def color(self, index: int) -> np.ndarray:
-        if self.video is not None:
-            return self.video.frame(index)
-        path, data = self._jpeg(index)
-        try:
-            return decode_color(data)
-        except ValueError as err:
-            raise DataError(path, str(err), "extract the frames again with the toolbox") from None
+        return self.files.color(index) if self.video is None else self.video.frame(index)
 
     def color_size(self, index: int) -> tuple[int, int]:
-        if self.video is not None:
-            if index >= self.video.count():
-                self.video.frame(index)  # raises: the video ends before it
-            return self.video.size()
-        path, data = self._jpeg(index)
-        try:
-            return color_size(data)
-        except ValueError as err:
-            raise DataError(path, str(err), "extract the frames again with the toolbox") from None
+        if self.video is None:
+            return self.files.color_size(index)
+        if index >= self.video.count():
+            self.video.frame(index)  # raises: the video ends before it
+        return self.video.size()
 
     def depth(self, index: int) -> np.ndarray:
         if self.depth_bin is None:

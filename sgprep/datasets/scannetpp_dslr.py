@@ -28,13 +28,11 @@ import cv2
 import numpy as np
 
 from sgprep.datasets.frames import Frame, read_pose
-from sgprep.datasets.scannetpp import ScanNetPP, ScanNetPPScan
+from sgprep.datasets.scannetpp import ImageFiles, ScanNetPP, ScanNetPPScan
 from sgprep.errors import DataError, MissingFileError
 from sgprep.geometry.camera import Camera, camera_problem
 from sgprep.geometry.fisheye import Fisheye, Undistortion
 from sgprep.io.colmap import read_cameras, read_images
-from sgprep.io.files import read_regular
-from sgprep.io.images import color_size, decode_color
 
 IMAGE_RE = re.compile(r"^DSC(\d+)\.JPG$")
 IMAGES = "resized_images"
@@ -50,35 +48,17 @@ class ScanNetPPDslr(ScanNetPP):
         return ScanNetPPDslrScan(self, self.scene_id(scan_id))
 
 
-class DslrImages:
+class DslrImages(ImageFiles):
     """``resized_images/<name>`` of each frame index, undistorted on decode (a FrameSource without depth)."""
 
     def __init__(self, folder: Path, names: dict[int, str], undistort: Undistortion | None):
-        self.folder, self.names, self.undistort = folder, names, undistort
+        super().__init__(lambda i: folder / names[i], REDOWNLOAD, undistort)
+        self.folder, self.names = folder, names
 
     def where(self, index: int, kind: str) -> str:
         if kind == "colour":
-            return str(self.folder / self.names[index])
+            return str(self.path(index))
         return f"{self.folder.parent / 'colmap' / 'images.txt'} image {self.names[index]}"
-
-    def _jpeg(self, index: int) -> tuple[Path, bytes]:
-        path = self.folder / self.names[index]
-        return path, read_regular(path, REDOWNLOAD, bounded=True)
-
-    def color(self, index: int) -> np.ndarray:
-        path, data = self._jpeg(index)
-        try:
-            image = decode_color(data)
-            return self.undistort(image) if self.undistort else image
-        except ValueError as err:
-            raise DataError(path, str(err), REDOWNLOAD) from None
-
-    def color_size(self, index: int) -> tuple[int, int]:
-        path, data = self._jpeg(index)
-        try:
-            return color_size(data)
-        except ValueError as err:
-            raise DataError(path, str(err), REDOWNLOAD) from None
 
     def depth(self, index: int) -> np.ndarray:
         raise NotImplementedError("a DSLR still has no depth: its Frame.depth_camera is None, read nothing")
