@@ -13,7 +13,6 @@ instance ids. Instance ids are ``aggregation objectId + 1``, so that 0 means una
 
 from __future__ import annotations
 
-import csv
 import re
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -32,7 +31,7 @@ from sgprep.io.files import open_folder, read_regular
 from sgprep.io.images import color_size, decode_color, decode_png16
 from sgprep.io.ply import read_ply
 from sgprep.io.sens import SensFile
-from sgprep.io.text import load_json, parse_key_values, parse_matrix, parse_pose
+from sgprep.io.text import load_json, parse_key_values, parse_matrix, parse_pose, read_table
 
 LABEL_MAP_FILE = "scannetv2-labels.combined.tsv"
 SCAN_RE = re.compile(r"^scene(\d{4})_(\d{2})$")
@@ -94,16 +93,8 @@ class ScanNet:
     @cached_property
     def label_map(self) -> dict[str, dict[str, str]]:
         """``scannetv2-labels.combined.tsv`` rows keyed by ``raw_category``."""
-        path = self.root / LABEL_MAP_FILE
-        if not path.is_file():
-            raise MissingFileError(path, "copy scannetv2-labels.combined.tsv from the ScanNet task data")
-        with open(path, newline="", errors="replace") as fh:
-            rows = list(csv.DictReader(fh, delimiter="\t"))
-        if not rows or "raw_category" not in rows[0] or "nyu40id" not in rows[0]:
-            raise DataError(path, "lacks the raw_category/nyu40id columns", "use the official TSV")
-        short = next((n for n, r in enumerate(rows, 2) if None in r.values() or None in r), None)
-        if short is not None:  # a row with fewer (or more) columns than the header: cut or garbled
-            raise DataError(path, f"row {short} does not have the header's columns (truncated?)", "use the official TSV")
+        rows = read_table(self.root / LABEL_MAP_FILE, ("raw_category", "nyu40id"),
+                          "copy scannetv2-labels.combined.tsv from the ScanNet task data", "\t")
         return {r["raw_category"]: r for r in rows}
 
     @staticmethod

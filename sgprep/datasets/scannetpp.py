@@ -23,7 +23,6 @@ images COLMAP registers that the JSON also lists; otherwise every frame of
 
 from __future__ import annotations
 
-import csv
 import re
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -42,7 +41,7 @@ from sgprep.io.files import open_folder, read_regular
 from sgprep.io.images import color_size, decode_color
 from sgprep.io.iphone import DEPTH_HEIGHT, DEPTH_WIDTH, DepthBin, Video
 from sgprep.io.ply import read_ply
-from sgprep.io.text import load_json
+from sgprep.io.text import load_json, read_table
 
 COLOR_SIZE = (1920, 1440)  # the iPhone's RGB (W, H), which the JSON intrinsics refer to
 SCENE_RE = re.compile(r"^[0-9a-f]{10}$")
@@ -134,15 +133,8 @@ class ScanNetPP:
     def label_map(self) -> dict[str, str | None]:
         """raw label → benchmark class of ``map_benchmark.csv``'s ``semantic_map_to``: empty keeps the
         name, ``None`` drops it (None), as the toolbox's ``map_semantic.py``."""
-        path = self.root / BENCHMARK / "map_benchmark.csv"
-        text = read_regular(path, "download the ScanNet++ metadata/ folder").decode("utf-8", "replace")
-        rows = list(csv.DictReader(text.splitlines()))
-        if not rows or any(c not in rows[0] for c in MAP_COLUMNS[:3]):
-            raise DataError(path, f"lacks the columns {', '.join(MAP_COLUMNS)}", "use the release's map_benchmark.csv")
-        ragged = next((n for n, r in enumerate(rows, 2) if None in r or None in r.values()), None)
-        if ragged:
-            raise DataError(path, f"line {ragged} has another number of fields than the header (cut short?)",
-                            "download the ScanNet++ metadata/ folder")
+        rows = read_table(self.root / BENCHMARK / "map_benchmark.csv", MAP_COLUMNS[:3],
+                          "download the ScanNet++ metadata/ folder")
         out = {}
         for r in rows:
             target = (r["semantic_map_to"] or "").strip()

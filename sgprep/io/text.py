@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 from pathlib import Path
 
@@ -26,6 +27,20 @@ def load_json(path: Path, key: str | None = None, kind: type = list):
     if not isinstance(data, dict) or not isinstance(data.get(key), kind):
         raise DataError(path, f"has no '{key}' {kind.__name__}", "re-download it")
     return data[key]
+
+
+def read_table(path: Path, columns: tuple[str, ...], fix: str, delimiter: str = ",") -> list[dict[str, str]]:
+    """The rows of a CSV/TSV file with a header, as dicts; MissingFileError when absent, DataError
+    when the header lacks one of ``columns`` or a row has another number of fields than the header
+    (cut short or garbled); ``fix`` says what to do."""
+    text = read_regular(path, fix).decode("utf-8", "replace")
+    rows = list(csv.DictReader(text.splitlines(), delimiter=delimiter))
+    if not rows or any(c not in rows[0] for c in columns):
+        raise DataError(path, f"lacks the columns {', '.join(columns)}", fix)
+    short = next((n for n, r in enumerate(rows, 2) if None in r or None in r.values()), None)
+    if short is not None:
+        raise DataError(path, f"row {short} does not have the header's columns (truncated?)", fix)
+    return rows
 
 
 def parse_key_values(path: Path, text: str) -> dict[str, str]:
